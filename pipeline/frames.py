@@ -1,0 +1,276 @@
+"""Parse one serialized `E2EDFrame` into a typed, validated `Frame`.
+
+A frame is ~2.3 MB, almost all of it the eight camera JPEGs. Handing the whole payload to protobuf
+would copy those bytes into the message and again into Python objects, only to read a few kilobytes
+of states. So the two outer messages (E2EDFrame and Frame) are walked here at the wire-format level,
+which protobuf's Python API cannot do without copying, and every small submessage (states, context,
+calibrations) is parsed by protobuf itself. The JPEGs come out as zero-copy `memoryview`s into the
+payload. Unknown fields are skipped at every level and no field or image order is assumed; a
+non-repeated message field that appears more than once is merged, as protobuf would.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import numpy as np
+
+from pipeline import e2ed
+from pipeline.errors import BadInput
+
+BAD_FRAME = "bad frame"
+
+_VARINT, _FIXED64, _LENGTH_DELIMITED, _FIXED32 = 0, 1, 2, 5
+
+
+def _number(message_class, field_name: str) -> int:
+    return message_class.DESCRIPTOR.fields_by_name[field_name].number
+
+
+_E2ED_FRAME = _number(e2ed.E2EDFrame, "frame")
+_E2ED_FUTURE = _number(e2ed.E2EDFrame, "future_states")
+_E2ED_PAST = _number(e2ed.E2EDFrame, "past_states")
+_E2ED_INTENT = _number(e2ed.E2EDFrame, "intent")
+_E2ED_PREFERENCE = _number(e2ed.E2EDFrame, "preference_trajectories")
+_FRAME_CONTEXT = _number(e2ed.Frame, "context")
+_FRAME_IMAGES = _number(e2ed.Frame, "images")
+_IMAGE_NAME = _number(e2ed.CameraImage, "name")
+_IMAGE_BYTES = _number(e2ed.CameraImage, "image")
+
+_PAST_FIELDS = ("pos_x", "pos_y", "vel_x", "vel_y", "accel_x", "accel_y")  # = e2ed.PAST_COLUMNS
+_FUTURE_FIELDS = ("pos_x", "pos_y", "pos_z")  # = e2ed.FUTURE_COLUMNS
+
+
+@dataclasses.dataclass(frozen=True)
+class Calibration:
+    """One camera's calibration: intrinsics f_u, f_v, c_u, c_v, k1, k2, p1, p2, k3 (9,) and the
+    camera-to-vehicle extrinsic (4, 4); Waymo camera axes are x forward, y left, z up."""
+
+    intrinsics: np.ndarray
+    extrinsic: np.ndarray
+    width: int
+    height: int
+
+
+@dataclasses.dataclass(eq=False)
+class Frame:
+    """One WOD-E2E frame. Arrays are float32 in the ego frame at t=0 (+x forward, +y left).
+
+    past_states: (16, 6) columns x, y, vx, vy, ax, ay, oldest first.
+    future_states: (20, 3) columns x, y, z for t = 0.25 .. 5 s, or None where the split has none.
+    rater_trajectories / rater_scores: only the entries scored >= 0, each trajectory (n, 2).
+    images: camera id -> JPEG as a read-only memoryview into the record (bytes(...) copies it).
+    """
+
+    name: str
+    sequence_id: str
+    frame_index: int
+    intent: int
+    past_states: np.ndarray
+    future_states: np.ndarray | None
+    rater_trajectories: list[np.ndarray]
+    rater_scores: np.ndarray
+    images: dict[int, memoryview]
+    _context: object = dataclasses.field(repr=False)
+
+    @property
+    def initial_speed(self) -> float:
+        """Norm of the last past velocity: the speed the RFS thresholds scale with."""
+        return float(np.hypot(self.past_states[-1, 2], self.past_states[-1, 3]))
+
+    @functools.cached_property
+    def calibrations(self) -> dict[int, Calibration]:
+        """camera id -> Calibration, parsed on first use (stage 2 never needs them)."""
+        result = {}
+        for calibration in self._context.camera_calibrations:
+            field = f"context.camera_calibrations[{calibration.name}]"
+            intrinsics = np.asarray(calibration.intrinsic, dtype=np.float64)
+            extrinsic = np.asarray(calibration.extrinsic.transform, dtype=np.float64)
+            if intrinsics.shape != (9,) or extrinsic.shape != (16,):
+                raise _bad(self.name, field, f"expected 9 intrinsics and 16 extrinsic values, got "
+                           f"{intrinsics.size} and {extrinsic.size}")
+            if not (np.isfinite(intrinsics).all() and np.isfinite(extrinsic).all()):
+                raise _bad(self.name, field, "non-finite calibration values")
+            result[calibration.name] = Calibration(
+                intrinsics, extrinsic.reshape(4, 4), int(calibration.width), int(calibration.height))
+        return result
+
+
+def _bad(frame: str | None, field: str, detail: str) -> BadInput:
+    return BadInput(BAD_FRAME, detail, frame=frame, field=field)
+
+
+def _varint(buf: memoryview, pos: int) -> tuple[int, int]:
+    result, shift = 0, 0
+    while True:
+        if pos >= len(buf):
+            raise _bad(None, "(wire format)", "varint runs past the end of the message")
+        byte = buf[pos]
+        pos += 1
+        result |= (byte & 0x7F) << shift
+        if byte < 0x80:
+            return result, pos
+        shift += 7
+        if shift >= 70:
+            raise _bad(None, "(wire format)", "varint longer than 10 bytes")
+
+
+def _walk(buf: memoryview):
+    """Yield (field number, wire type, value) over one message; value is an int for varints, a
+    memoryview slice for length-delimited fields, None for skipped fixed-width fields."""
+    pos, end = 0, len(buf)
+    while pos < end:
+        key, pos = _varint(buf, pos)
+        number, wire_type = key >> 3, key & 7
+        if wire_type == _VARINT:
+            value, pos = _varint(buf, pos)
+        elif wire_type == _LENGTH_DELIMITED:
+            size, pos = _varint(buf, pos)
+            if pos + size > end:
+                raise _bad(None, f"(field {number})", "length-delimited field runs past the end")
+            value, pos = buf[pos:pos + size], pos + size
+        elif wire_type == _FIXED64:
+            value, pos = None, pos + 8
+        elif wire_type == _FIXED32:
+            value, pos = None, pos + 4
+        else:
+            raise _bad(None, f"(field {number})", f"unsupported wire type {wire_type}")
+        if pos > end:
+            raise _bad(None, f"(field {number})", "fixed-width field runs past the end")
+        yield number, wire_type, value
+
+
+def _message(message_class, chunks: list[memoryview]):
+    """Parse a submessage; several occurrences of one field are merged, as protobuf does."""
+    data = chunks[0] if len(chunks) == 1 else b"".join(chunks)
+    return message_class.FromString(data)
+
+
+def _states(name: str, field: str, message, columns: tuple[str, ...], steps: int) -> np.ndarray:
+    """(steps, len(columns)) float32 from the named repeated fields, each of exactly `steps` values."""
+    out = np.empty((steps, len(columns)), dtype=np.float32)
+    for j, column in enumerate(columns):
+        values = getattr(message, column)
+        if len(values) != steps:
+            raise _bad(name, f"{field}.{column}", f"expected {steps} values, got {len(values)}")
+        out[:, j] = values
+    if not np.isfinite(out).all():
+        raise _bad(name, field, "non-finite values")
+    return out
+
+
+def parse_frame(payload: bytes) -> Frame:
+    """Parse and validate one E2EDFrame record; raises `BadInput` naming the frame and field."""
+    buf = memoryview(payload)
+    frame_chunks, future_chunks, past_chunks, preference_chunks = [], [], [], []
+    intent = 0
+    for number, wire_type, value in _walk(buf):
+        if wire_type == _LENGTH_DELIMITED:
+            if number == _E2ED_FRAME:
+                frame_chunks.append(value)
+            elif number == _E2ED_FUTURE:
+                future_chunks.append(value)
+            elif number == _E2ED_PAST:
+                past_chunks.append(value)
+            elif number == _E2ED_PREFERENCE:
+                preference_chunks.append(value)
+        elif wire_type == _VARINT and number == _E2ED_INTENT:
+            intent = value - (1 << 64) if value >= 1 << 63 else value
+
+    context_chunks, images = [], {}
+    for chunk in frame_chunks:
+        for number, wire_type, value in _walk(chunk):
+            if wire_type != _LENGTH_DELIMITED:
+                continue
+            if number == _FRAME_CONTEXT:
+                context_chunks.append(value)
+            elif number == _FRAME_IMAGES:
+                camera, jpeg = None, None
+                for image_number, image_wire, image_value in _walk(value):
+                    if image_number == _IMAGE_NAME and image_wire == _VARINT:
+                        camera = image_value
+                    elif image_number == _IMAGE_BYTES and image_wire == _LENGTH_DELIMITED:
+                        jpeg = image_value
+                if camera is not None and jpeg is not None:
+                    images[camera] = jpeg
+
+    if not context_chunks:
+        raise _bad(None, "frame.context", "missing")
+    context = _message(e2ed.Context, context_chunks)
+    name = context.name
+    sequence_id, dash, index_text = name.rpartition("-")
+    if not dash or not sequence_id or not index_text.isdigit():
+        raise _bad(name or None, "frame.context.name", f"{name!r} is not '<sequence id>-<frame index>'")
+    if intent not in e2ed.Intent._value2member_map_:
+        raise _bad(name, "intent", f"{intent} is not one of {[int(i) for i in e2ed.Intent]}")
+    if not past_chunks:
+        raise _bad(name, "past_states", "missing")
+    past = _states(name, "past_states", _message(e2ed.EgoTrajectoryStates, past_chunks),
+                   _PAST_FIELDS, e2ed.PAST_STEPS)
+
+    future = None
+    if future_chunks:
+        future_message = _message(e2ed.EgoTrajectoryStates, future_chunks)
+        if any(len(getattr(future_message, column)) for column in _FUTURE_FIELDS):
+            future = _states(name, "future_states", future_message, _FUTURE_FIELDS, e2ed.FUTURE_STEPS)
+
+    rater_trajectories, rater_scores = [], []
+    for k, chunk in enumerate(preference_chunks):
+        rated = e2ed.EgoTrajectoryStates.FromString(chunk)
+        field = f"preference_trajectories[{k}]"
+        if not np.isfinite(rated.preference_score):
+            raise _bad(name, f"{field}.preference_score", "non-finite score")
+        if rated.preference_score < 0:
+            continue  # an unrated placeholder
+        n = len(rated.pos_x)
+        if n == 0 or len(rated.pos_y) != n:
+            raise _bad(name, field, f"pos_x and pos_y must have the same non-zero length, got "
+                       f"{n} and {len(rated.pos_y)}")
+        trajectory = np.stack([np.asarray(rated.pos_x, dtype=np.float32),
+                               np.asarray(rated.pos_y, dtype=np.float32)], axis=1)
+        if not np.isfinite(trajectory).all():
+            raise _bad(name, field, "non-finite positions")
+        rater_trajectories.append(trajectory)
+        rater_scores.append(rated.preference_score)
+
+    return Frame(
+        name=name, sequence_id=sequence_id, frame_index=int(index_text), intent=intent,
+        past_states=past, future_states=future, rater_trajectories=rater_trajectories,
+        rater_scores=np.asarray(rater_scores, dtype=np.float32), images=images, _context=context)
+
+
+def encode_frame(name: str, intent: int, past_states: np.ndarray, future_states: np.ndarray | None,
+                 rater_trajectories: list[np.ndarray], rater_scores, images: dict[int, bytes],
+                 calibrations: dict[int, Calibration], timestamp_micros: int = 0) -> bytes:
+    """Serialize a frame the way WOD-E2E stores it: the inverse of `parse_frame`.
+
+    `rater_trajectories` / `rater_scores` are written as given, placeholders (score -1) included.
+    Images and calibrations are written in camera-id order; camera poses are identity, timing zero.
+    """
+    identity = np.eye(4).ravel().tolist()
+    message = e2ed.E2EDFrame(intent=intent)
+    frame = message.frame
+    frame.context.name = name
+    frame.timestamp_micros = timestamp_micros
+    frame.pose.transform.extend(identity)
+    for camera in sorted(calibrations):
+        calibration = calibrations[camera]
+        proto = frame.context.camera_calibrations.add(
+            name=camera, width=calibration.width, height=calibration.height)
+        proto.intrinsic.extend(np.asarray(calibration.intrinsics, dtype=np.float64).tolist())
+        proto.extrinsic.transform.extend(np.asarray(calibration.extrinsic, dtype=np.float64).ravel().tolist())
+    for camera in sorted(images):
+        image = frame.images.add(name=camera, image=bytes(images[camera]))
+        image.pose.transform.extend(identity)
+    for j, column in enumerate(_PAST_FIELDS):
+        getattr(message.past_states, column).extend(np.asarray(past_states)[:, j].tolist())
+    if future_states is not None:
+        for j, column in enumerate(_FUTURE_FIELDS):
+            getattr(message.future_states, column).extend(np.asarray(future_states)[:, j].tolist())
+    for trajectory, score in zip(rater_trajectories, rater_scores):
+        rated = message.preference_trajectories.add(preference_score=float(score))
+        trajectory = np.asarray(trajectory).reshape(-1, 2)
+        rated.pos_x.extend(trajectory[:, 0].tolist())
+        rated.pos_y.extend(trajectory[:, 1].tolist())
+    return message.SerializeToString()

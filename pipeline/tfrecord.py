@@ -1,0 +1,140 @@
+"""TFRecord shards without TensorFlow: streaming reads with both CRCs checked, atomic writes.
+
+Framing of each record (little endian):
+    uint64 length | uint32 masked_crc32c(length bytes) | data[length] | uint32 masked_crc32c(data)
+with masked(c) = ((c >> 15) | (c << 17)) + 0xa282ead8 mod 2**32. No compression.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import warnings
+from pathlib import Path
+from typing import Callable, Iterable, Iterator
+
+import crc32c
+
+from pipeline.errors import BadInput
+
+_HEADER = struct.Struct("<QI")  # length, masked crc of the 8 length bytes
+_FOOTER = struct.Struct("<I")  # masked crc of the data
+_MASK_DELTA = 0xA282EAD8
+CORRUPT_RECORD = "corrupt record"
+
+if not crc32c.hardware_based:
+    warnings.warn("crc32c is running in software: reading shards will be CPU-bound on checksums")
+
+
+def masked_crc(data) -> int:
+    crc = crc32c.crc32c(data)
+    return (((crc >> 15) | (crc << 17)) + _MASK_DELTA) & 0xFFFFFFFF
+
+
+def _corrupt(path, index, offset, detail) -> BadInput:
+    return BadInput(CORRUPT_RECORD, detail, file=str(path), record=index, offset=offset)
+
+
+def _read_header(f, path, index, offset) -> int | None:
+    """The data length of the record starting at `offset`, or None at a clean end of file."""
+    header = f.read(_HEADER.size)
+    if not header:
+        return None
+    if len(header) < _HEADER.size:
+        raise _corrupt(path, index, offset, f"truncated header ({len(header)} of {_HEADER.size} bytes)")
+    length, length_crc = _HEADER.unpack(header)
+    if masked_crc(header[:8]) != length_crc:
+        raise _corrupt(path, index, offset, "length CRC mismatch")
+    return length
+
+
+def _read_data(f, path, index, offset, length) -> tuple[bytes, BadInput | None]:
+    """The record's data, and the error if its CRC does not match (truncation always raises)."""
+    data = f.read(length)
+    footer = f.read(_FOOTER.size)
+    if len(data) < length or len(footer) < _FOOTER.size:
+        raise _corrupt(path, index, offset,
+                       f"truncated data ({len(data) + len(footer)} of {length + _FOOTER.size} bytes)")
+    if masked_crc(data) != _FOOTER.unpack(footer)[0]:
+        return data, _corrupt(path, index, offset, "data CRC mismatch")
+    return data, None
+
+
+def read_records(path: str | os.PathLike,
+                 on_bad_data: Callable[[BadInput], None] | None = None) -> Iterator[tuple[int, bytes]]:
+    """Yield `(byte_offset, payload)` for every record of a shard, in file order.
+
+    Memory is bounded by one record. Raises `BadInput` (reason "corrupt record") naming the file,
+    record index and byte offset on a CRC mismatch or a truncated tail. With `on_bad_data`, a record
+    whose data CRC fails is passed to it instead and reading goes on: its length had a valid CRC, so
+    the next record is still found. A bad length CRC or a truncated tail always raises.
+    """
+    with open(path, "rb") as f:
+        offset, index = 0, 0
+        while (length := _read_header(f, path, index, offset)) is not None:
+            data, error = _read_data(f, path, index, offset, length)
+            if error is None:
+                yield offset, data
+            elif on_bad_data is None:
+                raise error
+            else:
+                on_bad_data(error)
+            offset += _HEADER.size + length + _FOOTER.size
+            index += 1
+
+
+def index_records(path: str | os.PathLike) -> list[tuple[int, int]]:
+    """`(byte_offset, length)` of every record, from the headers alone (data CRCs are not checked).
+
+    Lets worker processes read disjoint records of one shard in parallel with `read_record_at`,
+    which checks the data CRC. A truncated tail is reported here as in `read_records`.
+    """
+    records = []
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        offset = 0
+        while (length := _read_header(f, path, len(records), offset)) is not None:
+            end = offset + _HEADER.size + length + _FOOTER.size
+            if end > size:
+                raise _corrupt(path, len(records), offset,
+                               f"truncated data ({size - offset - _HEADER.size} of {length + _FOOTER.size} bytes)")
+            records.append((offset, length))
+            offset = end
+            f.seek(offset)
+    return records
+
+
+def read_record_at(path: str | os.PathLike, offset: int, index: int | None = None) -> bytes:
+    """The payload of the one record that starts at `offset`, with both CRCs checked."""
+    with open(path, "rb") as f:
+        f.seek(offset)
+        length = _read_header(f, path, index, offset)
+        if length is None:
+            raise _corrupt(path, index, offset, "no record at this offset (end of file)")
+        data, error = _read_data(f, path, index, offset, length)
+        if error is not None:
+            raise error
+        return data
+
+
+def encode_record(payload: bytes) -> bytes:
+    length = struct.pack("<Q", len(payload))
+    return length + struct.pack("<I", masked_crc(length)) + payload + struct.pack("<I", masked_crc(payload))
+
+
+def write_records(path: str | os.PathLike, payloads: Iterable[bytes]) -> int:
+    """Write a shard atomically (temporary name, then rename); returns the number of records."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    count = 0
+    try:
+        with open(tmp, "wb") as f:
+            for payload in payloads:
+                f.write(encode_record(payload))
+                count += 1
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return count
