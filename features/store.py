@@ -1,0 +1,109 @@
+"""The Zarr (v3) feature store: cached image embeddings, one group per encoder and input shard.
+
+    CACHE/features/<encoder>/<input shard file name>/   a Zarr group, attributes = metadata
+        embeddings       [N, D] float16   one row per frame, in shard order
+        frame_names      [N]    string    the frames' context names
+        blank_embedding  [D]    float16   the encoder's embedding of an all-black panorama
+
+A group is written under `CACHE/tmp/` and renamed into place when complete, so a group that exists
+is whole. Its attributes hold the encoder metadata (checkpoint, revision, dimension, pretrained,
+preprocessing, identity), the split and the source shard.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from pipeline.errors import UsageError
+
+FEATURES_DIR = "features"
+TMP_DIR = "tmp"
+ROWS_PER_CHUNK = 4096
+EMBEDDING_DTYPE = np.float16
+
+
+def group_path(cache: str | os.PathLike, encoder: str, source_file: str) -> Path:
+    return Path(cache) / FEATURES_DIR / encoder / source_file
+
+
+def write_embeddings(cache: str | os.PathLike, encoder: str, source_file: str, split: str,
+                     frame_names: list[str], embeddings: np.ndarray, blank_embedding: np.ndarray,
+                     metadata: dict) -> Path:
+    """Write one shard's embeddings [N, D] atomically (replacing an older group); returns its path."""
+    embeddings = np.asarray(embeddings, dtype=EMBEDDING_DTYPE).reshape(len(frame_names), -1)
+    final = group_path(cache, encoder, source_file)
+    tmp = Path(cache) / TMP_DIR / f"{encoder}-{source_file}-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    group = zarr.open_group(tmp, mode="w")
+    group.attrs.update({**metadata, "split": split, "source_file": source_file, "rows": len(frame_names)})
+    dim = embeddings.shape[1] if embeddings.size else len(blank_embedding)
+    array = group.create_array("embeddings", shape=(len(frame_names), dim), dtype=EMBEDDING_DTYPE,
+                               chunks=(ROWS_PER_CHUNK, dim))
+    if len(frame_names):
+        array[:] = embeddings
+    names = group.create_array("frame_names", shape=(len(frame_names),), dtype=str,
+                               chunks=(ROWS_PER_CHUNK,))
+    if len(frame_names):
+        names[:] = np.asarray(frame_names, dtype=str)
+    blank = group.create_array("blank_embedding", shape=(dim,), dtype=EMBEDDING_DTYPE)
+    blank[:] = np.asarray(blank_embedding, dtype=EMBEDDING_DTYPE)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    if final.exists():
+        # Move the old group aside first: a rename onto a non-empty directory is not allowed.
+        old = tmp.with_name(tmp.name + "-old")
+        os.replace(final, old)
+        os.replace(tmp, final)
+        shutil.rmtree(old)
+    else:
+        os.replace(tmp, final)
+    return final
+
+
+def shard_groups(cache: str | os.PathLike, encoder: str, split: str | None = None) -> list[zarr.Group]:
+    """The encoder's shard groups (of one split, if given), sorted by source file name."""
+    root = Path(cache) / FEATURES_DIR / encoder
+    groups = []
+    for path in sorted(root.iterdir()) if root.is_dir() else []:
+        if (path / "zarr.json").is_file():
+            group = zarr.open_group(path, mode="r")
+            if split is None or group.attrs.get("split") == split:
+                groups.append(group)
+    return groups
+
+
+def _missing(cache, encoder: str, split: str) -> UsageError:
+    return UsageError(
+        f"no '{encoder}' embeddings for split '{split}' in {Path(cache) / FEATURES_DIR}: run "
+        f"`cli.py preprocess --cache {cache} --splits {split} --stages images --encoders {encoder}`")
+
+
+def encoder_metadata(cache: str | os.PathLike, encoder: str, split: str) -> dict:
+    """The metadata shared by all of a split's groups; refuses groups made by different checkpoints."""
+    groups = shard_groups(cache, encoder, split)
+    if not groups:
+        raise _missing(cache, encoder, split)
+    identities = {group.attrs.get("identity") for group in groups}
+    if len(identities) > 1:
+        raise UsageError(f"{Path(cache) / FEATURES_DIR / encoder} mixes embeddings of different encoder "
+                         f"configurations ({len(identities)}); rerun preprocess with one configuration")
+    return {k: v for k, v in groups[0].attrs.items() if k not in ("split", "source_file", "rows")}
+
+
+def read_embeddings(cache: str | os.PathLike, encoder: str, split: str) -> tuple[np.ndarray, np.ndarray]:
+    """(frame_names [N] object array of str, embeddings [N, D] float16) of every cached frame of a split."""
+    encoder_metadata(cache, encoder, split)  # fails clearly when absent or mixed
+    groups = shard_groups(cache, encoder, split)
+    names = np.concatenate([group["frame_names"][:].astype(object) for group in groups])
+    embeddings = np.concatenate([group["embeddings"][:] for group in groups])
+    return names, embeddings
+
+
+def read_blank_embedding(cache: str | os.PathLike, encoder: str, split: str) -> np.ndarray:
+    """[D] float16: the encoder's embedding of an all-black panorama (the blank-image ablation)."""
+    encoder_metadata(cache, encoder, split)
+    return shard_groups(cache, encoder, split)[0]["blank_embedding"][:]
