@@ -19,6 +19,7 @@ import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
 from pipeline import e2ed
+from pipeline.atomic import atomic_file
 from pipeline.errors import UsageError
 from pipeline.frames import Frame
 
@@ -88,14 +89,9 @@ def table_path(cache: str | os.PathLike, source_file: str) -> Path:
 def write_kinematics(cache: str | os.PathLike, source_file: str, table: pa.Table) -> Path:
     """Write one shard's table atomically (temporary name in the same directory, then rename)."""
     final = table_path(cache, source_file)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    # A leading dot keeps the partial file out of pyarrow.dataset's view of the directory.
-    tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
-    try:
+    # The temporary's leading dot keeps it out of pyarrow.dataset's view of the directory.
+    with atomic_file(final) as tmp:
         pq.write_table(table, tmp)
-        os.replace(tmp, final)
-    finally:
-        tmp.unlink(missing_ok=True)
     return final
 
 

@@ -13,12 +13,12 @@ preprocessing, identity), the split and the source shard.
 from __future__ import annotations
 
 import os
-import shutil
 from pathlib import Path
 
 import numpy as np
 import zarr
 
+from pipeline.atomic import commit, discard, temporary_path
 from pipeline.errors import UsageError
 
 FEATURES_DIR = "features"
@@ -35,13 +35,24 @@ def write_embeddings(cache: str | os.PathLike, encoder: str, source_file: str, s
                      frame_names: list[str], embeddings: np.ndarray, blank_embedding: np.ndarray,
                      metadata: dict) -> Path:
     """Write one shard's embeddings [N, D] atomically (replacing an older group); returns its path."""
-    embeddings = np.asarray(embeddings, dtype=EMBEDDING_DTYPE).reshape(len(frame_names), -1)
+    embeddings = np.asarray(embeddings, dtype=EMBEDDING_DTYPE).reshape(len(frame_names), len(blank_embedding))
     final = group_path(cache, encoder, source_file)
-    tmp = Path(cache) / TMP_DIR / f"{encoder}-{source_file}-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    group = zarr.open_group(tmp, mode="w")
+    # Built outside the encoder's directory, where a reader listing its groups would see it.
+    tmp = temporary_path(final, Path(cache) / TMP_DIR)
+    tmp.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        _write_group(tmp, split, source_file, frame_names, embeddings, blank_embedding, metadata)
+        commit(tmp, final)
+    finally:
+        discard(tmp)
+    return final
+
+
+def _write_group(path: Path, split: str, source_file: str, frame_names: list[str],
+                 embeddings: np.ndarray, blank_embedding: np.ndarray, metadata: dict) -> None:
+    group = zarr.open_group(path, mode="w")
     group.attrs.update({**metadata, "split": split, "source_file": source_file, "rows": len(frame_names)})
-    dim = embeddings.shape[1] if embeddings.size else len(blank_embedding)
+    dim = embeddings.shape[1]
     array = group.create_array("embeddings", shape=(len(frame_names), dim), dtype=EMBEDDING_DTYPE,
                                chunks=(ROWS_PER_CHUNK, dim))
     if len(frame_names):
@@ -52,16 +63,6 @@ def write_embeddings(cache: str | os.PathLike, encoder: str, source_file: str, s
         names[:] = np.asarray(frame_names, dtype=str)
     blank = group.create_array("blank_embedding", shape=(dim,), dtype=EMBEDDING_DTYPE)
     blank[:] = np.asarray(blank_embedding, dtype=EMBEDDING_DTYPE)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    if final.exists():
-        # Move the old group aside first: a rename onto a non-empty directory is not allowed.
-        old = tmp.with_name(tmp.name + "-old")
-        os.replace(final, old)
-        os.replace(tmp, final)
-        shutil.rmtree(old)
-    else:
-        os.replace(tmp, final)
-    return final
 
 
 def shard_groups(cache: str | os.PathLike, encoder: str, split: str | None = None) -> list[zarr.Group]:

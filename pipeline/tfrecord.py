@@ -10,11 +10,11 @@ from __future__ import annotations
 import os
 import struct
 import warnings
-from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
 import crc32c
 
+from pipeline.atomic import atomic_file
 from pipeline.errors import BadInput
 
 _HEADER = struct.Struct("<QI")  # length, masked crc of the 8 length bytes
@@ -61,17 +61,25 @@ def _read_data(f, path, index, offset, length) -> tuple[bytes, BadInput | None]:
 
 
 def read_records(path: str | os.PathLike,
-                 on_bad_data: Callable[[BadInput], None] | None = None) -> Iterator[tuple[int, bytes]]:
-    """Yield `(byte_offset, payload)` for every record of a shard, in file order.
+                 on_bad_data: Callable[[BadInput], None] | None = None, *,
+                 start_offset: int = 0, start_index: int = 0,
+                 count: int | None = None) -> Iterator[tuple[int, bytes]]:
+    """Yield `(byte_offset, payload)` for the records of a shard, in file order.
 
     Memory is bounded by one record. Raises `BadInput` (reason "corrupt record") naming the file,
     record index and byte offset on a CRC mismatch or a truncated tail. With `on_bad_data`, a record
     whose data CRC fails is passed to it instead and reading goes on: its length had a valid CRC, so
     the next record is still found. A bad length CRC or a truncated tail always raises.
+    `start_offset`/`start_index` (a record boundary from `index_records` and its index) and `count`
+    read a contiguous run of records, so that workers can split a shard.
     """
     with open(path, "rb") as f:
-        offset, index = 0, 0
-        while (length := _read_header(f, path, index, offset)) is not None:
+        f.seek(start_offset)
+        offset, index = start_offset, start_index
+        while count is None or index < start_index + count:
+            length = _read_header(f, path, index, offset)
+            if length is None:
+                break
             data, error = _read_data(f, path, index, offset, length)
             if error is None:
                 yield offset, data
@@ -83,25 +91,23 @@ def read_records(path: str | os.PathLike,
             index += 1
 
 
-def index_records(path: str | os.PathLike) -> list[tuple[int, int]]:
-    """`(byte_offset, length)` of every record, from the headers alone (data CRCs are not checked).
+def index_records(path: str | os.PathLike) -> Iterator[tuple[int, int]]:
+    """Yield `(byte_offset, length)` of every record from the headers alone, seeking past the data.
 
-    Lets worker processes read disjoint records of one shard in parallel with `read_record_at`,
-    which checks the data CRC. A truncated tail is reported here as in `read_records`.
+    Data CRCs are checked later, when the records are read; a bad length CRC or a truncated tail
+    raises here as in `read_records`, after the records before it have been yielded.
     """
-    records = []
     size = os.path.getsize(path)
     with open(path, "rb") as f:
-        offset = 0
-        while (length := _read_header(f, path, len(records), offset)) is not None:
+        offset, index = 0, 0
+        while (length := _read_header(f, path, index, offset)) is not None:
             end = offset + _HEADER.size + length + _FOOTER.size
             if end > size:
-                raise _corrupt(path, len(records), offset,
+                raise _corrupt(path, index, offset,
                                f"truncated data ({size - offset - _HEADER.size} of {length + _FOOTER.size} bytes)")
-            records.append((offset, length))
-            offset = end
+            yield offset, length
+            offset, index = end, index + 1
             f.seek(offset)
-    return records
 
 
 def read_record_at(path: str | os.PathLike, offset: int, index: int | None = None) -> bytes:
@@ -124,17 +130,11 @@ def encode_record(payload: bytes) -> bytes:
 
 def write_records(path: str | os.PathLike, payloads: Iterable[bytes]) -> int:
     """Write a shard atomically (temporary name, then rename); returns the number of records."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     count = 0
-    try:
-        with open(tmp, "wb") as f:
-            for payload in payloads:
-                f.write(encode_record(payload))
-                count += 1
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_file(path) as tmp, open(tmp, "wb") as f:
+        for payload in payloads:
+            f.write(encode_record(payload))
+            count += 1
+        f.flush()
+        os.fsync(f.fileno())
     return count
