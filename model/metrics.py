@@ -104,11 +104,13 @@ def pad_raters(rater_trajectories: Sequence[Sequence[np.ndarray]],
         raise ValueError(f"{int((lengths == 0).sum())} rater trajectories have no waypoint")
     try:
         points = np.concatenate(trajectories, axis=0).astype(np.float64)  # [N points, 2]
-    except ValueError as error:
-        raise ValueError(f"rater trajectories must each be an (n, 2) array: {error}") from None
-    if points.ndim != 2 or points.shape[1] != 2:
-        raise ValueError(f"rater trajectories must each be an (n, 2) array, got points of shape "
-                         f"{points.shape[1:]}")
+    except ValueError:
+        points = None
+    if points is None or points.ndim != 2 or points.shape[1] != 2:
+        # Only on failure is each trajectory's shape looked at, to name the culprit.
+        bad_shapes = [np.shape(t) for t in trajectories if np.ndim(t) != 2 or np.shape(t)[1] != 2]
+        raise ValueError(f"{len(bad_shapes)} rater trajectories are not (n, 2) arrays, the first "
+                         f"has shape {bad_shapes[0]}")
     scores = np.concatenate(rater_scores).astype(np.float64)  # [N raters]
     bad_scores = ~(scores >= 0)
     if bad_scores.any():
@@ -161,10 +163,15 @@ def rater_feedback(trajectories: np.ndarray, probabilities: np.ndarray,
     lng = lng / np.sqrt((lng * lng).sum(-1, keepdims=True))
     lat = np.stack([-lng[..., 1], lng[..., 0]], axis=-1)  # [B, P, H, 2]
 
+    # Offsets from each rater's point, by component: [B, 1, I, H] - [B, P, 1, H] -> [B, P, I, H].
     centers = raters[:, :, RFS_STEP_INDICES]  # [B, P, H, 2]
-    offsets = trajectories[:, None, :, RFS_STEP_INDICES] - centers[:, :, None]  # [B, P, I, H, 2]
-    lng_distance = np.abs((offsets * lng[:, :, None]).sum(-1))  # [B, P, I, H]
-    lat_distance = np.abs((offsets * lat[:, :, None]).sum(-1))  # [B, P, I, H]
+    checked = trajectories[:, :, RFS_STEP_INDICES]  # [B, I, H, 2]
+    offset_x = checked[:, None, :, :, 0] - centers[:, :, None, :, 0]
+    offset_y = checked[:, None, :, :, 1] - centers[:, :, None, :, 1]
+    lng_x, lng_y = lng[:, :, None, :, 0], lng[:, :, None, :, 1]  # [B, P, 1, H]
+    lat_x, lat_y = lat[:, :, None, :, 0], lat[:, :, None, :, 1]  # [B, P, 1, H]
+    lng_distance = np.abs(offset_x * lng_x + offset_y * lng_y)  # [B, P, I, H]
+    lat_distance = np.abs(offset_x * lat_x + offset_y * lat_y)  # [B, P, I, H]
 
     speed_scale = np.clip(SPEED_SCALE_MIN + (1 - SPEED_SCALE_MIN) * (initial_speed - SPEED_SCALE_LOW_MPS)
                           / (SPEED_SCALE_HIGH_MPS - SPEED_SCALE_LOW_MPS), SPEED_SCALE_MIN, 1.0)  # [B]

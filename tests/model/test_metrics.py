@@ -153,7 +153,9 @@ def test_thresholds_scale_with_the_initial_speed(speed, scale):
         return prediction
 
     # Just inside the region at both horizons: the full score.
-    assert score_one(shifted(0.999 * lat_3s * lat, 0.999 * lng_5s * lng), [rater], [9.0], speed) == 9.0
+    assert score_one(shifted(0.999 * lat_3s * lat, 0.999 * lng_5s * lng), [rater], [3.0], speed) == 3.0
+    assert score_one(shifted(0.999 * lng_3s * lng, 0.999 * lat_5s * lat), [rater], [3.0], speed) == 3.0
+    assert score_one(shifted(1.001 * lng_3s * lng, 0.999 * lat_5s * lat), [rater], [3.0], speed) == 4.0
     # 1.5x the lateral threshold at 3 s, half of it at 5 s: decayed at 3 s only, no floor needed.
     expected = 9.0 * (0.1 ** 0.5 + 1.0) / 2
     result = score_one(shifted(1.5 * lat_3s * lat, 0.5 * lat_5s * lat), [rater], [9.0], speed)
@@ -261,6 +263,8 @@ def test_unscoreable_input_is_refused():
         pad_raters([[rater]], [[-1.0]])
     with pytest.raises(ValueError, match="different number"):
         pad_raters([[rater, rater]], [[9.0]])
+    with pytest.raises(ValueError, match=r"not \(n, 2\) arrays, the first has shape \(40,\)"):
+        pad_raters([[rater, rater.reshape(-1)]], [[9.0, 8.0]])  # flattened as Parquet stores it
     np.testing.assert_array_equal(rated_frames([[9.0], [], [1.0, 2.0]]), [True, False, True])
 
 
