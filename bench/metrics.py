@@ -1,0 +1,66 @@
+"""How fast the official Rater Feedback Score runs: frames/s of `rater_feedback_score` on random
+frames with many modes, and of the ragged-rater padding alone, plus the peak memory of one call.
+
+    python -m bench.metrics [--frames 100000] [--modes 20] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+import tracemalloc
+
+import numpy as np
+
+from model.metrics import pad_raters, rater_feedback_score
+from pipeline.e2ed import FUTURE_STEPS, RATERS_PER_FRAME, STATE_HZ
+
+SEED = 0
+RATER_LENGTHS = (7, 21)  # real raters have 7 to 21 waypoints, mostly 21
+
+
+def random_frames(num_frames: int, num_modes: int, rng: np.random.Generator):
+    """Predictions [B, I, 20, 2], probabilities [B, I], ragged raters and scores, speeds [B]."""
+    times = np.arange(1, FUTURE_STEPS + 1) / STATE_HZ
+    speeds = rng.uniform(0, 20, num_frames)  # [B]
+    headings = rng.normal(0, 0.3, (num_frames, num_modes))  # [B, I]
+    directions = np.stack([np.cos(headings), np.sin(headings)], axis=-1)  # [B, I, 2]
+    predictions = speeds[:, None, None, None] * times[:, None] * directions[:, :, None]
+    probabilities = rng.dirichlet(np.ones(num_modes), num_frames)  # [B, I]
+    lengths = rng.choice(RATER_LENGTHS, size=(num_frames, RATERS_PER_FRAME), p=(0.1, 0.9))
+    raters = [[predictions[b, p, :n] for p, n in enumerate(frame_lengths)]
+              for b, frame_lengths in enumerate(lengths)]
+    scores = list(rng.uniform(0, 10, (num_frames, RATERS_PER_FRAME)))
+    return predictions, probabilities, raters, scores, speeds
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--frames", type=int, default=100_000)
+    parser.add_argument("--modes", type=int, default=20)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+
+    predictions, probabilities, raters, scores, speeds = random_frames(
+        args.frames, args.modes, np.random.default_rng(SEED))
+    for name, run in (("pad_raters", lambda: pad_raters(raters, scores)),
+                      ("rater_feedback_score", lambda: rater_feedback_score(
+                          predictions, probabilities, raters, scores, speeds))):
+        seconds = []
+        for _ in range(args.repeats):
+            start = time.perf_counter()
+            run()
+            seconds.append(time.perf_counter() - start)
+        print(f"{name:>22}: {args.frames / statistics.median(seconds):>12,.0f} frames/s median, "
+              f"{args.frames / min(seconds):>12,.0f} best ({args.frames} frames, {args.modes} modes, "
+              f"{args.repeats} runs)")
+    tracemalloc.start()
+    rater_feedback_score(predictions, probabilities, raters, scores, speeds)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    print(f"{'peak memory':>22}: {peak / 2**20:,.0f} MiB in one rater_feedback_score call")
+
+
+if __name__ == "__main__":
+    main()
