@@ -233,6 +233,8 @@ def ade_top1(trajectories: np.ndarray, probabilities: np.ndarray, target: np.nda
 def ade_top_k(trajectories: np.ndarray, probabilities: np.ndarray, target: np.ndarray,
               steps: int, k: int) -> np.ndarray:
     """[B] the smallest ADE among the `k` most probable modes (all of them where k >= I)."""
+    if k < 1:
+        raise ValueError(f"k must be at least 1, got {k}")
     top = np.argsort(-np.asarray(probabilities), axis=1, kind="stable")[:, :k]  # [B, k]
     candidates = np.asarray(trajectories)[np.arange(len(top))[:, None], top]  # [B, k, T, 2]
     return average_displacement_error(candidates, np.asarray(target)[:, None], steps).min(axis=1)

@@ -296,6 +296,8 @@ def test_top1_and_top_k_pick_the_right_modes():
     assert ade_top_k(modes, probabilities, target, 20, 3)[0] == 2.0  # best of modes 0, 2, 4
     assert ade_top_k(modes, probabilities, target, 20, 5)[0] == 1.0  # mode 3 is not in the top 5
     assert ade_top_k(modes, probabilities, target, 20, 10)[0] == 0.5  # K > I: all modes
+    with pytest.raises(ValueError, match="k must be at least 1"):
+        ade_top_k(modes, probabilities, target, 20, 0)
     table = ade_against_log(modes, probabilities, target)
     assert set(table) == {f"ade_{h}_{v}" for h in ("3s", "5s") for v in ("top1", "top5", "top10")}
     assert (table["ade_3s_top1"], table["ade_5s_top5"], table["ade_5s_top10"]) == (5.0, 1.0, 0.5)
