@@ -1,79 +1,126 @@
 """From camera JPEGs to the planner's view: the front panorama.
 
-FRONT_LEFT, FRONT and FRONT_RIGHT side by side, left to right, resized to a square with area
-interpolation. The three cameras have the same size in WOD-E2E; a smaller panorama than the cameras
-lets the JPEG decoder skip most of its work by decoding at a reduced DCT scale (1/2, 1/4, 1/8),
-which is chosen only where the reduced image is still at least as large as the target.
+The panorama is, by definition, FRONT_LEFT | FRONT | FRONT_RIGHT decoded at full resolution, stitched
+left to right and area-resized to a square (`reference_panorama`). `front_panorama` computes the same
+picture for a fraction of the cost: a WOD-E2E camera is 972x1079 and its third of a 384 panorama is
+128x384, so libjpeg-turbo (through simplejpeg) decodes each camera at a reduced DCT scale (1/2 there)
+that still has at least that many columns and rows, and only that small image is area-resized into its
+columns of the panorama. Nothing visible at the target size is lost; on realistic cameras the two
+agree to about 40 dB PSNR (bench/panorama.py).
+
+Single-threaded: simplejpeg decodes on the calling thread, but cv2.resize uses OpenCV's thread pool;
+a worker process should call `cv2.setNumThreads(1)` so that workers do not oversubscribe the cores.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Mapping
 
 import cv2
 import numpy as np
+import simplejpeg
 
 from pipeline.e2ed import PANORAMA_CAMERAS, CameraName
-from pipeline.errors import BadInput
+from pipeline.errors import BadInput, UsageError
 
 PANORAMA_SIZE = 384  # the paper's ViT input: google/vit-base-patch16-384
 MISSING_CAMERA = "missing camera"
 BAD_IMAGE = "bad image"
-
-_REDUCED_READS = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4),
-                  (2, cv2.IMREAD_REDUCED_COLOR_2), (1, cv2.IMREAD_COLOR))
+_DCT_REDUCTIONS = (8, 4, 2)  # reduced scales libjpeg-turbo decodes with a SIMD inverse DCT
 
 
-def _jpeg_size(jpeg: np.ndarray) -> tuple[int, int] | None:
-    """(width, height) from the JPEG's start-of-frame marker, without decoding."""
-    data = jpeg.tobytes() if jpeg.size < 4096 else jpeg[:65536].tobytes()
-    pos = 2
-    while pos + 9 < len(data):
-        if data[pos] != 0xFF:
-            return None
-        marker = data[pos + 1]
-        length = int.from_bytes(data[pos + 2:pos + 4], "big")
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            height = int.from_bytes(data[pos + 5:pos + 7], "big")
-            width = int.from_bytes(data[pos + 7:pos + 9], "big")
-            return width, height
-        pos += 2 + length
-    return None
+def _field(camera: int) -> str:
+    return f"images[{CameraName(camera).name}]"
+
+
+def _jpeg_size(jpeg, camera: int) -> tuple[int, int]:
+    """(width, height) from the JPEG header, without decoding."""
+    try:
+        height, width, _, _ = simplejpeg.decode_jpeg_header(jpeg)
+    except ValueError as error:
+        raise BadInput(BAD_IMAGE, f"JPEG header does not parse ({error})", field=_field(camera)) from None
+    return width, height
+
+
+def _dct_reduction(width: int, height: int, min_width: int, min_height: int) -> int:
+    """The largest of 8, 4, 2 that keeps the reduced image at least min_width x min_height, else 1."""
+    for reduction in _DCT_REDUCTIONS:
+        if math.ceil(width / reduction) >= min_width and math.ceil(height / reduction) >= min_height:
+            return reduction
+    return 1
 
 
 def decode_camera(jpeg, camera: int, min_width: int = 0, min_height: int = 0) -> np.ndarray:
-    """Decode one camera JPEG to BGR, at the smallest DCT scale that keeps the image at least
-    `min_width` x `min_height`. Raises `BadInput` if it does not decode."""
-    buffer = np.frombuffer(jpeg, dtype=np.uint8)
-    size = _jpeg_size(buffer)
-    flag = cv2.IMREAD_COLOR
-    if size is not None:
-        for factor, reduced_flag in _REDUCED_READS:
-            if size[0] // factor >= min_width and size[1] // factor >= min_height:
-                flag = reduced_flag
-                break
-    image = cv2.imdecode(buffer, flag) if buffer.size else None
-    if image is None:
-        raise BadInput(BAD_IMAGE, "JPEG does not decode", field=f"images[{CameraName(camera).name}]")
-    return image
+    """Decode one camera JPEG (bytes or memoryview) to (height, width, 3) uint8 RGB.
+
+    The JPEG is decoded at the largest power-of-two reduction (1/8, 1/4, 1/2, else full size) that
+    keeps the image at least `min_width` x `min_height`. libjpeg-turbo offers every n/8 scale, but the
+    others are slower (no SIMD inverse DCT) and, leaving the image only a little larger than the
+    target, let the DCT scaler's sharper response through the final area resize: 31 against 40 dB
+    PSNR to the full-resolution definition on quarter-size cameras. Raises `BadInput` naming the
+    camera if the JPEG does not decode.
+    """
+    width, height = _jpeg_size(jpeg, camera)
+    reduction = _dct_reduction(width, height, min_width, min_height)
+    try:
+        # simplejpeg picks the smallest n/8 scale at least this large: exactly 1/reduction, because
+        # libjpeg-turbo rounds scaled sizes up.
+        return simplejpeg.decode_jpeg(jpeg, colorspace="RGB", min_width=math.ceil(width / reduction),
+                                      min_height=math.ceil(height / reduction))
+    except ValueError as error:
+        raise BadInput(BAD_IMAGE, f"JPEG does not decode ({error})", field=_field(camera)) from None
+
+
+def _panorama_jpegs(images: Mapping[int, bytes], size: int) -> list:
+    """The panorama cameras' JPEGs, left to right; raises on a missing camera or a bad size."""
+    if size < len(PANORAMA_CAMERAS):
+        raise UsageError(f"panorama size {size} is smaller than its {len(PANORAMA_CAMERAS)} cameras")
+    missing = [CameraName(camera).name for camera in PANORAMA_CAMERAS if camera not in images]
+    if missing:
+        raise BadInput(MISSING_CAMERA, f"no image for {', '.join(missing)}", field=f"images[{missing[0]}]")
+    return [images[camera] for camera in PANORAMA_CAMERAS]
+
+
+def _column_edges(widths: list[int], size: int) -> list[int]:
+    """Where each camera starts and ends in the panorama's columns: the stitched strip's
+    proportions (a third each for WOD-E2E's equal cameras), rounded to whole columns."""
+    total = sum(widths)
+    return [round(size * sum(widths[:k]) / total) for k in range(len(widths) + 1)]
 
 
 def front_panorama(images: Mapping[int, bytes], size: int = PANORAMA_SIZE) -> np.ndarray:
     """(size, size, 3) uint8 RGB: FRONT_LEFT | FRONT | FRONT_RIGHT, area-resized.
 
-    Each camera is resized to `size/3` of the width before stitching: with equal camera sizes that is
-    the same as resizing the stitched strip, without building the full-resolution strip.
+    `images` maps camera id -> JPEG (bytes or memoryview). Each camera is decoded at a reduced DCT
+    scale and area-resized into its own columns: with cameras of equal height that is the resize of
+    the stitched strip (`reference_panorama`) without ever building the full-resolution strip.
     """
-    missing = [CameraName(c).name for c in PANORAMA_CAMERAS if c not in images]
-    if missing:
-        raise BadInput(MISSING_CAMERA, f"no image for {', '.join(missing)}",
-                       field=f"images[{missing[0]}]")
-    # Column boundaries of each camera in the output; the remainder goes to the last camera.
-    edges = [round(size * k / len(PANORAMA_CAMERAS)) for k in range(len(PANORAMA_CAMERAS) + 1)]
-    parts = []
-    for k, camera in enumerate(PANORAMA_CAMERAS):
-        width = edges[k + 1] - edges[k]
-        image = decode_camera(images[camera], camera, width, size)
-        parts.append(cv2.resize(image, (width, size), interpolation=cv2.INTER_AREA))
-    panorama = np.concatenate(parts, axis=1)
-    return cv2.cvtColor(panorama, cv2.COLOR_BGR2RGB)
+    jpegs = _panorama_jpegs(images, size)
+    widths = [_jpeg_size(jpeg, camera)[0] for jpeg, camera in zip(jpegs, PANORAMA_CAMERAS)]
+    edges = _column_edges(widths, size)
+    panorama = np.empty((size, size, 3), dtype=np.uint8)
+    for k, (jpeg, camera) in enumerate(zip(jpegs, PANORAMA_CAMERAS)):
+        left, right = edges[k], edges[k + 1]
+        image = decode_camera(jpeg, camera, min_width=right - left, min_height=size)  # (h, w, 3), h >= size
+        panorama[:, left:right] = cv2.resize(image, (right - left, size), interpolation=cv2.INTER_AREA)
+    return panorama
+
+
+def reference_panorama(images: Mapping[int, bytes], size: int = PANORAMA_SIZE) -> np.ndarray:
+    """(size, size, 3) uint8 RGB by the definition, the naive way: every camera decoded at full
+    resolution with OpenCV, stitched into one strip (cameras of equal height), one area resize.
+
+    `front_panorama` is measured against this in the tests and the benchmark; it is too slow for
+    stage 1 (about twice the cost, most of it the resize of the 2916x1079 strip).
+    """
+    jpegs = _panorama_jpegs(images, size)
+    cameras = []
+    for jpeg, camera in zip(jpegs, PANORAMA_CAMERAS):
+        buffer = np.frombuffer(jpeg, dtype=np.uint8)
+        image = cv2.imdecode(buffer, cv2.IMREAD_COLOR) if buffer.size else None  # (h, w, 3) BGR
+        if image is None:
+            raise BadInput(BAD_IMAGE, "JPEG does not decode", field=_field(camera))
+        cameras.append(image)
+    strip = np.concatenate(cameras, axis=1)  # (h, sum of widths, 3)
+    return cv2.cvtColor(cv2.resize(strip, (size, size), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
