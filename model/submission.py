@@ -1,0 +1,133 @@
+"""Challenge submissions: `E2EDChallengeSubmission` shards packed as one tar.gz, and back.
+
+One trajectory per frame (20 x, y waypoints at 4 Hz in the t=0 ego frame, no modes), named by the
+frame's context name. Large submissions are split into several serialized shards; the tar.gz holds
+them under one directory, as Waymo's tutorial packs them.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import io
+import math
+import tarfile
+from pathlib import Path
+
+import numpy as np
+from google.protobuf.message import DecodeError
+
+from pipeline import e2ed
+from pipeline.atomic import atomic_file
+from pipeline.errors import UsageError
+
+PREDICTIONS_PER_SHARD = 5000
+_PARAMETER_SUFFIXES = ((10**12, "T"), (10**9, "B"), (10**6, "M"), (10**3, "K"))
+
+
+@dataclasses.dataclass
+class SubmissionInfo:
+    """The submission's required and descriptive fields."""
+
+    account_name: str
+    unique_method_name: str
+    num_model_parameters: str
+    uses_public_model_pretraining: bool
+    authors: tuple[str, ...] = ()
+    affiliation: str = ""
+    description: str = ""
+    method_link: str = ""
+    public_model_names: tuple[str, ...] = ()
+
+
+def format_parameter_count(count: int) -> str:
+    """An integer with a multiplier suffix, as the proto asks ("200K"): 86_389_248 -> "86M"."""
+    for scale, suffix in _PARAMETER_SUFFIXES:
+        if count >= scale:
+            return f"{round(count / scale)}{suffix}"
+    return f"{max(1, math.ceil(count / 1000))}K"
+
+
+def check_predictions(frame_names: list[str], trajectories: np.ndarray, expected: list[str] | None,
+                      allow_partial: bool = False) -> list[str]:
+    """Refuse what the server would reject; returns the expected frames that are missing.
+
+    trajectories: [N, 20, 2]. Raises UsageError on a wrong shape, non-finite values, duplicate
+    frames, or (unless `allow_partial`) missing expected frames, listing them.
+    """
+    trajectories = np.asarray(trajectories)
+    if trajectories.shape != (len(frame_names), e2ed.FUTURE_STEPS, 2):
+        raise UsageError(f"expected trajectories of shape ({len(frame_names)}, {e2ed.FUTURE_STEPS}, 2), "
+                         f"got {trajectories.shape}")
+    bad = [name for name, t in zip(frame_names, trajectories) if not np.isfinite(t).all()]
+    if bad:
+        raise UsageError(f"{len(bad)} trajectories are not finite, e.g. frame {bad[0]}")
+    duplicates = [name for name, count in collections.Counter(frame_names).items() if count > 1]
+    if duplicates:
+        raise UsageError(f"{len(duplicates)} frames appear more than once, e.g. {duplicates[0]}")
+    predicted = set(frame_names)
+    missing = [name for name in expected if name not in predicted] if expected is not None else []
+    if missing and not allow_partial:
+        listed = ", ".join(missing[:10]) + (f" and {len(missing) - 10} more" if len(missing) > 10 else "")
+        raise UsageError(f"{len(missing)} of {len(expected)} test frames have no prediction: {listed} "
+                         f"(--allow-partial writes the submission anyway)")
+    return missing
+
+
+def write_submission(path: str | Path, frame_names: list[str], trajectories: np.ndarray,
+                     info: SubmissionInfo, expected: list[str] | None = None,
+                     allow_partial: bool = False) -> dict:
+    """Check and write the tar.gz atomically; returns a summary (frames, shards, missing)."""
+    missing = check_predictions(frame_names, trajectories, expected, allow_partial)
+    path = Path(path)
+    folder = path.name.removesuffix(".tar.gz").removesuffix(".tgz")
+    shards = max(1, math.ceil(len(frame_names) / PREDICTIONS_PER_SHARD))
+    with atomic_file(path) as tmp, tarfile.open(tmp, "w:gz") as tar:
+        for k in range(shards):
+            chunk = slice(k * PREDICTIONS_PER_SHARD, (k + 1) * PREDICTIONS_PER_SHARD)
+            message = _shard_message(frame_names[chunk], np.asarray(trajectories)[chunk], info)
+            data = message.SerializeToString()
+            member = tarfile.TarInfo(f"{folder}/part{k}")
+            member.size = len(data)
+            tar.addfile(member, io.BytesIO(data))
+    return {"path": str(path), "frames": len(frame_names), "shards": shards, "missing": missing}
+
+
+def _shard_message(frame_names, trajectories, info: SubmissionInfo):
+    message = e2ed.E2EDChallengeSubmission(
+        submission_type=e2ed.SUBMISSION_TYPE_E2ED,
+        account_name=info.account_name,
+        unique_method_name=info.unique_method_name,
+        authors=list(info.authors),
+        affiliation=info.affiliation,
+        description=info.description,
+        method_link=info.method_link,
+        uses_public_model_pretraining=info.uses_public_model_pretraining,
+        num_model_parameters=info.num_model_parameters,
+        public_model_names=list(info.public_model_names))
+    for name, trajectory in zip(frame_names, trajectories):
+        prediction = message.predictions.add(frame_name=name)
+        prediction.trajectory.pos_x.extend(trajectory[:, 0].tolist())
+        prediction.trajectory.pos_y.extend(trajectory[:, 1].tolist())
+    return message
+
+
+def read_submission(path: str | Path) -> tuple[list[str], np.ndarray, list]:
+    """(frame names, trajectories [N, 20, 2] float32, the shard messages) of any submission tar.gz."""
+    names, trajectories, messages = [], [], []
+    try:
+        with tarfile.open(path, "r:*") as tar:
+            for member in sorted((m for m in tar.getmembers() if m.isfile()), key=lambda m: m.name):
+                message = e2ed.E2EDChallengeSubmission.FromString(tar.extractfile(member).read())
+                messages.append(message)
+                for prediction in message.predictions:
+                    x, y = prediction.trajectory.pos_x, prediction.trajectory.pos_y
+                    if len(x) != e2ed.FUTURE_STEPS or len(y) != e2ed.FUTURE_STEPS:
+                        raise UsageError(f"{path}: {member.name}: frame {prediction.frame_name} has "
+                                         f"{len(x)} x and {len(y)} y waypoints, expected {e2ed.FUTURE_STEPS}")
+                    names.append(prediction.frame_name)
+                    trajectories.append(np.stack([x, y], axis=1))
+    except (tarfile.TarError, OSError, DecodeError) as error:
+        raise UsageError(f"{path}: not a readable submission tar.gz: {error}") from None
+    stacked = np.asarray(trajectories, dtype=np.float32).reshape(-1, e2ed.FUTURE_STEPS, 2)
+    return names, stacked, messages

@@ -1,0 +1,87 @@
+import numpy as np
+import pytest
+
+from features.kinematics import kinematics_table
+from model.evaluate import NO_CLUSTER, ScoringTargets, metric_set
+from pipeline import e2ed
+from pipeline.frames import encode_frame, parse_frame
+
+RNG = np.random.default_rng(3)
+
+
+def _straight(speed, steps=e2ed.FUTURE_STEPS, lateral=0.0):
+    t = np.arange(1, steps + 1) / e2ed.STATE_HZ
+    return np.stack([speed * t, np.full_like(t, lateral)], axis=1).astype(np.float32)
+
+
+def _frame(name, intent, speed, future, raters=(), scores=()):
+    past = np.zeros((16, 6), np.float32)
+    past[:, 2] = speed
+    future3 = None if future is None else np.concatenate([future, np.zeros((20, 1), np.float32)], axis=1)
+    return parse_frame(encode_frame(name, intent, past, future3, list(raters), list(scores), {}, {}))
+
+
+def _targets(frames, clusters):
+    return ScoringTargets.from_kinematics(kinematics_table(frames, list(range(len(frames))), "val", "val_x", clusters))
+
+
+def test_perfect_predictions_score_the_raters_and_zero_ade():
+    frames = [
+        _frame("a-1", e2ed.Intent.GO_STRAIGHT, 10.0, _straight(10.0), [_straight(10.0)], [9.0]),
+        _frame("a-2", e2ed.Intent.GO_STRAIGHT, 10.0, _straight(10.0)),
+        _frame("b-1", e2ed.Intent.GO_LEFT, 5.0, _straight(5.0), [_straight(5.0), _straight(5.0, lateral=30)], [7.0, 2.0]),
+    ]
+    targets = _targets(frames, {"a": "Construction", "b": "Cut-ins"})
+    future = np.stack([f.future_states[:, :2] for f in frames])[:, None]  # [3, 1, 20, 2]
+    result = metric_set(future, np.ones((3, 1)), targets)
+    assert result["n_frames"] == 3 and result["n_rated_frames"] == 2
+    for key in ("ade_3s_top1", "ade_5s_top1", "ade_5s_top5", "ade_3s_top10", "ade_5s_rater"):
+        assert result[key] == pytest.approx(0.0, abs=1e-6)
+    assert result["rfs_by_cluster"] == {"Construction": {"rfs": 9.0, "n": 1}, "Cut-ins": {"rfs": 7.0, "n": 1}}
+    assert result["rfs"] == pytest.approx(8.0) and result["rfs_frame_mean"] == pytest.approx(8.0)
+    assert result["trust_region_rate"] == 1.0
+    assert result["by_intent"]["GO_STRAIGHT"]["n"] == 2 and result["by_intent"]["GO_LEFT"]["n"] == 1
+
+
+def test_rfs_averages_clusters_without_weighting_by_frames():
+    rater = _straight(10.0)
+    far = _straight(10.0, lateral=50.0)
+    frames = [_frame(f"a-{i}", 1, 10.0, rater, [rater], [10.0]) for i in range(3)]
+    frames.append(_frame("b-1", 1, 10.0, rater, [rater], [10.0]))
+    targets = _targets(frames, {"a": "Construction"})  # b has no cluster in the side file
+    predictions = np.stack([rater, rater, rater, far])[:, None]
+    result = metric_set(predictions, np.ones((4, 1)), targets)
+    # Cluster means 10 (three frames) and 4.0 (the floor, one frame): leaderboard mean 7, frame mean 8.5.
+    assert result["rfs_by_cluster"] == {"Construction": {"rfs": 10.0, "n": 3}, NO_CLUSTER: {"rfs": 4.0, "n": 1}}
+    assert result["rfs"] == pytest.approx(7.0)
+    assert result["rfs_frame_mean"] == pytest.approx(8.5)
+    assert result["trust_region_rate"] == pytest.approx(0.75)
+
+
+def test_top1_rfs_uses_the_most_probable_mode_and_all_modes_weights_them():
+    rater = _straight(10.0)
+    far = _straight(10.0, lateral=50.0)
+    frames = [_frame("a-1", 1, 10.0, rater, [rater], [10.0])]
+    targets = _targets(frames, {"a": "Construction"})
+    predictions = np.stack([far, rater])[None]  # [1, 2 modes, 20, 2]
+    result = metric_set(predictions, np.array([[0.6, 0.4]]), targets)
+    assert result["rfs"] == pytest.approx(4.0)  # the 0.6 mode is far away: floored
+    assert result["rfs_all_modes"] == pytest.approx(0.6 * 4.0 + 0.4 * 10.0)
+    assert result["ade_5s_top1"] == pytest.approx(50.0)
+    assert result["ade_5s_top5"] == pytest.approx(0.0)
+
+
+def test_split_without_labels_says_why():
+    frames = [_frame("t-1", 1, 3.0, None)]
+    targets = _targets(frames, {})
+    result = metric_set(np.zeros((1, 1, 20, 2)), np.ones((1, 1)), targets)
+    assert "ade_5s_top1" not in result and "rfs" not in result
+    assert "test split" in result["ade_unavailable"] and "only val" in result["rfs_unavailable"]
+
+
+def test_align_maps_predictions_to_targets_and_refuses_gaps():
+    frames = [_frame("a-1", 1, 1.0, _straight(1.0)), _frame("a-2", 1, 1.0, _straight(1.0))]
+    targets = _targets(frames, {})
+    assert targets.align(["x-9", "a-2", "a-1"]).tolist() == [2, 1]
+    with pytest.raises(ValueError, match="1 of 2 frames have no prediction, e.g. a-2"):
+        targets.align(["a-1"])
