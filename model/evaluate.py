@@ -24,6 +24,7 @@ import pyarrow as pa
 
 from model import metrics
 from pipeline import e2ed
+from pipeline.errors import UsageError
 
 NO_CLUSTER = "(no cluster)"
 
@@ -40,6 +41,8 @@ class ScoringTargets:
     cluster: np.ndarray  # [N] object, NO_CLUSTER where the side file has none
     rater_trajectories: list[list[np.ndarray]]  # N lists of (n, 2)
     rater_scores: list[np.ndarray]  # N arrays (P,)
+    source_file: np.ndarray  # [N] object: the shard each frame was read from ...
+    record_offset: np.ndarray  # [N] int64: ... and where in it, to read its images back
 
     @classmethod
     def from_kinematics(cls, table: pa.Table) -> "ScoringTargets":
@@ -60,17 +63,23 @@ class ScoringTargets:
             intent=table.column("intent").to_numpy().astype(np.int64),
             cluster=np.asarray(clusters, dtype=object),
             rater_trajectories=raters,
-            rater_scores=[np.asarray(s, dtype=np.float32) for s in table.column("rater_scores").to_pylist()])
+            rater_scores=[np.asarray(s, dtype=np.float32) for s in table.column("rater_scores").to_pylist()],
+            source_file=np.asarray(table.column("source_file").to_pylist(), dtype=object),
+            record_offset=table.column("record_offset").to_numpy().astype(np.int64))
 
-    def align(self, frame_names) -> np.ndarray:
-        """[N] index into `frame_names` for each target frame; raises if any target is missing."""
-        position = {name: i for i, name in enumerate(frame_names)}
-        missing = [name for name in self.frame_names if name not in position]
-        if missing:
-            raise ValueError(f"{len(missing)} of {len(self.frame_names)} frames have no prediction, "
-                             f"e.g. {missing[0]}")
-        return np.fromiter((position[name] for name in self.frame_names), dtype=np.int64,
-                           count=len(self.frame_names))
+    def select(self, frame_names) -> "ScoringTargets":
+        """The targets of `frame_names`, in that order (the order of the predictions)."""
+        position = {name: i for i, name in enumerate(self.frame_names)}
+        unknown = [name for name in frame_names if name not in position]
+        if unknown:
+            raise UsageError(f"{len(unknown)} predicted frames are not in this split, e.g. {unknown[0]}")
+        index = np.fromiter((position[name] for name in frame_names), dtype=np.int64, count=len(frame_names))
+        return ScoringTargets(
+            frame_names=self.frame_names[index], future=self.future[index], has_future=self.has_future[index],
+            initial_speed=self.initial_speed[index], intent=self.intent[index], cluster=self.cluster[index],
+            rater_trajectories=[self.rater_trajectories[i] for i in index],
+            rater_scores=[self.rater_scores[i] for i in index],
+            source_file=self.source_file[index], record_offset=self.record_offset[index])
 
 
 def _leaderboard_mean(scores: np.ndarray, clusters: np.ndarray) -> tuple[float, dict]:

@@ -1,7 +1,7 @@
 """What the cache holds, from which input, under which config: one JSON entry per output.
 
-    CACHE/manifest/<stage>/<input shard>.json
-    {"stage", "output", "input": {"name", "size", "mtime_ns"}, "config", "config_hash", "rows",
+    CACHE/manifest/<stage>/<input shard>.json      (stage: kinematics, images-<encoder>)
+    {"stage", "output", "input": {"name", "size", "mtime_ns"}, "input_path", "config", "config_hash", "rows",
      "skipped": [{"record", "offset", "reason", "detail"}], "seconds", "finished"}
 
 An entry is written (atomically) only after its output has been renamed into place, so an output
@@ -32,7 +32,8 @@ def config_hash(config: dict) -> str:
 
 
 def entry_path(cache: str | os.PathLike, stage: str, input_name: str) -> Path:
-    return Path(cache) / MANIFEST_DIR / stage / f"{input_name}.json"
+    # One directory per stage; "images/vit" is stored as "images-vit".
+    return Path(cache) / MANIFEST_DIR / stage.replace("/", "-") / f"{input_name}.json"
 
 
 def read_entry(cache: str | os.PathLike, stage: str, input_name: str) -> dict | None:
@@ -48,12 +49,13 @@ def is_current(cache: str | os.PathLike, stage: str, input_identity: dict, confi
             and entry["config_hash"] == config_hash(config))
 
 
-def write_entry(cache: str | os.PathLike, stage: str, input_identity: dict, config: dict,
-                output: Path, rows: int, skipped: list[dict], seconds: float) -> dict:
+def write_entry(cache: str | os.PathLike, stage: str, input_path: Path, input_identity: dict,
+                config: dict, output: Path, rows: int, skipped: list[dict], seconds: float) -> dict:
     entry = {
         "stage": stage,
         "output": str(output.relative_to(cache)),
         "input": input_identity,
+        "input_path": str(Path(input_path).resolve()),
         "config": config,
         "config_hash": config_hash(config),
         "rows": rows,
@@ -64,6 +66,13 @@ def write_entry(cache: str | os.PathLike, stage: str, input_identity: dict, conf
     with atomic_file(entry_path(cache, stage, input_identity["name"])) as tmp:
         tmp.write_text(json.dumps(entry, indent=1))
     return entry
+
+
+def input_path(cache: str | os.PathLike, input_name: str) -> Path | None:
+    """Where the shard an output came from was read, so that its frames can be read back."""
+    for path in sorted((Path(cache) / MANIFEST_DIR).glob(f"*/{input_name}.json")):
+        return Path(json.loads(path.read_text())["input_path"])
+    return None
 
 
 def entries(cache: str | os.PathLike) -> list[dict]:

@@ -1,6 +1,8 @@
 import numpy as np
 import pytest
 
+from pipeline.errors import UsageError
+
 from features.kinematics import kinematics_table
 from model.evaluate import NO_CLUSTER, ScoringTargets, metric_set
 from pipeline import e2ed
@@ -79,9 +81,11 @@ def test_split_without_labels_says_why():
     assert "test split" in result["ade_unavailable"] and "only val" in result["rfs_unavailable"]
 
 
-def test_align_maps_predictions_to_targets_and_refuses_gaps():
-    frames = [_frame("a-1", 1, 1.0, _straight(1.0)), _frame("a-2", 1, 1.0, _straight(1.0))]
+def test_select_orders_targets_like_the_predictions_and_refuses_strangers():
+    frames = [_frame("a-1", 1, 1.0, _straight(1.0)), _frame("a-2", 2, 2.0, _straight(2.0))]
     targets = _targets(frames, {})
-    assert targets.align(["x-9", "a-2", "a-1"]).tolist() == [2, 1]
-    with pytest.raises(ValueError, match="1 of 2 frames have no prediction, e.g. a-2"):
-        targets.align(["a-1"])
+    selected = targets.select(["a-2", "a-1"])
+    assert selected.frame_names.tolist() == ["a-2", "a-1"] and selected.intent.tolist() == [2, 1]
+    np.testing.assert_array_equal(selected.future[0], frames[1].future_states[:, :2])
+    with pytest.raises(UsageError, match="1 predicted frames are not in this split, e.g. x-9"):
+        targets.select(["a-1", "x-9"])
