@@ -1,0 +1,210 @@
+"""MTR-VP: a state transformer and an intent cross-attention decoder over one cached image embedding.
+
+The three variants of the paper share everything but how the image reaches the decoder:
+- `mtrvp`: the scene context is the image token beside the 16 encoded state tokens, [B, 17, d].
+- `fusion` (Vision Fusion): each state token attends to the image token(s) by cross-attention,
+  with a residual, and the context is the 16 fused tokens, [B, 16, d]. With one image token the
+  softmax has a single key, so this adds one learned projection of the image to every state token.
+- `clip_dino`: as `mtrvp`, and the decoder's query is a 2-layer MLP over concat(intent embedding,
+  CLIP embedding, DINOv2 embedding) instead of the intent embedding alone.
+
+The intent is embedded by `nn.Embedding` (the paper feeds the integer to a linear layer; an
+embedding is that same linear map applied to a one-hot). The decoder is one cross-attention block
+whose single query is the (projected) intent and whose keys and values are the scene context; its
+output feeds two linear heads, K x 20 waypoints and K logits.
+
+Inputs are raw cache values: past states in metres, float16 embeddings. The training part's
+`Normalization` is applied here on the device and the waypoint head predicts normalised waypoints
+that are mapped back here, so the model's output is metres in the t=0 ego frame and nothing else
+in the project (de)normalises.
+
+Shapes: B frames, d = d_model, P = 16 past steps, K modes, T = 20 future waypoints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from features.dataset import Normalization
+from pipeline.e2ed import FUTURE_STEPS, PAST_COLUMNS, PAST_STEPS, Intent
+
+VARIANTS = ("mtrvp", "fusion", "clip_dino")
+QUERY_ENCODERS = ("clip", "dino")  # the embeddings clip_dino's decoder query reads, in that order
+DECODER_MLP_RATIO = 4  # hidden width of the decoder block's MLP, as in a standard transformer block
+
+
+@dataclasses.dataclass
+class ModelConfig:
+    """Network sizes; the defaults are the paper's. `embedding_dims` comes from the cache."""
+
+    variant: str = "mtrvp"  # mtrvp | fusion | clip_dino
+    image_encoder: str = "vit"  # the cached embedding that becomes the image token
+    embedding_dims: dict[str, int] = dataclasses.field(default_factory=dict)  # encoder -> D
+    d_model: int = 768  # state and image tokens
+    n_heads: int = 8  # state encoder and fusion attention heads
+    n_layers: int = 4  # state encoder layers
+    d_feedforward: int = 2048  # state encoder MLP width (nn.TransformerEncoderLayer's default)
+    d_intent: int = 128  # intent embedding, the decoder's query before projection
+    d_decoder: int = 512  # decoder width: query, keys and values are projected to it
+    decoder_heads: int = 8
+    modes: int = 20  # K trajectories with probabilities; 1 is the single-trajectory ablation
+    # Dropout in every attention and MLP. The paper does not give one; 0.1 is the transformer
+    # default and matters on the demo's ~1.5 k frames, where the model would otherwise memorise.
+    dropout: float = 0.1
+
+    @property
+    def encoders(self) -> tuple[str, ...]:
+        """The cached embeddings this model reads, image token first."""
+        query = QUERY_ENCODERS if self.variant == "clip_dino" else ()
+        return tuple(dict.fromkeys((self.image_encoder, *query)))
+
+
+# Named sizes for `--size`. The paper's runs ~58 samples/s forward+backward on a 2-core CPU, the
+# compact one ~30x faster, which is what lets the CPU demo train its runs in minutes.
+SIZES = {
+    "paper": {},
+    "compact": dict(d_model=128, n_heads=4, n_layers=2, d_feedforward=256, d_intent=64,
+                    d_decoder=128, decoder_heads=4),
+}
+
+
+class InputNormalization(nn.Module):
+    """The training part's statistics as (non-persistent) buffers, so they move with the model;
+    the checkpoint stores them once, as the `Normalization` they come from."""
+
+    def __init__(self, normalization: Normalization, encoders: tuple[str, ...]):
+        super().__init__()
+        self.encoders = encoders
+        self.register_buffer("past_mean", normalization.past_mean.clone(), persistent=False)
+        self.register_buffer("past_std", normalization.past_std.clone(), persistent=False)
+        self.register_buffer("future_mean", normalization.future_mean.clone(), persistent=False)
+        self.register_buffer("future_std", normalization.future_std.clone(), persistent=False)
+        for i, name in enumerate(encoders):
+            self.register_buffer(f"embedding_mean_{i}", normalization.embedding_mean[name].clone(),
+                                 persistent=False)
+            self.register_buffer(f"embedding_std_{i}", normalization.embedding_std[name].clone(),
+                                 persistent=False)
+
+    def past(self, past: torch.Tensor) -> torch.Tensor:
+        return (past - self.past_mean) / self.past_std  # [B, P, 6]
+
+    def embedding(self, name: str, values: torch.Tensor) -> torch.Tensor:
+        i = self.encoders.index(name)
+        mean, std = getattr(self, f"embedding_mean_{i}"), getattr(self, f"embedding_std_{i}")
+        return (values.float() - mean) / std  # [B, D] float32
+
+    def future(self, normalised: torch.Tensor) -> torch.Tensor:
+        return normalised * self.future_std + self.future_mean  # [..., T, 2] metres
+
+
+class MTRVP(nn.Module):
+
+    def __init__(self, config: ModelConfig, normalization: Normalization):
+        super().__init__()
+        if config.variant not in VARIANTS:
+            raise ValueError(f"unknown variant {config.variant!r}; expected one of {VARIANTS}")
+        missing = [name for name in config.encoders if name not in config.embedding_dims]
+        if missing:
+            raise ValueError(f"ModelConfig.embedding_dims lacks {missing}")
+        self.config = config
+        d, dims = config.d_model, config.embedding_dims
+        self.normalization = InputNormalization(normalization, config.encoders)
+
+        # State encoder: each past step -> a token, plus a learned embedding of its position.
+        self.state_in = nn.Linear(len(PAST_COLUMNS), d)
+        self.state_position = nn.Parameter(torch.randn(PAST_STEPS, d) * 0.02)
+        layer = nn.TransformerEncoderLayer(d, config.n_heads, config.d_feedforward, config.dropout,
+                                           activation="gelu", batch_first=True, norm_first=True)
+        self.state_encoder = nn.TransformerEncoder(layer, config.n_layers, norm=nn.LayerNorm(d),
+                                                   enable_nested_tensor=False)
+        self.image_in = nn.Linear(dims[config.image_encoder], d)
+        if config.variant == "fusion":
+            self.fusion_norm = nn.LayerNorm(d)
+            self.fusion = nn.MultiheadAttention(d, config.n_heads, dropout=config.dropout,
+                                                batch_first=True)
+
+        # Decoder query: the intent, or for clip_dino an MLP over intent + CLIP + DINOv2.
+        self.intent = nn.Embedding(len(Intent), config.d_intent)
+        if config.variant == "clip_dino":
+            query_in = config.d_intent + sum(dims[name] for name in QUERY_ENCODERS)
+            self.query_mlp = nn.Sequential(nn.Linear(query_in, config.d_decoder), nn.GELU(),
+                                           nn.Linear(config.d_decoder, config.d_intent))
+
+        # Decoder: one cross-attention block, then the heads.
+        e = config.d_decoder
+        self.query_in = nn.Linear(config.d_intent, e)
+        self.context_in = nn.Linear(d, e)
+        self.query_norm, self.context_norm = nn.LayerNorm(e), nn.LayerNorm(e)
+        self.cross_attention = nn.MultiheadAttention(e, config.decoder_heads, dropout=config.dropout,
+                                                     batch_first=True)
+        self.mlp_norm = nn.LayerNorm(e)
+        self.mlp = nn.Sequential(nn.Linear(e, DECODER_MLP_RATIO * e), nn.GELU(),
+                                 nn.Linear(DECODER_MLP_RATIO * e, e), nn.Dropout(config.dropout))
+        self.head_norm = nn.LayerNorm(e)
+        self.trajectory_head = nn.Linear(e, config.modes * FUTURE_STEPS * 2)
+        self.logit_head = nn.Linear(e, config.modes)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def forward(self, past: torch.Tensor, intent: torch.Tensor,
+                embeddings: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """past [B, 16, 6] metres, intent [B] int64, embeddings encoder -> [B, D] float16.
+
+        Returns (trajectories [B, K, T, 2] metres in the t=0 ego frame, logits [B, K]).
+        """
+        config, norm = self.config, self.normalization
+        batch = past.shape[0]
+
+        states = self.state_in(norm.past(past)) + self.state_position  # [B, P, d]
+        states = self.state_encoder(states)  # [B, P, d]
+        image = self.image_in(norm.embedding(config.image_encoder,
+                                             embeddings[config.image_encoder]))[:, None]  # [B, 1, d]
+        if config.variant == "fusion":
+            fused, _ = self.fusion(self.fusion_norm(states), image, image, need_weights=False)
+            context = states + fused  # [B, P, d]
+        else:
+            context = torch.cat([image, states], dim=1)  # [B, 1 + P, d]
+
+        query = self.intent(intent)  # [B, d_intent]
+        if config.variant == "clip_dino":
+            query = self.query_mlp(torch.cat(
+                [query, *(norm.embedding(name, embeddings[name]) for name in QUERY_ENCODERS)], dim=1))
+        query = self.query_in(query)[:, None]  # [B, 1, e]
+        context = self.context_norm(self.context_in(context))  # [B, 1 + P or P, e]
+        attended, _ = self.cross_attention(self.query_norm(query), context, context, need_weights=False)
+        x = query + attended  # [B, 1, e]
+        x = x + self.mlp(self.mlp_norm(x))  # [B, 1, e]
+        x = self.head_norm(x[:, 0])  # [B, e]
+
+        trajectories = self.trajectory_head(x).view(batch, config.modes, FUTURE_STEPS, 2)  # [B, K, T, 2]
+        return norm.future(trajectories), self.logit_head(x)  # metres, [B, K]
+
+
+def winner_takes_all_loss(trajectories: torch.Tensor, logits: torch.Tensor,
+                          future: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """MTR-style multi-modal loss: (loss, {"regression", "classification"}), all scalars.
+
+    trajectories [B, K, T, 2] and future [B, T, 2] in metres, logits [B, K].
+
+    The winner of each frame is the mode with the smallest ADE to the logged future (mean over the
+    T waypoints of the Euclidean distance). The regression term is the winner's ADE itself, i.e.
+    the L2 *norm* per waypoint, not its square: it is the quantity the winner is chosen by and the
+    metric reported, and unlike squared error a few frames far off (a turn the model cannot yet
+    see) do not dominate the gradient. The classification term is the cross-entropy of the logits
+    against the winner, which teaches the probabilities to rank the modes; with K = 1 there is
+    nothing to rank and the loss is the regression alone.
+    """
+    ade = torch.linalg.vector_norm(trajectories - future[:, None], dim=-1).mean(-1)  # [B, K]
+    winner = ade.argmin(dim=1)  # [B]
+    regression = ade.gather(1, winner[:, None]).mean()
+    if trajectories.shape[1] == 1:
+        classification = torch.zeros((), device=trajectories.device)
+    else:
+        classification = F.cross_entropy(logits, winner)
+    return regression + classification, {"regression": regression.detach(),
+                                         "classification": classification.detach()}

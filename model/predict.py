@@ -1,0 +1,113 @@
+"""Predictions from a trained run: load a checkpoint, predict K trajectories with probabilities.
+
+    run = load_run("runs/mtrvp", checkpoint="best", device="cuda")
+    data = load_split(cache, "val", run.encoders)
+    trajectories, probabilities = run.predict(data)  # [N, K, 20, 2] metres, [N, K]
+
+A run trained with `--blank-images` always predicts from the blank-panorama embeddings, whatever
+the caller asks: its model has never seen anything else.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from features.dataset import Normalization, SplitData
+from model.mtrvp import MTRVP, ModelConfig
+from pipeline.errors import UsageError
+
+CHECKPOINTS_DIR = "checkpoints"
+CHECKPOINT_NAMES = ("best", "last")
+PREDICT_BATCH_SIZE = 1024
+
+
+def checkpoint_path(run_dir: str | os.PathLike, name: str) -> Path:
+    return Path(run_dir) / CHECKPOINTS_DIR / f"{name}.pt"
+
+
+@torch.no_grad()
+def predict_rows(model: MTRVP, data: SplitData, rows: torch.Tensor | None = None,
+                 batch_size: int = PREDICT_BATCH_SIZE) -> tuple[np.ndarray, np.ndarray]:
+    """(trajectories [M, K, 20, 2] float32 metres, probabilities [M, K] float32) for the frames at
+    `rows` [M] (all frames if None), in float32 and eval mode whatever the model was in."""
+    was_training = model.training
+    model.eval()
+    device = next(model.parameters()).device
+    rows = torch.arange(len(data)) if rows is None else rows
+    trajectories, probabilities = [], []
+    for chunk in rows.split(batch_size):
+        batch = data.batch(chunk.to(data.past.device), model.config.encoders).to(device)
+        predicted, logits = model(batch.past, batch.intent, batch.embeddings)  # [b, K, T, 2], [b, K]
+        trajectories.append(predicted.float().cpu())
+        probabilities.append(logits.float().softmax(dim=-1).cpu())
+    model.train(was_training)
+    return torch.cat(trajectories).numpy(), torch.cat(probabilities).numpy()
+
+
+@dataclasses.dataclass
+class TrainedRun:
+    """A checkpoint loaded for prediction, with what scoring and submission need to know."""
+
+    model: MTRVP
+    model_config: ModelConfig
+    train_config: dict  # model.train.TrainConfig as saved
+    normalization: Normalization
+    encoder_metadata: dict[str, dict]  # encoder -> the feature store's metadata at training time
+    checkpoint: Path
+    step: int
+
+    @property
+    def encoders(self) -> tuple[str, ...]:
+        """The cached embeddings `predict` needs in its SplitData."""
+        return self.model_config.encoders
+
+    @property
+    def blank_images(self) -> bool:
+        return bool(self.train_config["blank_images"])
+
+    @property
+    def num_parameters(self) -> int:
+        """Trainable planner parameters (the frozen encoders' are in their metadata)."""
+        return self.model.num_parameters()
+
+    @property
+    def uses_public_model_pretraining(self) -> bool:
+        return any(bool(meta.get("pretrained")) for meta in self.encoder_metadata.values())
+
+    def predict(self, data: SplitData, blank_images: bool = False,
+                batch_size: int = PREDICT_BATCH_SIZE) -> tuple[np.ndarray, np.ndarray]:
+        """(trajectories [N, K, 20, 2] float32 metres in the t=0 ego frame, probabilities [N, K])."""
+        for name in self.encoders:
+            if name not in data.embeddings:
+                raise UsageError(f"{self.checkpoint} needs '{name}' embeddings: load the split with "
+                                 f"encoders {list(self.encoders)}")
+            trained, given = (self.encoder_metadata[name].get("identity"),
+                              data.encoder_metadata[name].get("identity"))
+            if trained != given:
+                raise UsageError(f"the cache's '{name}' embeddings ({given}) are not the ones "
+                                 f"{self.checkpoint} was trained on ({trained})")
+        if blank_images or self.blank_images:
+            data = data.with_blank_images()
+        return predict_rows(self.model, data, batch_size=batch_size)
+
+
+def load_run(run_dir: str | os.PathLike, checkpoint: str | os.PathLike = "best",
+             device: str | torch.device = "cpu") -> TrainedRun:
+    """Load RUN/checkpoints/{best,last}.pt (or a checkpoint file) onto `device`."""
+    path = checkpoint_path(run_dir, checkpoint) if checkpoint in CHECKPOINT_NAMES else Path(checkpoint)
+    if not path.is_file():
+        raise UsageError(f"no checkpoint {path}: train with `cli.py train --out {run_dir}` first")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    model_config = ModelConfig(**state["model_config"])
+    normalization = Normalization.from_state_dict(state["normalization"])
+    model = MTRVP(model_config, normalization)
+    model.load_state_dict(state["model"])
+    model.to(device).eval()
+    return TrainedRun(model=model, model_config=model_config, train_config=state["train_config"],
+                      normalization=normalization, encoder_metadata=state["encoder_metadata"],
+                      checkpoint=path, step=state["step"])

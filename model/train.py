@@ -1,0 +1,383 @@
+"""Train MTR-VP from the cache, in one process or many, readable top to bottom like nanoGPT's.
+
+    cli.py train --cache CACHE --out RUN --variant mtrvp                      # one CPU or GPU
+    torchrun --nproc_per_node=8 cli.py train --cache CACHE --out RUN ...      # DDP, 8 GPUs
+    torchrun --nnodes=2 --node_rank=R --nproc_per_node=8 --rdzv-backend=c10d \\
+        --rdzv-endpoint=HOST:29500 cli.py train --cache CACHE --out RUN ...   # 2 nodes, shared disk
+
+Each process holds the whole training split in memory (on its GPU, if it has one) and gathers its
+batches by index. `--batch-size` is the global batch: every step draws it from one epoch
+permutation that all ranks compute alike, and rank r takes the r-th of world-size equal slices, so
+a DDP run sees the same samples per step as a single process and DDP's gradient average equals the
+single-process batch gradient. Rank 0 alone evaluates, logs and checkpoints.
+
+RUN/ holds config.json, metrics.jsonl (one JSON object per log or evaluation), TensorBoard events
+when tensorboard is installed, and checkpoints/{best,last}.pt, written atomically. A checkpoint
+holds all that resuming needs (model, optimiser, step, best so far, every rank's RNG state) and all
+that prediction needs (model config, normalisation, encoder metadata). The schedule is a function of
+the step and the epoch permutation a function of (seed, epoch), so a resumed run continues exactly
+where the killed one stopped: on CPU it ends with the same weights and losses, bit for bit.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
+
+from features.dataset import SplitData, compute_normalization, holdout_split, load_split
+from model.metrics import ade_against_log
+from model.mtrvp import MTRVP, SIZES, VARIANTS, ModelConfig, winner_takes_all_loss
+from model.predict import checkpoint_path, predict_rows
+from pipeline.atomic import atomic_file
+from pipeline.errors import UsageError
+
+try:
+    from torch.utils.tensorboard import SummaryWriter
+except ImportError:  # tensorboard is optional; metrics.jsonl has everything
+    SummaryWriter = None
+
+DEFAULT_EPOCHS = 40
+BEST_METRIC = "holdout_ade_5s_top1"  # the best checkpoint is the one lowest in this
+RESUME_FREE_FIELDS = ("resume", "device", "compile")  # may change between a run and its resumption
+MODEL_SIZE_FIELDS = ("d_model", "n_heads", "n_layers", "d_feedforward", "d_intent", "d_decoder",
+                     "decoder_heads", "dropout")
+
+
+def _option(default, help: str):
+    """A TrainConfig field; `help` is its command-line help text."""
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """One field per `cli.py train` option."""
+
+    cache: str = _option("", "the preprocessed cache (kinematics and embeddings) to train from")
+    out: str = _option("", "the run directory: config.json, metrics.jsonl, checkpoints/")
+    variant: str = _option("mtrvp", "network variant: mtrvp, fusion or clip_dino")
+    image_encoder: str = _option("vit", "cached embedding for the image token (vit, clip, dino, thumbnail)")
+    modes: int = _option(20, "K predicted trajectories; 1 is the single-trajectory ablation")
+    blank_images: bool = _option(False, "replace every embedding by the encoder's all-black-panorama "
+                                        "embedding, in training and evaluation")
+    size: str = _option("paper", "network size preset: paper (d_model 768, 4 layers) or compact "
+                                 "(d_model 128, 2 layers, for CPUs); the options below override it")
+    d_model: int | None = _option(None, "state and image token width")
+    n_heads: int | None = _option(None, "attention heads of the state encoder and the fusion")
+    n_layers: int | None = _option(None, "state encoder layers")
+    d_feedforward: int | None = _option(None, "state encoder MLP width")
+    d_intent: int | None = _option(None, "intent embedding width (the decoder query)")
+    d_decoder: int | None = _option(None, "decoder width")
+    decoder_heads: int | None = _option(None, "decoder cross-attention heads")
+    dropout: float | None = _option(None, "dropout in attention and MLPs")
+    epochs: int | None = _option(None, f"passes over the training frames (default {DEFAULT_EPOCHS} "
+                                       "unless --steps is given)")
+    steps: int | None = _option(None, "optimiser steps, instead of --epochs")
+    batch_size: int = _option(64, "global batch size, split evenly across DDP processes")
+    lr: float = _option(1e-3, "peak learning rate")
+    optimizer: str = _option("adam", "adam or adamw (decoupled weight decay)")
+    weight_decay: float = _option(0.0, "weight decay of matrices and embeddings (not biases or norms)")
+    warmup_steps: int = _option(100, "linear warmup steps before the cosine decay")
+    min_lr_ratio: float = _option(0.1, "the cosine decays to lr times this at the last step")
+    grad_clip: float = _option(1.0, "clip the global gradient norm to this (0: no clipping)")
+    holdout: float = _option(0.2, "fraction of training sequences held out for model selection")
+    eval_every: int = _option(200, "evaluate on the holdout and checkpoint every N steps")
+    log_every: int = _option(20, "log the mean training loss every N steps")
+    split: str = _option("training", "the cache split to train on")
+    seed: int = _option(0, "seed of the holdout split, the initialisation, the batch order and dropout")
+    device: str | None = _option(None, "cpu or cuda (default: cuda when available)")
+    resume: bool = _option(False, "continue RUN from checkpoints/last.pt (same options required)")
+    compile: bool = _option(False, "torch.compile the model")
+
+
+def model_config(config: TrainConfig, data: SplitData | None = None) -> ModelConfig:
+    """The network for a TrainConfig: a size preset, overridden field by field; embedding dims from
+    the loaded data (left empty without it)."""
+    if config.size not in SIZES:
+        raise UsageError(f"--size must be one of {list(SIZES)}, got {config.size!r}")
+    if config.variant not in VARIANTS:
+        raise UsageError(f"--variant must be one of {list(VARIANTS)}, got {config.variant!r}")
+    overrides = {name: getattr(config, name) for name in MODEL_SIZE_FIELDS if getattr(config, name) is not None}
+    result = ModelConfig(variant=config.variant, image_encoder=config.image_encoder,
+                         modes=config.modes, **{**SIZES[config.size], **overrides})
+    if data is not None:
+        result.embedding_dims = {name: int(data.embeddings[name].shape[1]) for name in result.encoders}
+    return result
+
+
+def learning_rate(step: int, total_steps: int, config: TrainConfig) -> float:
+    """Linear warmup to `lr`, then a cosine down to `lr * min_lr_ratio` at the last step."""
+    warmup = min(config.warmup_steps, total_steps // 2)
+    if step < warmup:
+        return config.lr * (step + 1) / (warmup + 1)
+    progress = (step - warmup) / max(1, total_steps - 1 - warmup)
+    min_lr = config.lr * config.min_lr_ratio
+    return min_lr + 0.5 * (1.0 + math.cos(math.pi * progress)) * (config.lr - min_lr)
+
+
+def evaluate(model: MTRVP, data: SplitData, rows: torch.Tensor) -> dict[str, float]:
+    """Holdout ADE@3s/5s against the log: top-1 and min over the top 5 and 10 modes."""
+    trajectories, probabilities = predict_rows(model, data, rows)
+    future = data.future[rows.to(data.future.device)].cpu().numpy()
+    return {f"holdout_{name}": float(values.mean())
+            for name, values in ade_against_log(trajectories, probabilities, future).items()}
+
+
+def _optimizer(model: MTRVP, config: TrainConfig) -> torch.optim.Optimizer:
+    # nanoGPT's split: matrices and embeddings decay, biases and norm gains do not.
+    decay = [p for p in model.parameters() if p.dim() >= 2]
+    no_decay = [p for p in model.parameters() if p.dim() < 2]
+    groups = [{"params": decay, "weight_decay": config.weight_decay},
+              {"params": no_decay, "weight_decay": 0.0}]
+    if config.optimizer == "adam":
+        return torch.optim.Adam(groups, lr=config.lr)
+    if config.optimizer == "adamw":
+        return torch.optim.AdamW(groups, lr=config.lr)
+    raise UsageError(f"--optimizer must be adam or adamw, got {config.optimizer!r}")
+
+
+def _rng_states(world_size: int) -> list[dict]:
+    """Every rank's RNG states, gathered (a collective: all ranks call it together)."""
+    state = {"cpu": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state()
+    if world_size == 1:
+        return [state]
+    states = [None] * world_size
+    dist.all_gather_object(states, state)
+    return states
+
+
+def _weight_spread(model: MTRVP, world_size: int) -> float:
+    """Largest difference between ranks of a float64 fingerprint of the weights (0 when in sync)."""
+    fingerprint = torch.stack([sum(p.detach().double().sum() for p in model.parameters()),
+                               sum(p.detach().double().square().sum() for p in model.parameters())])
+    if world_size == 1:
+        return 0.0
+    low, high = fingerprint.clone(), fingerprint.clone()
+    dist.all_reduce(low, op=dist.ReduceOp.MIN)
+    dist.all_reduce(high, op=dist.ReduceOp.MAX)
+    return float((high - low).abs().max())
+
+
+def _frames_fingerprint(data: SplitData, rows: torch.Tensor) -> str:
+    """sha256 of the training frames' names: a resumed run must train on the same frames."""
+    names = data.frame_names[rows.cpu().numpy()]
+    return hashlib.sha256("\0".join(names).encode()).hexdigest()
+
+
+def _check_resumable(saved: dict, current: dict, path: Path) -> None:
+    changed = [f"{key} {saved.get(key)!r} -> {current[key]!r}" for key in current
+               if key not in RESUME_FREE_FIELDS and saved.get(key) != current[key]]
+    if changed:
+        raise UsageError(f"{path} was trained with other options ({'; '.join(changed)}): resume with "
+                         "the original options, or train into a new --out")
+
+
+def _save(obj, path: Path) -> None:
+    with atomic_file(path) as tmp:
+        torch.save(obj, tmp)
+
+
+def _write_json(obj, path: Path) -> None:
+    with atomic_file(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2) + "\n")
+
+
+def train(config: TrainConfig) -> dict:
+    """Train one run; returns {run_dir, steps, best_step, best (holdout metrics), seconds,
+    samples_per_second, num_parameters}. Under torchrun, call it in every process."""
+    started = time.perf_counter()
+    if not config.cache or not config.out:
+        raise UsageError("train needs --cache and --out")
+    if config.epochs is not None and config.steps is not None:
+        raise UsageError("give --epochs or --steps, not both")
+    run_dir = Path(config.out)
+    last_path, best_path = checkpoint_path(run_dir, "last"), checkpoint_path(run_dir, "best")
+    if config.resume and not last_path.is_file():
+        raise UsageError(f"nothing to resume: {last_path} does not exist")
+    if not config.resume and last_path.is_file():
+        raise UsageError(f"{run_dir} already holds a run: pass --resume to continue it, or choose "
+                         "another --out")
+
+    # --- processes and device ---------------------------------------------------------------
+    world_size = int(os.environ.get("WORLD_SIZE", 1))
+    rank, local_rank = int(os.environ.get("RANK", 0)), int(os.environ.get("LOCAL_RANK", 0))
+    device_type = config.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if device_type not in ("cpu", "cuda"):
+        raise UsageError(f"--device must be cpu or cuda, got {device_type!r}")
+    if device_type == "cuda" and not torch.cuda.is_available():
+        raise UsageError("--device cuda, but torch sees no GPU")
+    device = torch.device(device_type, local_rank) if device_type == "cuda" else torch.device("cpu")
+    distributed = world_size > 1
+    own_process_group = distributed and not dist.is_initialized()
+    if own_process_group:
+        if device.type == "cuda":
+            torch.cuda.set_device(device)
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    if config.batch_size % world_size:
+        raise UsageError(f"--batch-size {config.batch_size} must divide evenly across {world_size} processes")
+    rank_batch = config.batch_size // world_size
+    master = rank == 0
+    if device.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+    autocast = (torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda"
+                else contextlib.nullcontext())
+
+    # --- data ---------------------------------------------------------------------------------
+    network = model_config(config)
+    data = load_split(config.cache, config.split, network.encoders)
+    train_rows, holdout_rows = holdout_split(data, config.holdout, config.seed)  # [N_train], [N_holdout]
+    if len(train_rows) < config.batch_size:
+        raise UsageError(f"--batch-size {config.batch_size} exceeds the {len(train_rows)} training frames")
+    data = data.to(device)
+    if config.blank_images:  # after the move: a blank view stays one row on the device
+        data = data.with_blank_images()
+    normalization = compute_normalization(data, train_rows)  # training part only
+    network = model_config(config, data)
+    steps_per_epoch = len(train_rows) // config.batch_size  # whole batches only: every step alike
+    total_steps = config.steps or (config.epochs or DEFAULT_EPOCHS) * steps_per_epoch
+    train_rows = train_rows.to(device)
+
+    # --- model and optimiser ------------------------------------------------------------------
+    torch.manual_seed(config.seed)  # the same initial weights on every rank
+    raw_model = MTRVP(network, normalization).to(device)
+    optimizer = _optimizer(raw_model, config)
+    fingerprint = _frames_fingerprint(data, train_rows)
+    saved_config = {**dataclasses.asdict(config), "world_size": world_size, "frames": fingerprint}
+    start_step, best = 0, {}
+    if config.resume:
+        checkpoint = torch.load(last_path, map_location="cpu", weights_only=True)
+        _check_resumable(checkpoint["train_config"], saved_config, last_path)
+        raw_model.load_state_dict(checkpoint["model"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        start_step, best = checkpoint["step"], checkpoint["best"]
+        rng = checkpoint["rng"][rank]
+        torch.set_rng_state(rng["cpu"])
+        if "cuda" in rng and device.type == "cuda":
+            torch.cuda.set_rng_state(rng["cuda"], device)
+    else:
+        # One dropout stream per rank, the same for rank 0 as for a single process.
+        torch.manual_seed(int(np.random.SeedSequence((config.seed, rank)).generate_state(1)[0]))
+    model = torch.compile(raw_model) if config.compile else raw_model
+    if distributed:
+        model = DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None)
+
+    # --- outputs (rank 0) ---------------------------------------------------------------------
+    metrics_path = run_dir / "metrics.jsonl"
+    writer = None
+    if master:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _write_json({"train": saved_config, "model": dataclasses.asdict(network),
+                     "encoders": data.encoder_metadata, "train_frames": len(train_rows),
+                     "holdout_frames": len(holdout_rows), "steps": total_steps,
+                     "num_parameters": raw_model.num_parameters()}, run_dir / "config.json")
+        if config.resume:  # drop what the killed run logged after its last checkpoint
+            kept = [line for line in metrics_path.read_text().splitlines()
+                    if json.loads(line)["step"] <= start_step] if metrics_path.exists() else []
+            metrics_path.write_text("".join(line + "\n" for line in kept))
+        else:
+            metrics_path.write_text("")
+        writer = SummaryWriter(run_dir / "tensorboard") if SummaryWriter is not None else None
+
+    def log(record: dict) -> None:
+        with metrics_path.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+        if writer is not None:
+            for key, value in record.items():
+                if key != "step":
+                    writer.add_scalar(key, value, record["step"])
+
+    def checkpoint_state(step: int, rng: list[dict]) -> dict:
+        return {"model": raw_model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
+                "best": best, "rng": rng, "train_config": saved_config,
+                "model_config": dataclasses.asdict(network), "normalization": normalization.state_dict(),
+                "encoder_metadata": data.encoder_metadata}
+
+    # --- the loop -----------------------------------------------------------------------------
+    progress = tqdm(total=total_steps, initial=start_step, desc=f"train {config.variant}",
+                    disable=not master, dynamic_ncols=True)
+    loss_sums = torch.zeros(3, device=device)  # loss, regression, classification since the last log
+    logged_steps, epoch, order, postfix = 0, -1, None, {}
+    train_seconds = 0.0
+    tick = time.perf_counter()
+    for step in range(start_step, total_steps):
+        if step // steps_per_epoch != epoch:  # a new epoch: its permutation, the same on all ranks
+            epoch = step // steps_per_epoch
+            permutation = np.random.default_rng((config.seed, epoch)).permutation(len(train_rows))
+            order = train_rows[torch.from_numpy(permutation).to(device)]  # [N_train] rows
+        lr = learning_rate(step, total_steps, config)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+
+        first = (step % steps_per_epoch) * config.batch_size + rank * rank_batch
+        batch = data.batch(order[first:first + rank_batch], network.encoders)  # this rank's share
+        with autocast:
+            trajectories, logits = model(batch.past, batch.intent, batch.embeddings)
+        loss, parts = winner_takes_all_loss(trajectories.float(), logits.float(), batch.future)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if config.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(raw_model.parameters(), config.grad_clip)
+        optimizer.step()
+        loss_sums += torch.stack([loss.detach(), parts["regression"], parts["classification"]])
+        logged_steps += 1
+        progress.update()
+
+        done = step + 1
+        if done % config.log_every == 0 or done == total_steps:
+            if distributed:
+                dist.all_reduce(loss_sums)
+            means = (loss_sums / (logged_steps * world_size)).tolist()
+            if master:
+                log({"step": done, "epoch": done / steps_per_epoch, "lr": lr, "loss": means[0],
+                     "regression": means[1], "classification": means[2]})
+                postfix["loss"] = f"{means[0]:.3f}"
+                progress.set_postfix(postfix)
+            loss_sums.zero_()
+            logged_steps = 0
+        if done % config.eval_every == 0 or done == total_steps:
+            train_seconds += time.perf_counter() - tick
+            spread = _weight_spread(raw_model, world_size)
+            rng = _rng_states(world_size)
+            if master:
+                record = {"step": done}
+                if len(holdout_rows):
+                    record.update(evaluate(raw_model, data, holdout_rows))
+                    if not best or record[BEST_METRIC] < best[BEST_METRIC]:
+                        best = dict(record)
+                if distributed:
+                    record["ddp_weight_spread"] = spread
+                log(record)
+                state = checkpoint_state(done, rng)
+                _save(state, last_path)
+                if best.get("step") == done or not len(holdout_rows):
+                    _save(state, best_path)
+                if BEST_METRIC in record:
+                    postfix["ade5"] = f"{record[BEST_METRIC]:.2f}"
+                    progress.set_postfix(postfix)
+            tick = time.perf_counter()
+    train_seconds += time.perf_counter() - tick
+    progress.close()
+    if writer is not None:
+        writer.close()
+    if own_process_group:
+        dist.destroy_process_group()
+    trained = total_steps - start_step
+    return {"run_dir": str(run_dir), "steps": total_steps, "best_step": best.get("step"),
+            "best": {k: v for k, v in best.items() if k != "step"},
+            "seconds": time.perf_counter() - started,
+            "samples_per_second": trained * config.batch_size / train_seconds if trained else 0.0,
+            "num_parameters": raw_model.num_parameters()}

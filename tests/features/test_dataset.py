@@ -1,0 +1,147 @@
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+import torch
+
+from features.dataset import MIN_STD, compute_normalization, holdout_split, load_split
+from features.kinematics import kinematics_table, write_kinematics
+from features.store import write_embeddings
+from pipeline.errors import BadInput, UsageError
+from tests.features.toy_cache import toy_frame, write_toy_cache
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    return write_toy_cache(tmp_path_factory.mktemp("toy"), sequences=10, frames_per_sequence=8,
+                           encoders={"vit": 12, "clip": 6})
+
+
+def test_load_split_joins_kinematics_and_embeddings_by_frame_name(toy):
+    data = load_split(toy.path, "training", ["vit", "clip"])
+    frames = {f.name: f for f in toy.frames}
+    assert len(data) == len(frames) and set(data.frame_names) == set(frames)
+    assert data.past.shape == (80, 16, 6) and data.past.dtype == torch.float32
+    assert data.future.shape == (80, 20, 2) and data.intent.dtype == torch.int64
+    assert data.embeddings["vit"].shape == (80, 12) and data.embeddings["vit"].dtype == torch.float16
+    assert data.has_future.all()
+    for i in [0, 17, 79]:  # the two shards were written in different orders: rows must line up
+        frame = frames[data.frame_names[i]]
+        np.testing.assert_array_equal(data.past[i].numpy(), frame.past_states)
+        np.testing.assert_array_equal(data.future[i].numpy(), frame.future_states[:, :2])
+        assert data.intent[i] == frame.intent
+        assert data.sequence_ids[data.sequence_codes[i]] == frame.sequence_id
+        for encoder in ("vit", "clip"):
+            np.testing.assert_array_equal(data.embeddings[encoder][i].numpy(),
+                                          toy.embeddings[encoder][frame.name])
+    np.testing.assert_array_equal(data.blank_embeddings["vit"].numpy(), toy.blank["vit"])
+    assert list(data.sequence_ids) == sorted(data.sequence_ids)
+    assert data.encoder_metadata["vit"]["identity"] == "toy-vit"
+
+
+def test_nbytes_is_dominated_by_the_per_frame_arrays(toy):
+    data = load_split(toy.path, "training", ["vit", "clip"])
+    per_frame_arrays = 16 * 6 * 4 + 20 * 2 * 4 + 8 + 1 + 4 + 8 + (12 + 6) * 2
+    assert per_frame_arrays * len(data) < data.nbytes() < (per_frame_arrays + 400) * len(data)
+
+
+def test_batch_gathers_rows_by_index(toy):
+    data = load_split(toy.path, "training", ["vit", "clip"])
+    index = torch.tensor([5, 0, 5, 42])
+    batch = data.batch(index, ["vit"])
+    assert list(batch.embeddings) == ["vit"]
+    torch.testing.assert_close(batch.past, data.past[index])
+    torch.testing.assert_close(batch.future, data.future[index])
+    torch.testing.assert_close(batch.embeddings["vit"], data.embeddings["vit"][index])
+
+
+def test_blank_images_replace_every_embedding(toy):
+    data = load_split(toy.path, "training", ["vit", "clip"]).with_blank_images()
+    batch = data.batch(torch.arange(len(data)))
+    for encoder in ("vit", "clip"):
+        expected = torch.from_numpy(toy.blank[encoder]).expand(len(data), -1)
+        torch.testing.assert_close(batch.embeddings[encoder], expected, rtol=0, atol=0)
+
+
+def test_missing_encoder_names_it_and_the_preprocess_command(toy):
+    with pytest.raises(UsageError, match=r"no 'dino' embeddings.*--encoders dino"):
+        load_split(toy.path, "training", ["dino"])
+
+
+def test_frames_without_an_embedding_are_dropped_with_a_count(tmp_path, caplog):
+    frames = [toy_frame("seqa", i, 8.0, 0.01, with_future=True) for i in range(4)]
+    source = "training_x.tfrecord-00000-of-00001"
+    write_kinematics(tmp_path, source, kinematics_table(frames, [0, 1, 2, 3], "training", source, {}))
+    kept = [frames[0].name, frames[2].name, frames[3].name]  # frame 1's JPEG was bad
+    write_embeddings(tmp_path, "vit", source, "training", kept, np.eye(3, 4), np.zeros(4), {"identity": "x"})
+    with caplog.at_level(logging.WARNING):
+        data = load_split(tmp_path, "training", ["vit"])
+    assert list(data.frame_names) == kept
+    np.testing.assert_array_equal(data.embeddings["vit"].numpy(), np.eye(3, 4, dtype=np.float16))
+    assert "1 of 4 'training' frames have no 'vit' embedding" in caplog.text
+
+
+def test_duplicate_frame_names_are_bad_input(tmp_path):
+    frame = toy_frame("seqa", 0, 8.0, 0.0, with_future=True)
+    for shard in range(2):
+        source = f"training_x.tfrecord-0000{shard}-of-00002"
+        write_kinematics(tmp_path, source, kinematics_table([frame], [0], "training", source, {}))
+    with pytest.raises(BadInput, match=r"field frame_name: duplicate frame: 1 frame names .* 'seqa-000'"):
+        load_split(tmp_path, "training")
+
+
+def test_non_finite_state_names_file_record_frame_and_field(tmp_path):
+    frames = [toy_frame("seqa", i, 8.0, 0.0, with_future=True) for i in range(3)]
+    frames[1].past_states[4, 2] = np.nan
+    source = "training_x.tfrecord-00000-of-00001"
+    write_kinematics(tmp_path, source, kinematics_table(frames, [0, 100, 200], "training", source, {}))
+    with pytest.raises(BadInput, match=rf"{source}, byte 100, frame seqa-001, field past_states"):
+        load_split(tmp_path, "training")
+
+
+def test_test_split_has_no_future_and_cannot_be_trained_on(tmp_path):
+    cache = write_toy_cache(tmp_path, sequences=2, frames_per_sequence=3, split="test")
+    data = load_split(cache.path, "test", ["vit"])
+    assert not data.has_future.any() and (data.future == 0).all()
+    with pytest.raises(UsageError, match="no frame with a logged future"):
+        holdout_split(data, 0.2, seed=0)
+
+
+def test_holdout_groups_by_sequence_and_is_deterministic(toy):
+    data = load_split(toy.path, "training")
+    train, holdout = holdout_split(data, 0.3, seed=1)
+    train_sequences = set(data.sequence_codes[train].tolist())
+    holdout_sequences = set(data.sequence_codes[holdout].tolist())
+    assert not train_sequences & holdout_sequences
+    assert len(holdout_sequences) == 3 and len(train_sequences) == 7  # round(0.3 * 10)
+    assert len(train) + len(holdout) == len(data)
+    again_train, again_holdout = holdout_split(data, 0.3, seed=1)
+    assert torch.equal(train, again_train) and torch.equal(holdout, again_holdout)
+    other = {tuple(holdout_split(data, 0.3, seed=s)[1].tolist()) for s in range(2, 8)}
+    assert len(other) > 1  # the seed chooses the sequences
+    assert len(holdout_split(data, 0.0, seed=1)[1]) == 0
+    with pytest.raises(UsageError, match="--holdout"):
+        holdout_split(data, 1.0, seed=1)
+
+
+def test_normalization_uses_only_the_training_rows(toy):
+    data = load_split(toy.path, "training", ["vit"])
+    train, holdout = holdout_split(data, 0.3, seed=0)
+    stats = compute_normalization(data, train)
+    past = data.past[train].reshape(-1, 6).double()
+    torch.testing.assert_close(stats.past_mean, past.mean(0).float())
+    std = past.std(0, unbiased=False)
+    torch.testing.assert_close(stats.past_std, torch.where(std < MIN_STD, 1.0, std).float())
+    assert stats.past_std[1] == 1.0  # y is always 0 in the toy past: constant, so not scaled
+    torch.testing.assert_close(stats.future_mean, data.future[train].double().mean(0).float())
+    vit = data.embeddings["vit"][train].double()
+    torch.testing.assert_close(stats.embedding_mean["vit"], vit.mean(0).float())
+    torch.testing.assert_close(stats.embedding_std["vit"], vit.std(0, unbiased=False).float())
+
+    data.past[holdout] += 1000.0  # the holdout must not move the statistics
+    data.embeddings["vit"][holdout] = 100.0
+    again = compute_normalization(data, train)
+    torch.testing.assert_close(again.past_mean, stats.past_mean, rtol=0, atol=0)
+    torch.testing.assert_close(again.embedding_std["vit"], stats.embedding_std["vit"], rtol=0, atol=0)

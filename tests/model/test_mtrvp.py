@@ -1,0 +1,106 @@
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from features.dataset import Normalization
+from model.mtrvp import MTRVP, SIZES, VARIANTS, ModelConfig, winner_takes_all_loss
+
+DIMS = {"vit": 12, "clip": 8, "dino": 10}
+TINY = dict(d_model=16, n_heads=2, n_layers=1, d_feedforward=32, d_intent=8, d_decoder=16,
+            decoder_heads=2, dropout=0.0)
+
+
+def normalization(future_mean: torch.Tensor | None = None) -> Normalization:
+    return Normalization(
+        past_mean=torch.zeros(6), past_std=torch.ones(6),
+        future_mean=torch.zeros(20, 2) if future_mean is None else future_mean,
+        future_std=torch.full((20, 2), 2.0),
+        embedding_mean={k: torch.zeros(d) for k, d in DIMS.items()},
+        embedding_std={k: torch.ones(d) for k, d in DIMS.items()})
+
+
+def inputs(batch: int = 3):
+    torch.manual_seed(0)
+    return (torch.randn(batch, 16, 6), torch.tensor([1, 2, 3, 0][:batch]),
+            {k: torch.randn(batch, d).half() for k, d in DIMS.items()})
+
+
+def test_paper_sizes_are_the_defaults():
+    config = ModelConfig()
+    assert (config.d_model, config.n_heads, config.n_layers, config.d_intent, config.d_decoder,
+            config.modes) == (768, 8, 4, 128, 512, 20)
+    assert SIZES["paper"] == {}
+    assert ModelConfig(variant="clip_dino").encoders == ("vit", "clip", "dino")
+    assert ModelConfig(variant="fusion", image_encoder="thumbnail").encoders == ("thumbnail",)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("modes", [1, 20])
+def test_output_shapes(variant, modes):
+    model = MTRVP(ModelConfig(variant=variant, modes=modes, embedding_dims=DIMS, **TINY), normalization())
+    trajectories, logits = model(*inputs())
+    assert trajectories.shape == (3, modes, 20, 2) and logits.shape == (3, modes)
+    assert torch.isfinite(trajectories).all() and torch.isfinite(logits).all()
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_every_variant_reads_the_image_and_the_intent(variant):
+    model = MTRVP(ModelConfig(variant=variant, embedding_dims=DIMS, **TINY), normalization()).eval()
+    past, intent, embeddings = inputs()
+    reference, _ = model(past, intent, embeddings)
+    other_image = {**embeddings, "vit": -embeddings["vit"]}
+    assert not torch.allclose(model(past, intent, other_image)[0], reference)
+    assert not torch.allclose(model(past, (intent + 1) % 4, embeddings)[0], reference)
+    if variant == "clip_dino":
+        other_query = {**embeddings, "dino": -embeddings["dino"]}
+        assert not torch.allclose(model(past, intent, other_query)[0], reference)
+
+
+def test_outputs_are_denormalised_to_metres():
+    future_mean = torch.arange(40, dtype=torch.float32).reshape(20, 2)
+    model = MTRVP(ModelConfig(modes=2, embedding_dims=DIMS, **TINY), normalization(future_mean))
+    torch.nn.init.zeros_(model.trajectory_head.weight)
+    torch.nn.init.zeros_(model.trajectory_head.bias)
+    model.trajectory_head.bias.data[:40] = 1.0  # mode 0 predicts one std above the mean
+    trajectories, _ = model(*inputs())
+    torch.testing.assert_close(trajectories[:, 0], (future_mean + 2.0).expand(3, 20, 2))
+    torch.testing.assert_close(trajectories[:, 1], future_mean.expand(3, 20, 2))
+
+
+def test_clip_dino_needs_the_query_embeddings():
+    with pytest.raises(ValueError, match=r"lacks \['clip', 'dino'\]"):
+        MTRVP(ModelConfig(variant="clip_dino", embedding_dims={"vit": 12}, **TINY), normalization())
+
+
+def test_winner_takes_all_picks_the_closest_mode_by_ade():
+    steps = torch.arange(1, 21, dtype=torch.float32)
+    future = torch.stack([steps, torch.zeros(20)], dim=-1)[None].repeat(2, 1, 1)  # [2, 20, 2]
+    offsets = torch.tensor([[0.0, 3.0], [0.6, 0.8], [2.0, 0.0]])  # per mode: ADE 3, 1, 2
+    trajectories = future[:, None] + offsets[None, :, None, :]  # [2, 3, 20, 2]
+    trajectories[1, 2] = future[1]  # frame 1: mode 2 is exact (ADE 0) and wins
+    logits = torch.tensor([[0.0, math.log(2.0), 0.0], [0.0, 0.0, 0.0]])
+    loss, parts = winner_takes_all_loss(trajectories, logits, future)
+    # Frame 0: winner mode 1, ADE 1, p = 2/4; frame 1: winner mode 2, ADE 0, p = 1/3.
+    assert parts["regression"].item() == pytest.approx((1.0 + 0.0) / 2)
+    assert parts["classification"].item() == pytest.approx((math.log(2.0) + math.log(3.0)) / 2)
+    assert loss.item() == pytest.approx(0.5 + (math.log(2.0) + math.log(3.0)) / 2)
+
+
+def test_single_mode_loss_is_regression_only():
+    future = torch.zeros(2, 20, 2)
+    trajectories = torch.zeros(2, 1, 20, 2)
+    trajectories[:, 0, :, 1] = 1.5  # 1.5 m off at every waypoint
+    loss, parts = winner_takes_all_loss(trajectories, torch.randn(2, 1), future)
+    assert loss.item() == pytest.approx(1.5) and parts["classification"].item() == 0.0
+
+
+def test_only_the_winner_is_regressed():
+    future = torch.zeros(1, 20, 2)
+    trajectories = torch.stack([torch.full((20, 2), 1.0), torch.full((20, 2), 5.0)])[None].requires_grad_()
+    loss, _ = winner_takes_all_loss(trajectories, torch.zeros(1, 2), future)
+    loss.backward()
+    assert trajectories.grad[0, 0].abs().sum() > 0
+    assert trajectories.grad[0, 1].abs().sum() == 0

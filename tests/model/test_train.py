@@ -1,0 +1,208 @@
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from features.dataset import holdout_split, load_split
+from model.baselines import BASELINES
+from model.metrics import average_displacement_error
+from model.mtrvp import ModelConfig
+from model.predict import checkpoint_path, load_run
+from model.train import TrainConfig, learning_rate, model_config, train
+from pipeline.e2ed import HORIZON_5S_STEPS
+from pipeline.errors import UsageError
+from tests.features.toy_cache import write_toy_cache
+
+REPO = Path(__file__).resolve().parents[2]
+TINY = dict(size="compact", d_model=32, n_heads=2, n_layers=1, d_feedforward=64, d_intent=16,
+            d_decoder=32, decoder_heads=2)
+# Two processes of one thread each: bit-exact CPU runs, and the DDP test's ranks do not fight
+# over the two cores.
+SUBPROCESS_ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return write_toy_cache(tmp_path_factory.mktemp("toy"), sequences=30, frames_per_sequence=12,
+                           encoders={"vit": 16}).path
+
+
+def config(cache, out, **changes) -> TrainConfig:
+    base = dict(cache=str(cache), out=str(out), device="cpu", batch_size=32, lr=3e-3,
+                warmup_steps=20, holdout=0.25, eval_every=20, log_every=10, steps=60, seed=3,
+                dropout=0.0, **TINY)
+    return TrainConfig(**{**base, **changes})
+
+
+def metrics(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def run_python(code: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code, *args], cwd=REPO, env=SUBPROCESS_ENV,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_model_config_from_size_preset_and_overrides():
+    network = model_config(TrainConfig(size="compact", d_model=64, variant="fusion", modes=1))
+    assert (network.d_model, network.n_layers, network.variant, network.modes) == (64, 2, "fusion", 1)
+    assert model_config(TrainConfig()) == ModelConfig()  # the paper's sizes
+    with pytest.raises(UsageError, match="--size"):
+        model_config(TrainConfig(size="huge"))
+
+
+def test_learning_rate_warms_up_then_decays_by_cosine():
+    cfg = TrainConfig(lr=1e-3, warmup_steps=10, min_lr_ratio=0.1)
+    rates = [learning_rate(step, 111, cfg) for step in range(111)]  # decay over steps 10..110
+    assert rates[0] == pytest.approx(1e-3 / 11) and rates[9] == pytest.approx(1e-3 * 10 / 11)
+    assert rates[10] == pytest.approx(1e-3) and rates[-1] == pytest.approx(1e-4)
+    assert rates[60] == pytest.approx(1e-4 + 0.5 * (1 + math.cos(math.pi * 0.5)) * 9e-4)
+    assert all(a >= b for a, b in zip(rates[10:], rates[11:]))
+
+
+def test_training_drives_the_loss_down_and_beats_constant_velocity(cache, tmp_path):
+    summary = train(config(cache, tmp_path / "run", steps=300, eval_every=100))
+    assert summary["steps"] == 300 and summary["best_step"] in (100, 200, 300)
+    losses = [r["loss"] for r in metrics(tmp_path / "run") if "loss" in r]
+    assert losses[-1] < 0.3 * losses[0]
+
+    run = load_run(tmp_path / "run", "best")
+    data = load_split(cache, "training", run.encoders)
+    _, holdout = holdout_split(data, 0.25, seed=3)
+    trajectories, probabilities = run.predict(data)
+    assert trajectories.shape == (len(data), 20, 20, 2) and trajectories.dtype == np.float32
+    np.testing.assert_allclose(probabilities.sum(1), 1.0, rtol=1e-5)
+    future = data.future[holdout].numpy()
+    top1 = trajectories[holdout.numpy(), probabilities[holdout.numpy()].argmax(1)]
+    model_ade = average_displacement_error(top1, future, HORIZON_5S_STEPS).mean()
+    assert model_ade == pytest.approx(summary["best"]["holdout_ade_5s_top1"], rel=1e-5)
+    constant_velocity = BASELINES["constant_velocity"](data.past[holdout].numpy())
+    baseline_ade = average_displacement_error(constant_velocity, future, HORIZON_5S_STEPS).mean()
+    assert model_ade < 0.5 * baseline_ade
+
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["train"]["variant"] == "mtrvp" and saved["model"]["d_model"] == 32
+    assert saved["train_frames"] + saved["holdout_frames"] == len(data)
+
+
+def test_blank_images_replace_the_embeddings_in_training_and_prediction(cache, tmp_path):
+    train(config(cache, tmp_path / "blank", blank_images=True, steps=20))
+    run = load_run(tmp_path / "blank", "last")
+    data = load_split(cache, "training", run.encoders)
+    trajectories, _ = run.predict(data)
+    data.embeddings["vit"].normal_()  # what the cameras show must not matter any more
+    again, _ = run.predict(data)
+    np.testing.assert_array_equal(again, trajectories)
+    assert (run.normalization.embedding_std["vit"] == 1.0).all()  # blank: constant, not scaled
+
+    train(config(cache, tmp_path / "images", steps=20))
+    seeing = load_run(tmp_path / "images", "last")
+    with_images, _ = seeing.predict(data)
+    blanked, _ = seeing.predict(data, blank_images=True)
+    expected, _ = seeing.predict(data.with_blank_images())
+    np.testing.assert_array_equal(blanked, expected)
+    assert not np.allclose(with_images, blanked)
+
+
+def test_prediction_refuses_embeddings_of_another_encoder(cache, tmp_path):
+    train(config(cache, tmp_path / "run", steps=10, eval_every=10))
+    run = load_run(tmp_path / "run", "last")
+    data = load_split(cache, "training", run.encoders)
+    data.encoder_metadata["vit"] = {**data.encoder_metadata["vit"], "identity": "another-vit"}
+    with pytest.raises(UsageError, match="not the ones"):
+        run.predict(data)
+
+
+def test_an_existing_run_needs_resume_and_the_same_options(cache, tmp_path):
+    train(config(cache, tmp_path / "run", steps=20))
+    with pytest.raises(UsageError, match="already holds a run"):
+        train(config(cache, tmp_path / "run", steps=20))
+    with pytest.raises(UsageError, match=r"other options \(steps 20 -> 40; lr 0.003 -> 0.01\)"):
+        train(config(cache, tmp_path / "run", steps=40, lr=1e-2, resume=True))
+    with pytest.raises(UsageError, match="nothing to resume"):
+        train(config(cache, tmp_path / "fresh", resume=True))
+
+
+KILL_AFTER_FIRST_CHECKPOINT = """
+import dataclasses, json, os, signal, sys
+import model.train as training
+
+save = training._save
+def save_then_die(state, path):
+    save(state, path)
+    if path.name == "last.pt":
+        os.kill(os.getpid(), signal.SIGKILL)  # no cleanup, no flush: as a preempted job dies
+training._save = save_then_die
+training.train(training.TrainConfig(**json.loads(sys.argv[1])))
+"""
+
+TRAIN = """
+import json, sys
+from model.train import TrainConfig, train
+train(TrainConfig(**json.loads(sys.argv[1])))
+"""
+
+
+def test_a_killed_and_resumed_run_ends_bit_exact_like_an_uninterrupted_one(cache, tmp_path):
+    # Dropout on, so that the RNG state must be restored too.
+    uninterrupted = config(cache, tmp_path / "whole", dropout=0.1)
+    run_python(TRAIN, json.dumps(dataclasses.asdict(uninterrupted))).check_returncode()
+
+    interrupted = dataclasses.replace(uninterrupted, out=str(tmp_path / "killed"))
+    killed = run_python(KILL_AFTER_FIRST_CHECKPOINT, json.dumps(dataclasses.asdict(interrupted)))
+    assert killed.returncode == -9, killed.stderr
+    assert torch.load(checkpoint_path(interrupted.out, "last"), weights_only=True)["step"] == 20
+    resumed = dataclasses.replace(interrupted, resume=True)
+    run_python(TRAIN, json.dumps(dataclasses.asdict(resumed))).check_returncode()
+
+    expected = torch.load(checkpoint_path(uninterrupted.out, "last"), weights_only=True)
+    actual = torch.load(checkpoint_path(interrupted.out, "last"), weights_only=True)
+    assert actual["step"] == expected["step"] == 60
+    for name, tensor in expected["model"].items():
+        assert torch.equal(actual["model"][name], tensor), name
+    assert metrics(Path(interrupted.out)) == metrics(Path(uninterrupted.out))
+    assert actual["best"] == expected["best"]
+
+
+def test_ddp_on_two_cpu_processes_matches_one_process(cache, tmp_path):
+    single = config(cache, tmp_path / "single", steps=40)
+    run_python(TRAIN, json.dumps(dataclasses.asdict(single))).check_returncode()
+    ddp = dataclasses.replace(single, out=str(tmp_path / "ddp"))
+    script = tmp_path / "train_script.py"
+    script.write_text(TRAIN)
+    result = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+         str(script), json.dumps(dataclasses.asdict(ddp))],
+        cwd=REPO, env=SUBPROCESS_ENV, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+
+    ddp_metrics, single_metrics = metrics(Path(ddp.out)), metrics(Path(single.out))
+    evaluations = [r for r in ddp_metrics if "ddp_weight_spread" in r]
+    assert len(evaluations) == 2 and all(r["ddp_weight_spread"] == 0.0 for r in evaluations)
+    assert json.loads((Path(ddp.out) / "config.json").read_text())["train"]["world_size"] == 2
+    # The two ranks' half-batch means, averaged by the all-reduce, equal the one-process batch
+    # mean up to float32 rounding, so the runs must predict alike. Their weights are compared
+    # through what they compute: attention key biases have a true gradient of zero (softmax
+    # ignores a shift shared by all keys), so Adam turns rounding noise into lr-sized steps there
+    # that differ between the runs (~5e-4 after 40 steps) without changing any output. Measured:
+    # 2e-5 m apart on waypoints up to 60 m, 3e-7 in probabilities; a wrong batch share or a
+    # missing all-reduce moves them by centimetres to metres.
+    single_run, ddp_run = load_run(single.out, "last"), load_run(ddp.out, "last")
+    data = load_split(cache, "training", single_run.encoders)
+    expected, expected_probabilities = single_run.predict(data)
+    actual, actual_probabilities = ddp_run.predict(data)
+    np.testing.assert_allclose(actual, expected, rtol=0, atol=1e-3)
+    np.testing.assert_allclose(actual_probabilities, expected_probabilities, rtol=0, atol=1e-4)
+    for a, b in zip(ddp_metrics, single_metrics):
+        assert a["step"] == b["step"]
+        for key in b:
+            assert a[key] == pytest.approx(b[key], rel=1e-3, abs=1e-5), key
