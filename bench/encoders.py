@@ -1,0 +1,89 @@
+"""Stage 1 encoder throughput: frames/s of `encode` (preprocessing included) on ready panoramas, per
+encoder, on one device. By default the tiny random models the tests use; with --base, the real
+architectures (ViT-B/16-384, CLIP ViT-B/32, DINOv2-B/14) with random weights built from their configs,
+which cost what the pretrained checkpoints cost, so users can see the price of stage 1 on a CPU.
+
+    python -m bench.encoders [--base] [--batch 8] [--batches 3] [--threads 1] [--device cpu]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import transformers
+
+from features.encoders import ENCODERS, TINY, PretrainedEncoder, load_encoder, save_random_checkpoint
+from features.images import PANORAMA_SIZE
+
+SEED = 0
+
+
+def frames_per_second(run, frames: int, batches: int) -> tuple[float, float]:
+    """(median, best) frames/s over `batches` calls of `run()` on a batch of `frames`, after a warm-up
+    call. `encode` returns host arrays, so a GPU's work is done when it returns."""
+    run()
+    seconds = []
+    for _ in range(batches):
+        start = time.perf_counter()
+        run()
+        seconds.append(time.perf_counter() - start)
+    return frames / statistics.median(seconds), frames / min(seconds)
+
+
+def build(name: str, size: str, scratch: Path, device: str):
+    """The encoder `name`, with a random checkpoint of `size` saved under `scratch` (HF encoders)."""
+    if name == "thumbnail":
+        return load_encoder(name)
+    return load_encoder(name, str(save_random_checkpoint(name, scratch / name, size=size)), device=device)
+
+
+def measure(encoder, panoramas: np.ndarray, batches: int) -> dict:
+    """frames/s of `encode`, and the milliseconds per frame of its preprocessing alone."""
+    median, best = frames_per_second(lambda: encoder.encode(panoramas), len(panoramas), batches)
+    row = {"frames_per_s": median, "best_frames_per_s": best, "dim": encoder.dim,
+           "dtype": encoder.metadata["dtype"], "parameters": 0, "preprocess_ms": 0.0}
+    if isinstance(encoder, PretrainedEncoder):
+        pixels = torch.from_numpy(panoramas).to(encoder.device)
+        with torch.inference_mode():
+            preprocess, _ = frames_per_second(lambda: encoder.preprocessing(pixels).cpu(), len(panoramas), batches)
+        row.update(parameters=sum(p.numel() for p in encoder.model.parameters()), preprocess_ms=1e3 / preprocess)
+    return row
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--base", action="store_true", help="real-size architectures with random weights")
+    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--batches", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    transformers.utils.logging.disable_progress_bar()  # keep the table readable
+    size = "base" if args.base else TINY
+
+    # Throughput does not depend on the pictures; random panoramas keep the benchmark self-contained.
+    panoramas = np.random.default_rng(SEED).integers(
+        0, 256, (args.batch, PANORAMA_SIZE, PANORAMA_SIZE, 3), dtype=np.uint8)
+    with tempfile.TemporaryDirectory() as scratch:
+        results = {name: measure(build(name, size, Path(scratch), args.device), panoramas, args.batches)
+                   for name in ENCODERS}
+
+    print(f"{size} encoders on {args.device} ({args.threads} torch threads), batches of {args.batch} "
+          f"{PANORAMA_SIZE}x{PANORAMA_SIZE} panoramas, {args.batches} timed batches")
+    print(f"{'encoder':10} {'params':>12} {'dim':>5} {'dtype':>9} {'frames/s median':>16} {'best':>9} "
+          f"{'ms/frame':>9} {'of which preprocessing':>23}")
+    for name, row in results.items():
+        print(f"{name:10} {row['parameters']:12,} {row['dim']:5} {row['dtype']:>9} {row['frames_per_s']:16.1f} "
+              f"{row['best_frames_per_s']:9.1f} {1e3 / row['frames_per_s']:9.1f} {row['preprocess_ms']:23.1f}")
+    return {"size": size, "device": args.device, "threads": args.threads, "batch": args.batch, "encoders": results}
+
+
+if __name__ == "__main__":
+    main()
