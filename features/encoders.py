@@ -13,9 +13,9 @@ then loaded from there exactly like a downloaded checkpoint (for tests and smoke
 
 Each model sees the panorama through its own checkpoint's preprocessing (resize, center crop,
 rescale, normalise), read from the checkpoint's image processor and applied here in torch, batched
-on the device: the processors' own PIL path costs more than the model on CPU at 400 k frames. The
-resize runs as PIL does, horizontal pass then vertical, each rounded to uint8, which reproduces the
-PIL processor to one grey level.
+on the device: on a GPU the model takes a few milliseconds a frame, less than the processors' PIL
+path on a CPU core. The resize runs as PIL does, horizontal pass then vertical, each rounded to
+uint8, which reproduces the PIL processor to one grey level.
 
 `google/vit-base-patch16-384` is an ImageNet classification checkpoint (`ViTForImageClassification`,
 which has no pooler), so it holds no `pooler.dense` weights and `ViTModel.from_pretrained` would
@@ -206,7 +206,7 @@ class Preprocessing:
             elif size.shortest_edge and not size.longest_edge:
                 resize = {"shortest_edge": size.shortest_edge}
             else:
-                raise UsageError(f"{source}: image processor size {dict(size)} is not supported")
+                raise UsageError(f"{source}: image processor size {size} is not supported")
         resample = _RESAMPLE_MODES.get(processor.resample)
         if resize is not None and resample is None:
             raise UsageError(f"{source}: image processor resample {processor.resample} is not supported "
