@@ -2,11 +2,11 @@
 
 The panorama is, by definition, FRONT_LEFT | FRONT | FRONT_RIGHT decoded at full resolution, stitched
 left to right and area-resized to a square (`reference_panorama`). `front_panorama` computes the same
-picture for a fraction of the cost: a WOD-E2E camera is 972x1079 and its third of a 384 panorama is
+picture in about 60 % of the time: a WOD-E2E camera is 972x1079 and its third of a 384 panorama is
 128x384, so libjpeg-turbo (through simplejpeg) decodes each camera at a reduced DCT scale (1/2 there)
 that still has at least that many columns and rows, and only that small image is area-resized into its
-columns of the panorama. Nothing visible at the target size is lost; on realistic cameras the two
-agree to about 40 dB PSNR (bench/panorama.py).
+columns of the panorama. Nothing visible at the target size is lost; on camera-like 330 KB JPEGs
+the two agree to 37-40 dB PSNR at 1.6-1.8 times the speed (bench/panorama.py).
 
 Single-threaded: simplejpeg decodes on the calling thread, but cv2.resize uses OpenCV's thread pool;
 a worker process should call `cv2.setNumThreads(1)` so that workers do not oversubscribe the cores.
@@ -112,7 +112,8 @@ def reference_panorama(images: Mapping[int, bytes], size: int = PANORAMA_SIZE) -
     resolution with OpenCV, stitched into one strip (cameras of equal height), one area resize.
 
     `front_panorama` is measured against this in the tests and the benchmark; it is too slow for
-    stage 1 (about twice the cost, most of it the resize of the 2916x1079 strip).
+    stage 1 (1.6-1.8 times the cost: OpenCV's slower full decode and the resize of the 2916x1079
+    strip).
     """
     jpegs = _panorama_jpegs(images, size)
     cameras = []
