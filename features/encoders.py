@@ -164,7 +164,7 @@ class ThumbnailEncoder(ImageEncoder):
         self.dim = grid * grid * 3
         self.metadata = {
             "encoder": self.name, "checkpoint": None, "revision": None, "dimension": self.dim,
-            "pretrained": False, "dtype": "float32", "grid": grid,
+            "parameters": 0, "pretrained": False, "dtype": "float32", "grid": grid,
             "preprocessing": {"size": [grid, grid], "crop": None, "mean": None, "std": None, "resample": "area"},
         }
         self.identity = _identity(self.name, self.metadata)
@@ -372,6 +372,7 @@ def _load_pretrained(name: str, source: str, checkpoint: str, device: torch.devi
     metadata = {
         "encoder": name, "checkpoint": checkpoint, "revision": None if local else _hub_revision(source),
         "dimension": architecture.dimension(model.config),
+        "parameters": sum(p.numel() for p in model.parameters()),  # for the submission's model size
         "pretrained": not (local and (Path(source) / RANDOM_INIT_FILE).is_file()),
         "preprocessing": preprocessing.describe(),
         "dtype": str(autocast_dtype or torch.float32).removeprefix("torch."),

@@ -1,0 +1,136 @@
+"""The workers of the preprocess stages: a run of records in, kinematics rows and panoramas out.
+
+Kept apart from the stage runner so that a worker process imports only what it uses (no torch, no
+transformers): with the spawn start method each worker imports this module afresh.
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures
+import dataclasses
+import multiprocessing
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+import pyarrow as pa
+
+from features.images import PANORAMA_SIZE, front_panorama
+from features.kinematics import kinematics_table
+from pipeline.errors import BadInput
+from pipeline.frames import parse_frame
+from pipeline.tfrecord import read_records
+
+RECORDS_PER_CHUNK = 16  # a worker's unit of work: ~37 MB of real frames
+CHUNKS_IN_FLIGHT_PER_WORKER = 2
+
+
+@dataclasses.dataclass
+class Chunk:
+    """A contiguous run of records of one shard, and what to make of them."""
+
+    path: str
+    split: str
+    start_index: int  # the record index of offsets[0]
+    offsets: list[int]  # byte offsets of the records, from `index_records`
+    kinematics: bool  # make kinematics rows
+    panoramas: bool  # make front panoramas
+    clusters: dict[str, str]  # sequence id -> scenario cluster (val only)
+    skip: bool  # record bad input and go on, instead of raising
+
+
+@dataclasses.dataclass
+class ChunkResult:
+    kinematics: pa.Table | None
+    frame_names: list[str]  # the frames that have a panorama, in order
+    panoramas: np.ndarray | None  # [n, S, S, 3] uint8 RGB
+    skipped_kinematics: list[dict]
+    skipped_images: list[dict]
+
+
+def skip_entry(error: BadInput) -> dict:
+    """How a skipped record or frame is recorded in the manifest."""
+    return {"record": error.record, "offset": error.offset, "frame": error.frame,
+            "reason": error.reason, "detail": str(error)}
+
+
+def read_chunk(chunk: Chunk) -> ChunkResult:
+    """Parse the chunk's records into kinematics rows and/or panoramas; bad input is raised, or
+    recorded and skipped (a frame that does not parse is skipped by both stages, a frame whose
+    camera JPEG does not decode only by the images stage)."""
+    skipped_kinematics, skipped_images = [], []
+
+    def bad(error: BadInput, for_kinematics: bool = True) -> None:
+        if not chunk.skip:
+            raise error
+        if for_kinematics and chunk.kinematics:
+            skipped_kinematics.append(skip_entry(error))
+        if chunk.panoramas:
+            skipped_images.append(skip_entry(error))
+
+    record_index = {offset: chunk.start_index + k for k, offset in enumerate(chunk.offsets)}
+    frames, frame_offsets, names, panoramas = [], [], [], []
+    for offset, payload in read_records(chunk.path, on_bad_data=bad, start_offset=chunk.offsets[0],
+                                        start_index=chunk.start_index, count=len(chunk.offsets)):
+        location = dict(file=chunk.path, record=record_index[offset], offset=offset)
+        try:
+            frame = parse_frame(payload)
+        except BadInput as error:
+            bad(error.located(**location))
+            continue
+        if chunk.kinematics:
+            frames.append(frame)
+            frame_offsets.append(offset)
+        if chunk.panoramas:
+            try:
+                panoramas.append(front_panorama(frame.images, PANORAMA_SIZE))
+                names.append(frame.name)
+            except BadInput as error:
+                bad(error.located(**location, frame=frame.name), for_kinematics=False)
+    return ChunkResult(
+        kinematics=(kinematics_table(frames, frame_offsets, chunk.split, Path(chunk.path).name, chunk.clusters)
+                    if chunk.kinematics else None),
+        frame_names=names,
+        panoramas=np.stack(panoramas) if panoramas else None,
+        skipped_kinematics=skipped_kinematics,
+        skipped_images=skipped_images)
+
+
+def _single_threaded() -> None:
+    """Worker initializer: one thread each, since the parallelism is the worker processes."""
+    cv2.setNumThreads(1)
+
+
+class WorkerPool:
+    """`read_chunk` over chunks in order, with a bounded number in flight; inline when workers == 0."""
+
+    def __init__(self, workers: int):
+        self.workers = workers
+        # spawn: the parent holds torch and encoder threads, which must not be forked.
+        self.pool = (concurrent.futures.ProcessPoolExecutor(
+            workers, mp_context=multiprocessing.get_context("spawn"), initializer=_single_threaded)
+            if workers else None)
+
+    def map(self, chunks: list[Chunk]) -> Iterator[ChunkResult]:
+        if self.pool is None:
+            yield from map(read_chunk, chunks)
+            return
+        window = self.workers * CHUNKS_IN_FLIGHT_PER_WORKER
+        remaining = iter(chunks)
+        pending = collections.deque(self.pool.submit(read_chunk, chunk) for _, chunk in zip(range(window), remaining))
+        try:
+            while pending:
+                result = pending.popleft().result()
+                chunk = next(remaining, None)
+                if chunk is not None:
+                    pending.append(self.pool.submit(read_chunk, chunk))
+                yield result
+        finally:
+            for future in pending:
+                future.cancel()
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(cancel_futures=True)
