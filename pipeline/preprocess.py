@@ -133,7 +133,8 @@ def _plan(shard: Shard, config: PreprocessConfig, encoders: dict, clusters_hash:
 
 def _process_shard(shard: Shard, outputs: list[_Output], config: PreprocessConfig, encoders: dict,
                    blanks: dict, clusters: dict, workers: WorkerPool, bar: tqdm,
-                   tallies: dict[str, StageTally]) -> None:
+                   tallies: dict[str, StageTally]) -> int:
+    """Compute and commit the shard's outputs; returns the number of records read."""
     started = time.perf_counter()
     identity = shard.identity()
     skip = config.on_error == "skip"
@@ -185,6 +186,7 @@ def _process_shard(shard: Shard, outputs: list[_Output], config: PreprocessConfi
         manifest.write_entry(config.cache, output.stage, shard.path, identity, output.config, output.path,
                              len(names), skipped_images, seconds)
         _count(tallies[output.stage], len(names), skipped_images)
+    return len(records)
 
 
 def _count(tally: StageTally, rows: int, skipped: list[dict]) -> None:
@@ -226,8 +228,8 @@ def preprocess(config: PreprocessConfig, progress: bool = True) -> dict:
                 with tqdm(total=0, unit="frame", desc="preprocess", disable=not progress) as bar:
                     for shard, outputs in plans:
                         bar.set_postfix_str(shard.name)
-                        _process_shard(shard, outputs, config, encoders, blanks, clusters, workers, bar, tallies)
-                    frames_read = bar.n
+                        frames_read += _process_shard(shard, outputs, config, encoders, blanks, clusters,
+                                                      workers, bar, tallies)
             finally:
                 workers.close()
     return {"shards": len(shards), "part": part, "outputs_up_to_date": up_to_date,

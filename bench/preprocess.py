@@ -1,0 +1,176 @@
+"""What reading and preprocessing WOD-E2E costs, on realistic ~2.5 MB frames (full-size cameras):
+
+1. `read_records` + `parse_frame` on one core, beside a bare loop of reading plus a full protobuf
+   parse of the same file (target: at least as fast), with and without the CRC checks in the bare loop.
+2. Stage 2 (kinematics) frames/s on one core beside that bare loop (target: >= 0.8x).
+3. Stage 1 frames/s per encoder on this CPU (a worker decodes, the main process encodes).
+4. Peak memory of both stages on a shard and on one twice as long (streaming: it must not grow).
+
+The shard repeats a few distinct synthetic frames under distinct names; parsing and decoding cost
+the same whatever the content, and the file is read from the page cache after a warm-up pass.
+
+    python -m bench.preprocess [--records 120] [--distinct 6] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from pipeline import e2ed
+from pipeline.manifest import entries
+from pipeline.frames import parse_frame
+from pipeline.preprocess import PreprocessConfig, preprocess
+from pipeline.synth import SHARD_STAMPS, SynthConfig, synthesize_sequence
+from pipeline.tfrecord import masked_crc, read_records, write_records
+
+JPEG_QUALITY = 97  # full-size synthetic cameras of ~330 KB, like the real ones
+ENCODERS = ("thumbnail", "vit", "clip", "dino")
+TINY = {"vit": "tiny", "clip": "tiny", "dino": "tiny"}
+
+
+def realistic_shards(directory: Path, records: int, distinct: int, shards: int = 2) -> list[Path]:
+    """`shards` identical training shards of `records` full-size frames, cycling through `distinct`
+    synthetic ones (timings are taken on the last shard, after worker start-up and warm-up)."""
+    config = SynthConfig(image_scale=1.0, frames_per_sequence=distinct, jpeg_quality=JPEG_QUALITY)
+    messages = [e2ed.E2EDFrame.FromString(frame.encode())
+                for frame in synthesize_sequence(config, "training", 0).frames]
+
+    def payloads():
+        for k in range(records):
+            message = messages[k % distinct]
+            message.frame.context.name = f"bench{k // distinct:04d}-{k % distinct}"
+            yield message.SerializeToString()
+
+    paths = [directory / f"training_{SHARD_STAMPS['training']}.tfrecord-{k:05d}-of-{shards:05d}"
+             for k in range(shards)]
+    write_records(paths[0], payloads())
+    for path in paths[1:]:
+        path.write_bytes(paths[0].read_bytes())
+    return paths
+
+
+def bare_loop(path: Path, check_crc: bool) -> int:
+    """Read the framing by hand and parse every record fully with protobuf."""
+    count = 0
+    with open(path, "rb") as f:
+        while header := f.read(12):
+            (length,) = struct.unpack("<Q", header[:8])
+            data, footer = f.read(length), f.read(4)
+            if check_crc and (masked_crc(header[:8]) != struct.unpack("<I", header[8:])[0]
+                              or masked_crc(data) != struct.unpack("<I", footer)[0]):
+                raise ValueError("CRC mismatch")
+            e2ed.E2EDFrame.FromString(data)
+            count += 1
+    return count
+
+
+def ours(path: Path) -> int:
+    count = 0
+    for _, payload in read_records(path):
+        parse_frame(payload)
+        count += 1
+    return count
+
+
+def best_seconds(run, repeats: int) -> float:
+    run()  # warm-up: the file into the page cache
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def _stage_rate(data: Path, cache: Path, **overrides) -> float:
+    """frames/s of the last shard of a preprocess run, from its manifest entry (forced, so it really
+    does the work; the last shard's time excludes loading encoders and starting workers)."""
+    preprocess(PreprocessConfig(data=data, cache=cache, force=True, **overrides), progress=False)
+    last = sorted(entries(cache), key=lambda e: e["input"]["name"])[-1]
+    return last["rows"] / last["seconds"]
+
+
+# The child reports its own VmHWM: getrusage's ru_maxrss would carry the parent's peak over exec.
+_REPORT_PEAK = ("import sys, cli; code = cli.main(sys.argv[1:]); "
+                "print([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0]); sys.exit(code)")
+
+
+def peak_rss_mb(data: Path, cache: Path, stages: str, encoders: str) -> float:
+    """Peak resident memory of a preprocess run in a fresh process (everything in that process)."""
+    command = [sys.executable, "-c", _REPORT_PEAK, "preprocess", "--data", str(data), "--cache", str(cache),
+               "--stages", stages, "--encoders", encoders, "--workers", "0", "--force", "--quiet",
+               "--vit", "tiny", "--device", "cpu"]
+    output = subprocess.run(command, capture_output=True, text=True, check=True,
+                            cwd=Path(__file__).resolve().parents[1]).stdout
+    return int(output.strip().splitlines()[-1].split()[1]) / 1024  # "VmHWM:  123456 kB"
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--records", type=int, default=120)
+    parser.add_argument("--distinct", type=int, default=6)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    one_core = {sorted(os.sched_getaffinity(0))[0]}
+    all_cores = os.sched_getaffinity(0)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        data = tmp / "data"
+        data.mkdir()
+        shard = realistic_shards(data, args.records, args.distinct)[-1]
+        megabytes = shard.stat().st_size / 1e6
+        os.sched_setaffinity(0, one_core)
+        try:
+            seconds = {
+                "read_records + parse_frame": best_seconds(lambda: ours(shard), args.repeats),
+                "bare loop: read + full protobuf parse, CRCs checked": best_seconds(
+                    lambda: bare_loop(shard, True), args.repeats),
+                "bare loop: read + full protobuf parse, no CRCs": best_seconds(
+                    lambda: bare_loop(shard, False), args.repeats),
+            }
+            stage2 = statistics.median(_stage_rate(data, tmp / "cache2", stages=("kinematics",), workers=0)
+                                       for _ in range(args.repeats))
+        finally:
+            os.sched_setaffinity(0, all_cores)
+        stage1 = {name: _stage_rate(data, tmp / f"cache1-{name}", stages=("images",), encoders=(name,),
+                                    checkpoints=TINY, workers=1) for name in ENCODERS}
+
+        long = tmp / "long"
+        long.mkdir()
+        realistic_shards(long, 2 * args.records, args.distinct, shards=1)
+        memory = {(stage, size): peak_rss_mb(directory, tmp / f"mem-{stage}-{size}", stage, "thumbnail,vit")
+                  for stage in ("kinematics", "images") for size, directory in (("1x", data), ("2x", long))}
+
+    rates = {name: args.records / s for name, s in seconds.items()}
+    bare = rates["bare loop: read + full protobuf parse, CRCs checked"]
+    print(f"{args.records} records, {megabytes / args.records:.2f} MB each ({megabytes:.0f} MB), one core, "
+          f"best of {args.repeats}")
+    print(f"{'':56} {'records/s':>10} {'MB/s':>8}")
+    for name, rate in rates.items():
+        print(f"{name:56} {rate:10.1f} {rate * megabytes / args.records:8.0f}")
+    ours_rate = rates["read_records + parse_frame"]
+    print(f"read_records + parse_frame / bare loop with CRCs: {ours_rate / bare:.2f}x (target >= 1.0)")
+    print(f"stage 2 (kinematics), one core: {stage2:.1f} frames/s = {stage2 / bare:.2f}x the bare loop "
+          f"(target >= 0.8)")
+    print("stage 1 frames/s on this CPU (one decoding worker + the encoder in the main process, tiny models):")
+    for name, rate in stage1.items():
+        print(f"  {name:10} {rate:8.1f}")
+    print("peak RSS (MB) of a run in one process, shard of 1x and 2x the records:")
+    for stage in ("kinematics", "images"):
+        print(f"  {stage:10} {memory[(stage, '1x')]:8.0f} {memory[(stage, '2x')]:8.0f}")
+    return {"record_mb": megabytes / args.records, "records_per_s": rates, "ours_over_bare": ours_rate / bare,
+            "stage2_frames_per_s": stage2, "stage2_over_bare": stage2 / bare, "stage1_frames_per_s": stage1,
+            "peak_rss_mb": {f"{stage}_{size}": mb for (stage, size), mb in memory.items()}}
+
+
+if __name__ == "__main__":
+    main()
