@@ -195,9 +195,10 @@ def _write_json(obj, path: Path) -> None:
         tmp.write_text(json.dumps(obj, indent=2) + "\n")
 
 
-def train(config: TrainConfig) -> dict:
-    """Train one run; returns {run_dir, steps, best_step, best (holdout metrics), seconds,
-    samples_per_second, num_parameters}. Under torchrun, call it in every process."""
+def train(config: TrainConfig) -> dict | None:
+    """Train one run. Under torchrun every process calls it; rank 0 returns {run_dir, steps,
+    best_step, best (holdout metrics), seconds, samples_per_second (training steps only, not
+    evaluation), num_parameters}, the other ranks None."""
     started = time.perf_counter()
     if not config.cache or not config.out:
         raise UsageError("train needs --cache and --out")
@@ -375,9 +376,25 @@ def train(config: TrainConfig) -> dict:
         writer.close()
     if own_process_group:
         dist.destroy_process_group()
+    if not master:
+        return None
     trained = total_steps - start_step
     return {"run_dir": str(run_dir), "steps": total_steps, "best_step": best.get("step"),
             "best": {k: v for k, v in best.items() if k != "step"},
             "seconds": time.perf_counter() - started,
             "samples_per_second": trained * config.batch_size / train_seconds if trained else 0.0,
             "num_parameters": raw_model.num_parameters()}
+
+
+def format_summary(summary: dict) -> str:
+    """A few lines for the terminal: what ran, how fast, and the best holdout ADE."""
+    lines = [f"{summary['run_dir']}: {summary['steps']} steps in {summary['seconds']:.0f} s "
+             f"({summary['samples_per_second']:,.0f} samples/s), {summary['num_parameters']:,} parameters"]
+    if summary["best"]:
+        ade = summary["best"]
+        lines.append(f"best holdout, step {summary['best_step']}: ADE@3s top-1 {ade['holdout_ade_3s_top1']:.3f} m, "
+                     f"ADE@5s top-1 {ade['holdout_ade_5s_top1']:.3f} m, top-5 {ade['holdout_ade_5s_top5']:.3f} m, "
+                     f"top-10 {ade['holdout_ade_5s_top10']:.3f} m")
+    else:
+        lines.append("no holdout (--holdout 0): checkpoints/best.pt is the last step")
+    return "\n".join(lines)
