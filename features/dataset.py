@@ -5,10 +5,10 @@ needs are loaded once into torch tensors whose row i is the same frame everywher
 gather by an index tensor (`SplitData.batch`), with no per-sample Python on the hot path. Embeddings
 stay float16 in memory; they are normalised (and cast) on the device, inside the model.
 
-Memory per frame, with N frames and embedding dimensions D_e (`SplitData.nbytes` measures it):
-past 384 B + future 160 B + intent, mask, speed, sequence code 21 B + its name (~70 B as a Python
-str) + 2 D_e B per encoder. With three 768-dim encoders that is ~5.2 KB, so the 414 k training
-frames of WOD-E2E take ~2.2 GB (`bench/train.py` measures the peak while loading).
+Memory per frame (`SplitData.nbytes` measures it): past 384 B + future 160 B + intent, mask, speed
+and sequence code 21 B + its name (~75 B as a Python str) + 2 D B per encoder of dimension D. With
+ViT-B/16 (768), CLIP ViT-B/32 (512) and DINOv2-B (768) that is 4.7 KB: 400 k frames take 1.9 GB,
+3.1 GB at the peak while loading (measured by `python -m bench.train`).
 
 Also here, because both are functions of the training part of the data only: the holdout split by
 sequence (`holdout_split`) and the normalisation statistics (`Normalization`) that the model applies
@@ -34,7 +34,7 @@ from pipeline.e2ed import FUTURE_STEPS, PAST_COLUMNS, PAST_STEPS
 from pipeline.errors import BadInput, UsageError
 
 MIN_STD = 1e-6  # a feature constant over the training part (a blank image) is centred, not scaled
-STATISTICS_CHUNK_ROWS = 65536  # float16 embeddings are summed in float64 this many rows at a time
+CHUNK_ROWS = 65536  # whole-split scans (statistics, finite checks) go this many rows at a time
 DUPLICATE_FRAME = "duplicate frame"
 NON_FINITE = "non-finite value"
 
@@ -127,7 +127,7 @@ def _fixed_lists(column: pa.ChunkedArray, shape: tuple[int, ...]) -> tuple[np.nd
     flat = array.values.slice(array.offset * width, len(array) * width)
     values = flat.to_numpy(zero_copy_only=False).reshape(len(array), *shape)
     valid = array.is_valid().to_numpy(zero_copy_only=False)
-    return np.where(valid.reshape(-1, *[1] * len(shape)), values, 0).astype(np.float32), valid
+    return np.where(valid.reshape(-1, *[1] * len(shape)), values, np.float32(0)), valid
 
 
 def _check_unique(names: pa.Array, where: str, field: str) -> None:
@@ -138,14 +138,16 @@ def _check_unique(names: pa.Array, where: str, field: str) -> None:
                        f"{repeated[0]['values'].as_py()!r}", file=where, field=field)
 
 
-def _check_finite(values: np.ndarray | torch.Tensor, table: pa.Table, field: str, file: str) -> None:
-    """Loud on NaN/inf in a per-frame array: names the shard, record offset and frame of the first."""
-    finite = torch.isfinite(torch.as_tensor(values)).reshape(len(values), -1).all(dim=1).numpy()
+def _check_finite(values: np.ndarray | torch.Tensor, table: pa.Table, field: str) -> None:
+    """Loud on NaN/inf in a per-frame array [N, ...] whose row i is `table` row i: names the shard,
+    record offset and frame of the first bad one. Scans a chunk at a time (no [N, D] bool copy)."""
+    values = torch.as_tensor(values)
+    finite = torch.cat([torch.isfinite(chunk).reshape(len(chunk), -1).all(dim=1)
+                        for chunk in values.split(CHUNK_ROWS)]).numpy()
     if not finite.all():
         row = int(np.flatnonzero(~finite)[0])
-        source = table["source_file"][row].as_py() if "source_file" in table.column_names else None
         raise BadInput(NON_FINITE, f"{int((~finite).sum())} frames have non-finite values",
-                       file=source or file, offset=table["record_offset"][row].as_py(),
+                       file=table["source_file"][row].as_py(), offset=table["record_offset"][row].as_py(),
                        frame=table["frame_name"][row].as_py(), field=field)
 
 
@@ -156,10 +158,14 @@ def load_split(cache: str | os.PathLike, split: str, encoders: Sequence[str] = (
     dropped with a warning saying how many. Raises UsageError naming the preprocess command when the
     kinematics or an encoder are absent, BadInput on duplicate frame names or non-finite values.
     """
-    table = read_kinematics(cache, split, columns=_KINEMATICS_COLUMNS).combine_chunks()
-    kinematics_file = str(os.path.join(cache, KINEMATICS_DIR))
+    table = read_kinematics(cache, split, columns=_KINEMATICS_COLUMNS)
     names = table["frame_name"].combine_chunks()
-    _check_unique(names, kinematics_file, "frame_name")
+    _check_unique(names, str(os.path.join(cache, KINEMATICS_DIR)), "frame_name")
+    past, _ = _fixed_lists(table["past_states"], (PAST_STEPS, len(PAST_COLUMNS)))  # [N, 16, 6]
+    future, has_future = _fixed_lists(table["future_xy"], (FUTURE_STEPS, 2))  # [N, 20, 2], [N]
+    _check_finite(past, table, "past_states")
+    _check_finite(future, table, "future_xy")
+    table = table.drop_columns(["past_states", "future_xy"])  # converted: free them before the embeddings
 
     # Join: for each kinematics row, its row in every encoder's embeddings (null where missing).
     keep = np.ones(len(names), dtype=bool)
@@ -178,20 +184,16 @@ def load_split(cache: str | os.PathLike, split: str, encoders: Sequence[str] = (
         rows[encoder] = (positions.fill_null(0).to_numpy(zero_copy_only=False), embeddings)
     if not keep.any():
         raise UsageError(f"no '{split}' frame of {cache} has embeddings of all of {list(rows)}")
-
     kept = np.flatnonzero(keep)
-    table = table.take(pa.array(kept)) if len(kept) < len(keep) else table
-    past, _ = _fixed_lists(table["past_states"], (PAST_STEPS, len(PAST_COLUMNS)))  # [N, 16, 6]
-    future, has_future = _fixed_lists(table["future_xy"], (FUTURE_STEPS, 2))  # [N, 20, 2], [N]
-    _check_finite(past, table, "past_states", kinematics_file)
-    _check_finite(future, table, "future_xy", kinematics_file)
+    if len(kept) < len(keep):
+        table, past, future, has_future = table.take(pa.array(kept)), past[kept], future[kept], has_future[kept]
 
     embeddings = {}
     for encoder, (positions, values) in rows.items():
         selected = positions[kept]
         identity = len(selected) == len(values) and (selected == np.arange(len(values))).all()
         embeddings[encoder] = torch.from_numpy(values if identity else values[selected])  # [N, D] f16
-        _check_finite(embeddings[encoder], table, f"features/{encoder}/embeddings", kinematics_file)
+        _check_finite(embeddings[encoder], table, f"features/{encoder}/embeddings")
 
     # Sequence ids as integer codes into their sorted list, so grouping never depends on file order.
     encoded = pc.dictionary_encode(table["sequence_id"].combine_chunks())
@@ -270,7 +272,7 @@ def _mean_std(values: torch.Tensor, rows: torch.Tensor, width: int) -> tuple[tor
     [N, D] (or an expanded blank view of one) is never copied whole."""
     total = torch.zeros(width, dtype=torch.float64, device=values.device)
     squares = torch.zeros_like(total)
-    for chunk_rows in rows.to(values.device).split(STATISTICS_CHUNK_ROWS):
+    for chunk_rows in rows.to(values.device).split(CHUNK_ROWS):
         chunk = values[chunk_rows].double().reshape(-1, width)
         total += chunk.sum(0)
         squares += (chunk * chunk).sum(0)

@@ -174,7 +174,7 @@ def _weight_spread(model: MTRVP, world_size: int) -> float:
 def _frames_fingerprint(data: SplitData, rows: torch.Tensor) -> str:
     """sha256 of the training frames' names: a resumed run must train on the same frames."""
     names = data.frame_names[rows.cpu().numpy()]
-    return hashlib.sha256("\0".join(names).encode()).hexdigest()
+    return hashlib.sha256("\0".join(names).encode()).hexdigest()[:16]
 
 
 def _check_resumable(saved: dict, current: dict, path: Path) -> None:
@@ -204,6 +204,9 @@ def train(config: TrainConfig) -> dict | None:
         raise UsageError("train needs --cache and --out")
     if config.epochs is not None and config.steps is not None:
         raise UsageError("give --epochs or --steps, not both")
+    for name in ("modes", "epochs", "steps", "batch_size", "eval_every", "log_every"):
+        if getattr(config, name) is not None and getattr(config, name) < 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(config, name)}")
     run_dir = Path(config.out)
     last_path, best_path = checkpoint_path(run_dir, "last"), checkpoint_path(run_dir, "best")
     if config.resume and not last_path.is_file():
