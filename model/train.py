@@ -48,7 +48,7 @@ try:
 except ImportError:  # tensorboard is optional; metrics.jsonl has everything
     SummaryWriter = None
 
-DEFAULT_EPOCHS = 40
+DEFAULT_EPOCHS = 30  # the demo's ~1.2 k training frames: the holdout ADE stops improving by then
 BEST_METRIC = "holdout_ade_5s_top1"  # the best checkpoint is the one lowest in this
 RESUME_FREE_FIELDS = ("resume", "device", "compile")  # may change between a run and its resumption
 MODEL_SIZE_FIELDS = ("d_model", "n_heads", "n_layers", "d_feedforward", "d_intent", "d_decoder",
