@@ -94,6 +94,20 @@ def test_training_drives_the_loss_down_and_beats_constant_velocity(cache, tmp_pa
     assert saved["train_frames"] + saved["holdout_frames"] == len(data)
 
 
+@pytest.mark.parametrize("variant", ["mtrvp", "fusion", "clip_dino"])
+def test_every_variant_trains_and_predicts_on_the_preprocessed_synthetic_cache(synthetic_cache, tmp_path, variant):
+    # The real path end to end: generator -> preprocess (tiny encoders) -> train -> predict on val.
+    # Its 60 training frames are too few to learn from; the toy cache above tests learning.
+    summary = train(config(synthetic_cache, tmp_path / variant, variant=variant, batch_size=16, steps=6,
+                           eval_every=3, log_every=3))
+    assert np.isfinite(summary["best"]["holdout_ade_5s_top1"])
+    run = load_run(tmp_path / variant, "best")
+    val = load_split(synthetic_cache, "val", run.encoders)
+    trajectories, probabilities = run.predict(val)
+    assert trajectories.shape == (len(val), 20, 20, 2) and np.isfinite(trajectories).all()
+    assert run.encoder_metadata.keys() == set(run.encoders) and not run.uses_public_model_pretraining
+
+
 def test_blank_images_replace_the_embeddings_in_training_and_prediction(cache, tmp_path):
     train(config(cache, tmp_path / "blank", blank_images=True, steps=20))
     run = load_run(tmp_path / "blank", "last")
