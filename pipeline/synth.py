@@ -1,0 +1,330 @@
+"""A synthetic WOD-E2E, written in exactly the real format, for tests and the demo.
+
+Why: the real dataset is 1.65 TB and licensed. Everything downstream (reader, preprocessing,
+training, scoring, submission) runs on these files as it would on the real shards: same shard names,
+same protobuf records, same side files, same quirks.
+
+What a sequence contains (see `pipeline.synth_world` and `pipeline.synth_render`):
+- A flat world with a road that runs straight or curves, single- or multi-lane, urban (curbs,
+  sidewalks, buildings) or rural (grass, trees), sometimes meeting a crossing road at a junction with
+  crosswalks, stop lines and a stop sign.
+- One event that makes the ego react: a curve to follow, a turn at the junction, a construction zone
+  or debris to get around, a pedestrian or cyclist crossing, a lead vehicle braking, a queue, a
+  cut-in, a stopped or special vehicle. Oncoming traffic, parked and waiting cars add clutter.
+- The ego, a kinematic bicycle model, follows its route (the route decides the intent: left/right
+  only for a turn at a junction) and reacts: brakes to a stop, swerves, changes lanes, turns.
+- Eight cameras with realistic calibrations, rendered through those calibrations in day, dusk or
+  night light, JPEG encoded.
+
+Why vision matters: at a frame's time the past states show steady driving while the cameras already
+show what comes: the bend 5-40 m ahead, the junction where the intent says turn, the barrier, the
+pedestrian at the curb, the stopped truck. Distances, speeds, road widths and light are varied so
+that only the images tell where and whether the ego must react, so a model that uses the images can
+beat one that does not (tests/pipeline/test_synth.py checks this with a ridge regression).
+
+What a frame holds, as WOD-E2E.md describes the real data: a name `<sequence id>-<frame index>` with
+frame index i at t = i / FRAME_HZ; 16 past states at 4 Hz for (-3.75 s .. 0 s] in the ego frame at
+t = 0 (x forward, y left, origin the middle of the rear axle) with the last position (0, 0) and the
+last velocity/acceleration repeating the one before it; 20 future positions (x, y, z = 0) at
+0.25 .. 5 s, empty on the test split; the intent; on one val frame per sequence three rated
+trajectories (the driven future scored 8-10, a plausible alternative 4-7, an unsafe one 0-3; 21
+points at 0.25 .. 5.25 s, some truncated to 7-20), three placeholders scored -1 on the other val
+frames. Frames of many sequences are shuffled across each split's shards.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from pipeline import e2ed, synth_render, synth_world
+from pipeline.atomic import atomic_file, discard, temporary_path
+from pipeline.errors import UsageError
+from pipeline.frames import Calibration, encode_frame
+from pipeline.shards import split_of
+from pipeline.synth_world import SIM_DT_S, Track, World
+from pipeline.tfrecord import encode_record, read_records, write_records
+
+# The release stamps of the real shard names, e.g. `val_202504211843.tfrecord-00000-of-00093`.
+SHARD_STAMPS = {"training": "202504031202_202504151040", "val": "202504211843",
+                "test": "202504211836-202504220845"}
+RATER_POINTS = e2ed.FUTURE_STEPS + 1  # 0.25 .. 5.25 s; the metric truncates to the first 20
+SHORT_RATER_POINTS = (7, 20)  # range of lengths of the truncated rater trajectories
+SHORT_RATER_SHARE = 0.15
+RATER_SCORES = {"driven": (8.0, 10.0), "alternative": (4.0, 7.0), "unsafe": (0.0, 3.0)}
+_STEPS_PER_STATE = round(1.0 / (e2ed.STATE_HZ * SIM_DT_S))
+_STEPS_PER_FRAME = round(1.0 / (e2ed.FRAME_HZ * SIM_DT_S))
+
+
+@dataclasses.dataclass(frozen=True)
+class SynthConfig:
+    """What to generate. The defaults make the demo's dataset."""
+
+    seed: int = 0  # seeds everything: the same seed and options give byte-identical files
+    training_sequences: int = 120  # sequences in the training split
+    val_sequences: int = 24  # sequences in the val split (one rated frame each)
+    test_sequences: int = 24  # sequences in the test split (futures withheld)
+    frames_per_sequence: int = 12  # frames kept per sequence
+    frame_stride: int = 5  # frame indices kept: 0, stride, 2 * stride, ... (the real data has every index)
+    training_shards: int = 4  # TFRecord shards of the training split
+    val_shards: int = 2  # TFRecord shards of the val split
+    test_shards: int = 2  # TFRecord shards of the test split
+    image_scale: float = 0.25  # camera image size relative to the real one (1.0 = 972x1079 front cameras)
+    jpeg_quality: int = 90  # JPEG quality of the camera images (1-100)
+
+    def sequences(self, split: str) -> int:
+        return {"training": self.training_sequences, "val": self.val_sequences,
+                "test": self.test_sequences}[split]
+
+    def shards(self, split: str) -> int:
+        return {"training": self.training_shards, "val": self.val_shards, "test": self.test_shards}[split]
+
+    @property
+    def frames_span_s(self) -> float:
+        """Time from a sequence's first kept frame to its last."""
+        return (self.frames_per_sequence - 1) * self.frame_stride / e2ed.FRAME_HZ
+
+    def validate(self) -> None:
+        for split in e2ed.SPLITS:
+            if self.sequences(split) < 0:
+                raise UsageError(f"{split} sequences must be >= 0, got {self.sequences(split)}")
+            if self.shards(split) < 1:
+                raise UsageError(f"{split} shards must be >= 1, got {self.shards(split)}")
+        if self.frames_per_sequence < 1 or self.frame_stride < 1:
+            raise UsageError(f"frames per sequence and frame stride must be >= 1, got "
+                             f"{self.frames_per_sequence} and {self.frame_stride}")
+        if not 0.05 <= self.image_scale <= 1.0:
+            raise UsageError(f"image scale must be in [0.05, 1], got {self.image_scale}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise UsageError(f"JPEG quality must be in [1, 100], got {self.jpeg_quality}")
+
+
+@dataclasses.dataclass
+class SynthFrame:
+    """One frame as the generator made it: exactly what `encode_frame` writes and `parse_frame`
+    reads back. Arrays are float32 in the ego frame at the frame's time."""
+
+    name: str
+    intent: int
+    past_states: np.ndarray  # (16, 6) x, y, vx, vy, ax, ay
+    future_states: np.ndarray | None  # (20, 3) x, y, z; None on the test split
+    rater_trajectories: list[np.ndarray]  # (n, 2) each; placeholders are empty (0, 2)
+    rater_scores: list[float]
+    images: dict[int, bytes]  # camera id -> JPEG
+    calibrations: dict[int, Calibration]
+
+    def encode(self) -> bytes:
+        return encode_frame(self.name, self.intent, self.past_states, self.future_states,
+                            self.rater_trajectories, self.rater_scores, self.images, self.calibrations)
+
+
+@dataclasses.dataclass
+class SynthSequence:
+    sequence_id: str
+    scenario: str
+    cluster: str
+    lighting: str
+    frames: list[SynthFrame]
+    world: World
+    track: Track
+
+
+def _ego_frame(track: Track, step: int):
+    """Rotation (2, 2) and origin (2,) taking world points to the ego frame at `step`."""
+    c, s = math.cos(track.yaw[step]), math.sin(track.yaw[step])
+    return np.array([[c, s], [-s, c]]), track.xy[step]
+
+
+def past_states(track: Track, step: int) -> np.ndarray:
+    """(16, 6) float32: x, y, vx, vy, ax, ay at 4 Hz up to `step`, in its ego frame, with the real
+    data's quirk: the last velocity and acceleration repeat the ones before them."""
+    rotation, origin = _ego_frame(track, step)
+    steps = step - _STEPS_PER_STATE * np.arange(e2ed.PAST_STEPS - 1, -1, -1)
+    past = np.concatenate([(track.xy[steps] - origin) @ rotation.T, track.velocity[steps] @ rotation.T,
+                           track.acceleration[steps] @ rotation.T], axis=1)
+    past[-1, :2] = 0.0  # exactly the origin, not a rounding error away from it
+    past[-1, 2:] = past[-2, 2:]
+    return past.astype(np.float32)
+
+
+def future_positions(track: Track, step: int, points: int = e2ed.FUTURE_STEPS, first_step: int = 0) -> np.ndarray:
+    """(points, 2) world positions at 0.25 s, 0.5 s, ... after clock step `step`; `first_step` is the
+    clock step of the track's first row (a rater re-simulation starts at its frame)."""
+    steps = step - first_step + _STEPS_PER_STATE * np.arange(1, points + 1)
+    return track.xy[steps]
+
+
+def _to_ego(points: np.ndarray, frame_track: Track, step: int) -> np.ndarray:
+    rotation, origin = _ego_frame(frame_track, step)
+    return (points - origin) @ rotation.T
+
+
+def _intent(world: World, track: Track, step: int) -> int:
+    """The route's turn until the ego has completed it, straight otherwise."""
+    if world.turn != e2ed.Intent.GO_STRAIGHT and track.s[step] < world.turn_end_s:
+        return int(world.turn)
+    return int(e2ed.Intent.GO_STRAIGHT)
+
+
+def _rater_trajectories(world: World, track: Track, step: int,
+                        rng: np.random.Generator) -> tuple[list[np.ndarray], list[float]]:
+    """Three rated trajectories from the frame at `step`, in shuffled order: the driven future
+    (high), a re-simulation in a different but reasonable style (middling), and one that ignores
+    the event, drives the wrong way at a turn and drifts out of its lane (low)."""
+    style = world.style
+    heading = np.array([math.cos(track.yaw[step]), math.sin(track.yaw[step])])
+    start = (*track.xy[step], track.yaw[step], float(np.linalg.norm(track.velocity[step])),
+             float(track.acceleration[step] @ heading))
+    steps = _STEPS_PER_STATE * RATER_POINTS + 1
+    alternative = dataclasses.replace(
+        style, cruise_speed=style.cruise_speed * rng.uniform(0.7, 0.85),
+        brake_decel=style.brake_decel * rng.uniform(0.6, 0.8), lateral_bias=rng.uniform(-0.6, 0.6))
+    unsafe = dataclasses.replace(style, ignore_events=True, cruise_speed=style.cruise_speed * 1.3 + 2.0,
+                                 lateral_bias=rng.choice([-1.0, 1.0]) * rng.uniform(1.8, 2.8))
+    candidates = {
+        "driven": future_positions(track, step, RATER_POINTS),
+        "alternative": future_positions(synth_world.drive(world, alternative, world.route, step, steps, start),
+                                        step, RATER_POINTS, first_step=step),
+        "unsafe": future_positions(synth_world.drive(world, unsafe, world.wrong_route, step, steps, start),
+                                   step, RATER_POINTS, first_step=step),
+    }
+    trajectories, scores = [], []
+    for kind in rng.permutation(list(candidates)):
+        points = _to_ego(candidates[kind], track, step).astype(np.float32)
+        if rng.random() < SHORT_RATER_SHARE:
+            points = points[:rng.integers(SHORT_RATER_POINTS[0], SHORT_RATER_POINTS[1] + 1)]
+        trajectories.append(points)
+        scores.append(float(np.float32(rng.uniform(*RATER_SCORES[kind]))))
+    return trajectories, scores
+
+
+def _placeholders() -> tuple[list[np.ndarray], list[float]]:
+    return ([np.zeros((0, 2), dtype=np.float32)] * e2ed.RATERS_PER_FRAME,
+            [e2ed.RATER_PLACEHOLDER_SCORE] * e2ed.RATERS_PER_FRAME)
+
+
+def _noise_bank(config: SynthConfig) -> np.ndarray:
+    """The sensor noise every image of a dataset draws its window from (a function of the seed)."""
+    return synth_render.noise_bank(np.random.default_rng([config.seed, len(e2ed.SPLITS)]), config.image_scale)
+
+
+def synthesize_sequence(config: SynthConfig, split: str, index: int,
+                        noise_bank: np.ndarray | None = None) -> SynthSequence:
+    """Sequence `index` of `split`: a function of the seed, split and index only (`noise_bank`, from
+    `_noise_bank(config)`, only saves making it again for every sequence)."""
+    rng = np.random.default_rng([config.seed, e2ed.SPLITS.index(split), index])
+    sequence_id = rng.bytes(8).hex()
+    world = synth_world.build_world(rng, config.frames_span_s)
+    track = synth_world.drive(world, world.style, world.route, 0, len(world.clock))
+    calibrations = synth_render.make_calibrations(rng, config.image_scale)
+    lighting = synth_render.random_lighting(rng)
+    frame_indices = config.frame_stride * np.arange(config.frames_per_sequence)
+    steps = round(synth_world.LEAD_IN_S / SIM_DT_S) + _STEPS_PER_FRAME * frame_indices
+    if noise_bank is None:
+        noise_bank = _noise_bank(config)
+    renderer = synth_render.Renderer(world, calibrations, lighting, track.xy[steps], rng, noise_bank,
+                                     config.jpeg_quality)
+    rated = config.frames_per_sequence // 2  # the one val frame with rater trajectories
+    frames = []
+    for k, (frame_index, step) in enumerate(zip(frame_indices, steps)):
+        future = None
+        if split != "test":
+            future = np.zeros((e2ed.FUTURE_STEPS, 3), dtype=np.float32)
+            future[:, :2] = _to_ego(future_positions(track, step), track, step)
+        raters, scores = [], []
+        if split == "val":
+            raters, scores = _rater_trajectories(world, track, step, rng) if k == rated else _placeholders()
+        pose = (float(track.xy[step, 0]), float(track.xy[step, 1]), float(track.yaw[step]))
+        images = renderer.encode(renderer.render(step, pose))
+        frames.append(SynthFrame(f"{sequence_id}-{frame_index}", _intent(world, track, step),
+                                 past_states(track, step), future, raters, scores, images, calibrations))
+    return SynthSequence(sequence_id, world.scenario, world.cluster, lighting.name, frames, world, track)
+
+
+def shard_path(out_dir: Path, split: str, shard: int, shards: int) -> Path:
+    return out_dir / f"{split}_{SHARD_STAMPS[split]}.tfrecord-{shard:05d}-of-{shards:05d}"
+
+
+def generate(out_dir: str | os.PathLike, config: SynthConfig = SynthConfig(), progress: bool = True) -> dict:
+    """Write the three splits and the two side files into `out_dir` (created; must hold no shards).
+
+    Frames are spooled to one temporary file per shard as they are made, each sequence's frames
+    dealt round-robin over its split's shards from a random first shard, then every shard is
+    shuffled into its final file, so memory holds one shard at a time. Returns a summary: files
+    written, frames, sequences and bytes per split, scenarios, seconds.
+    """
+    config.validate()
+    out_dir = Path(out_dir)
+    if out_dir.exists() and any(split_of(p.name) for p in out_dir.iterdir()):
+        raise UsageError(f"{out_dir} already holds WOD-E2E shards: generate into an empty directory")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    noise_bank = _noise_bank(config)
+    summary = {"out_dir": str(out_dir), "files": [], "frames": {}, "sequences": {}, "shards": {},
+               "bytes": {}, "scenarios": {}}
+    clusters, submission = {}, []
+    spools = {(split, shard): temporary_path(shard_path(out_dir, split, shard, config.shards(split)))
+              for split in e2ed.SPLITS for shard in range(config.shards(split))}
+    total = sum(config.sequences(split) for split in e2ed.SPLITS)
+    try:
+        with tqdm(total=total, desc="synth", unit="seq", disable=not progress) as bar:
+            for split in e2ed.SPLITS:
+                shards = config.shards(split)
+                dealer = np.random.default_rng([config.seed, e2ed.SPLITS.index(split), 1 << 20])
+                files = {shard: open(spools[split, shard], "wb") for shard in range(shards)}
+                try:
+                    for index in range(config.sequences(split)):
+                        sequence = synthesize_sequence(config, split, index, noise_bank)
+                        first = int(dealer.integers(shards))
+                        for k, frame in enumerate(sequence.frames):
+                            files[(first + k) % shards].write(encode_record(frame.encode()))
+                        if split == "val":
+                            clusters[sequence.sequence_id] = {"scenario_cluster": sequence.cluster}
+                        if split == "test":
+                            submission.append(sequence.frames[-1].name)
+                        summary["scenarios"][sequence.scenario] = summary["scenarios"].get(sequence.scenario, 0) + 1
+                        bar.update(1)
+                finally:
+                    for f in files.values():
+                        f.close()
+                summary["sequences"][split] = config.sequences(split)
+                summary["shards"][split] = shards
+                summary["frames"][split] = config.sequences(split) * config.frames_per_sequence
+                summary["bytes"][split] = 0
+                for shard in range(shards):
+                    payloads = [payload for _, payload in read_records(spools[split, shard])]
+                    order = dealer.permutation(len(payloads))
+                    path = shard_path(out_dir, split, shard, shards)
+                    write_records(path, (payloads[i] for i in order))
+                    discard(spools[split, shard])
+                    summary["files"].append(path.name)
+                    summary["bytes"][split] += path.stat().st_size
+    finally:
+        for spool in spools.values():
+            discard(spool)
+    for name, content in ((e2ed.CLUSTER_FILE, clusters), (e2ed.SUBMISSION_FRAMES_FILE, submission)):
+        with atomic_file(out_dir / name) as tmp:
+            tmp.write_text(json.dumps(content, indent=1))
+        summary["files"].append(name)
+    summary["seconds"] = round(time.perf_counter() - started, 2)
+    return summary
+
+
+def format_summary(summary: dict) -> str:
+    """A few lines for the command line: what was written where, per split, and the scenario mix."""
+    megabytes = sum(summary["bytes"].values()) / 1e6
+    lines = [f"synth: {sum(summary['sequences'].values())} sequences, {sum(summary['frames'].values())} frames, "
+             f"{megabytes:.1f} MB in {summary['seconds']:.1f} s -> {summary['out_dir']}"]
+    for split in e2ed.SPLITS:
+        lines.append(f"  {split:<9} {summary['sequences'][split]:5d} sequences {summary['frames'][split]:6d} frames "
+                     f"{summary['shards'][split]:4d} shards {summary['bytes'][split] / 1e6:9.1f} MB")
+    mix = ", ".join(f"{name} {count}" for name, count in sorted(summary["scenarios"].items(), key=lambda kv: -kv[1]))
+    lines.append(f"  scenarios: {mix}")
+    return "\n".join(lines)
