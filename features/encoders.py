@@ -40,9 +40,8 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+import transformers
 from huggingface_hub import try_to_load_from_cache
-from transformers import (AutoImageProcessor, CLIPVisionConfig, CLIPVisionModelWithProjection, Dinov2Config,
-                          Dinov2Model, ViTConfig, ViTModel)
 from transformers.image_utils import PILImageResampling
 from transformers.utils import CONFIG_NAME, IMAGE_PROCESSOR_NAME
 
@@ -71,12 +70,21 @@ _PROVENANCE_KEYS = {"architectures", "dtype", "torch_dtype", "transformers_versi
 class _Architecture:
     """What differs between the three Hugging Face encoders."""
 
-    model_class: type
-    config_class: type
+    # Class names, resolved on use: importing the model code costs seconds that `--help` should not.
+    model_class_name: str
+    config_class_name: str
     embedding: Callable  # model output -> [B, D]
     dimension: Callable  # config -> D
     processor: dict  # preprocessor_config.json as the default checkpoint ships it
     sizes: dict  # "tiny" / "base" -> config arguments of a random checkpoint
+
+    @property
+    def model_class(self) -> type:
+        return getattr(transformers, self.model_class_name)
+
+    @property
+    def config_class(self) -> type:
+        return getattr(transformers, self.config_class_name)
 
 
 _IMAGENET_MEAN, _IMAGENET_STD = [0.485, 0.456, 0.406], [0.229, 0.224, 0.225]
@@ -89,7 +97,7 @@ _BASE = dict(hidden_size=768, num_hidden_layers=12, num_attention_heads=12)
 
 _ARCHITECTURES = {
     "vit": _Architecture(
-        model_class=ViTModel, config_class=ViTConfig,
+        model_class_name="ViTModel", config_class_name="ViTConfig",
         embedding=lambda output: output.pooler_output,
         dimension=lambda config: config.pooler_output_size or config.hidden_size,
         processor={"feature_extractor_type": "ViTFeatureExtractor", "do_resize": True, "size": 384,
@@ -97,7 +105,7 @@ _ARCHITECTURES = {
         sizes={"tiny": dict(_TINY, intermediate_size=64, image_size=384, patch_size=16),
                "base": dict(_BASE, intermediate_size=3072, image_size=384, patch_size=16)}),
     "clip": _Architecture(
-        model_class=CLIPVisionModelWithProjection, config_class=CLIPVisionConfig,
+        model_class_name="CLIPVisionModelWithProjection", config_class_name="CLIPVisionConfig",
         embedding=lambda output: output.image_embeds,
         dimension=lambda config: config.projection_dim,
         processor={"feature_extractor_type": "CLIPFeatureExtractor", "do_resize": True, "size": 224,
@@ -106,7 +114,7 @@ _ARCHITECTURES = {
         sizes={"tiny": dict(_TINY, intermediate_size=64, image_size=224, patch_size=32, projection_dim=32),
                "base": dict(_BASE, intermediate_size=3072, image_size=224, patch_size=32, projection_dim=512)}),
     "dino": _Architecture(
-        model_class=Dinov2Model, config_class=Dinov2Config,
+        model_class_name="Dinov2Model", config_class_name="Dinov2Config",
         embedding=lambda output: output.pooler_output,  # last_hidden_state[:, 0] after the layernorm
         dimension=lambda config: config.hidden_size,
         processor={"image_processor_type": "BitImageProcessor", "do_resize": True, "size": {"shortest_edge": 256},
@@ -328,7 +336,7 @@ def _weights_unavailable(name: str, spec: str, error: OSError) -> UsageError:
         f"random model for tests")
 
 
-def _seed_pooler(model: ViTModel) -> None:
+def _seed_pooler(model: transformers.ViTModel) -> None:
     """Initialise the pooler's dense layer as ViT's own init does, but from a fixed seed."""
     generator = torch.Generator().manual_seed(POOLER_SEED)
     with torch.no_grad():
@@ -349,7 +357,7 @@ def _load_pretrained(name: str, source: str, checkpoint: str, device: torch.devi
     offline = _offline()
     try:
         # Only the processor's settings are read; the PIL backend needs no torchvision.
-        processor = AutoImageProcessor.from_pretrained(source, backend="pil", local_files_only=offline)
+        processor = transformers.AutoImageProcessor.from_pretrained(source, backend="pil", local_files_only=offline)
         model, loading = architecture.model_class.from_pretrained(
             source, local_files_only=offline, output_loading_info=True)
     except OSError as error:
@@ -427,6 +435,7 @@ def load_encoder(name: str, spec: str | None = None, device: str = "cpu",
     grid size. Raises `UsageError` with what to do when the weights are not available."""
     if name not in ENCODERS:
         raise UsageError(f"unknown encoder {name!r}; choose from {', '.join(ENCODERS)}")
+    transformers.utils.logging.disable_progress_bar()  # loading bars would garble the caller's own
     if name == "thumbnail":
         return ThumbnailEncoder(_thumbnail_grid(spec))
     torch_device = torch.device(device)

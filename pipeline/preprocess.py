@@ -24,9 +24,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 from tqdm import tqdm
-from transformers.utils import logging as transformers_logging
 
-from features import encoders as encoder_registry
 from features.images import PANORAMA_SIZE
 from features.kinematics import kinematics_table, table_path, write_kinematics
 from features.store import group_path, write_embeddings
@@ -212,7 +210,9 @@ def preprocess(config: PreprocessConfig, progress: bool = True) -> dict:
         atomic.remove_stale(config.cache)
         encoders = {}
         if "images" in config.stages:
-            transformers_logging.disable_progress_bar()  # one progress bar: ours, over frames
+            # Imported here: torch and transformers take seconds that the kinematics stage never needs.
+            from features import encoders as encoder_registry
+
             backbones = Path(config.cache) / "backbones"
             encoders = {name: encoder_registry.load_encoder(name, config.checkpoints.get(name), device, backbones)
                         for name in config.encoders}
