@@ -1,0 +1,31 @@
+"""Shared fixtures: one small synthetic WOD-E2E and its preprocessed cache, built once per session
+through the real generator and the real preprocess path (the same code a user runs)."""
+
+from __future__ import annotations
+
+import pytest
+
+from pipeline.preprocess import PreprocessConfig, preprocess
+from pipeline.synth import SynthConfig, generate
+
+SMALL_SYNTH = SynthConfig(seed=11, training_sequences=10, val_sequences=6, test_sequences=4,
+                          frames_per_sequence=6, training_shards=2, val_shards=2, test_shards=1,
+                          image_scale=0.15)
+TINY_ENCODERS = {"vit": "tiny", "clip": "tiny", "dino": "tiny"}
+
+
+@pytest.fixture(scope="session")
+def synthetic_data(tmp_path_factory):
+    """A small synthetic WOD-E2E directory (all three splits and the side files)."""
+    out = tmp_path_factory.mktemp("wod_e2e")
+    generate(out, SMALL_SYNTH, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def synthetic_cache(synthetic_data, tmp_path_factory):
+    """The cache of `synthetic_data`: kinematics plus thumbnail and tiny vit, clip, dino embeddings."""
+    cache = tmp_path_factory.mktemp("cache")
+    preprocess(PreprocessConfig(data=synthetic_data, cache=cache, encoders=("vit", "clip", "dino", "thumbnail"),
+                                checkpoints=TINY_ENCODERS, workers=0), progress=False)
+    return cache

@@ -1,0 +1,261 @@
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.dataset as ds
+import pytest
+
+from features.encoders import load_encoder
+from features.images import front_panorama
+from features.kinematics import KINEMATICS_DIR, KINEMATICS_SCHEMA, read_kinematics
+from features.store import read_blank_embedding, read_embeddings, shard_groups
+from pipeline import e2ed, manifest
+from pipeline.errors import BadInput, UsageError
+from pipeline.frames import encode_frame, parse_frame
+from pipeline.preprocess import PreprocessConfig, preprocess
+from pipeline.shards import find_shards, load_clusters, partition
+from pipeline.tfrecord import index_records, read_records, write_records
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _run(data, cache, **overrides):
+    config = dict(data=data, cache=cache, encoders=("thumbnail",), workers=0)
+    config.update(overrides)
+    return preprocess(PreprocessConfig(**config), progress=False)
+
+
+def _copy(data, tmp_path):
+    target = tmp_path / "data"
+    shutil.copytree(data, target)
+    return target
+
+
+def _outputs(cache):
+    """Every output file of a cache with its mtime, to see what a rerun touched."""
+    roots = [Path(cache) / KINEMATICS_DIR, Path(cache) / "features"]
+    return {str(p.relative_to(cache)): p.stat().st_mtime_ns for root in roots for p in root.rglob("*") if p.is_file()}
+
+
+def test_kinematics_match_parse_frame_for_every_record(synthetic_data, synthetic_cache):
+    table = ds.dataset(Path(synthetic_cache) / KINEMATICS_DIR).to_table()
+    assert table.schema.equals(KINEMATICS_SCHEMA)
+    rows = {name: i for i, name in enumerate(table.column("frame_name").to_pylist())}
+    clusters = load_clusters(synthetic_data)
+    count = 0
+    for shard in find_shards(synthetic_data):
+        for offset, payload in read_records(shard.path):
+            frame = parse_frame(payload)
+            row = table.slice(rows[frame.name], 1).to_pylist()[0]
+            assert (row["sequence_id"], row["frame_index"], row["intent"]) == (frame.sequence_id, frame.frame_index,
+                                                                              frame.intent)
+            assert (row["split"], row["source_file"], row["record_offset"]) == (shard.split, shard.name, offset)
+            np.testing.assert_array_equal(np.float32(row["past_states"]), frame.past_states.ravel())
+            if frame.future_states is None:
+                assert row["future_xy"] is None and row["future_z"] is None
+            else:
+                np.testing.assert_array_equal(np.float32(row["future_xy"]), frame.future_states[:, :2].ravel())
+                np.testing.assert_array_equal(np.float32(row["future_z"]), frame.future_states[:, 2])
+            assert row["initial_speed"] == pytest.approx(frame.initial_speed, rel=1e-6)
+            assert len(row["rater_trajectories"]) == len(frame.rater_trajectories)
+            for stored, trajectory in zip(row["rater_trajectories"], frame.rater_trajectories):
+                np.testing.assert_array_equal(np.float32(stored), trajectory.ravel())
+            np.testing.assert_array_equal(np.float32(row["rater_scores"]), frame.rater_scores)
+            assert row["scenario_cluster"] == (clusters.get(frame.sequence_id) if shard.split == "val" else None)
+            count += 1
+    assert count == table.num_rows
+
+
+def test_embeddings_are_the_encoders_outputs_and_blank_is_stored(synthetic_data, synthetic_cache):
+    thumbnail = load_encoder("thumbnail")
+    shard = find_shards(synthetic_data, ("val",))[0]
+    offset, payload = next(read_records(shard.path))
+    frame = parse_frame(payload)
+    names, embeddings = read_embeddings(synthetic_cache, "thumbnail", "val")
+    row = list(names).index(frame.name)
+    expected = thumbnail.encode(front_panorama(frame.images)[None])[0]
+    np.testing.assert_allclose(embeddings[row].astype(np.float32), expected, atol=2e-3)
+    np.testing.assert_array_equal(read_blank_embedding(synthetic_cache, "thumbnail", "val"),
+                                  thumbnail.blank_embedding().astype(np.float16))
+    kinematics_names = set(read_kinematics(synthetic_cache, "val").column("frame_name").to_pylist())
+    for encoder in ("vit", "clip", "dino", "thumbnail"):
+        names, embeddings = read_embeddings(synthetic_cache, encoder, "val")
+        assert set(names) == kinematics_names and embeddings.dtype == np.float16
+        group = shard_groups(synthetic_cache, encoder, "val")[0]
+        assert group.attrs["encoder"] == encoder and group.attrs["pretrained"] is False
+
+
+def test_rerun_does_nothing_and_new_inputs_only_add_work(synthetic_data, tmp_path):
+    data = _copy(synthetic_data, tmp_path)
+    cache = tmp_path / "cache"
+    first = _run(data, cache)
+    assert first["outputs_written"] == 2 * len(find_shards(data))
+    before = _outputs(cache)
+    again = _run(data, cache)
+    assert again["outputs_written"] == 0 and _outputs(cache) == before
+
+    # A new input shard: only its two outputs are made.
+    val = find_shards(data, ("val",))[0].path
+    extra = val.with_name(val.name.replace("-00000-of-", "-00099-of-"))
+    shutil.copy(val, extra)
+    added = _run(data, cache, splits=("val",))
+    assert added["outputs_written"] == 2
+    after = _outputs(cache)
+    assert all(after[k] == v for k, v in before.items())
+
+    # A changed input shard (new mtime): recomputed, nothing else.
+    os.utime(extra, ns=(time.time_ns(), time.time_ns()))
+    assert _run(data, cache, splits=("val",))["outputs_written"] == 2
+
+    # A new encoder adds its arrays only; a changed encoder config recomputes only that encoder.
+    with_vit = _run(data, cache, encoders=("thumbnail", "vit"), checkpoints={"vit": "tiny"})
+    assert with_vit["outputs_written"] == len(find_shards(data))
+    assert set(with_vit["stages"]) == {"images/vit"}
+    regrid = _run(data, cache, encoders=("thumbnail", "vit"), checkpoints={"vit": "tiny", "thumbnail": "8"})
+    assert set(regrid["stages"]) == {"images/thumbnail"}
+    assert read_embeddings(cache, "thumbnail", "training")[1].shape[1] == 8 * 8 * 3
+
+    forced = _run(data, cache, stages=("kinematics",), splits=("test",), force=True)
+    assert forced["outputs_written"] == len(find_shards(data, ("test",)))
+
+
+def test_workers_give_the_same_result_as_inline(synthetic_data, tmp_path):
+    _run(synthetic_data, tmp_path / "inline", splits=("val",))
+    _run(synthetic_data, tmp_path / "pool", splits=("val",), workers=2)
+    for split in ("val",):
+        assert read_kinematics(tmp_path / "inline", split).equals(read_kinematics(tmp_path / "pool", split))
+        a, b = read_embeddings(tmp_path / "inline", "thumbnail", split), read_embeddings(tmp_path / "pool", "thumbnail", split)
+        assert list(a[0]) == list(b[0]) and np.array_equal(a[1], b[1])
+
+
+def _corrupt_record(path: Path, record: int) -> int:
+    offset, length = list(index_records(path))[record]
+    data = bytearray(path.read_bytes())
+    data[offset + 12 + length // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    return offset
+
+
+def test_bad_record_stops_with_one_line_or_is_skipped_and_recorded(synthetic_data, tmp_path):
+    data = _copy(synthetic_data, tmp_path)
+    cache = tmp_path / "cache"
+    shards = find_shards(data)
+    bad = shards[-1].path  # processed last: earlier shards are committed when it fails
+    offset = _corrupt_record(bad, 2)
+    with pytest.raises(BadInput) as caught:
+        _run(data, cache)
+    assert (caught.value.file, caught.value.record, caught.value.offset) == (str(bad), 2, offset)
+    assert "data CRC mismatch" in str(caught.value)
+    committed = manifest.entries(cache)
+    assert {e["input"]["name"] for e in committed} == {s.name for s in shards[:-1]}
+    for entry in committed:
+        assert (Path(cache) / entry["output"]).exists()
+
+    summary = _run(data, cache, on_error="skip")
+    assert summary["stages"]["kinematics"]["skipped"] == {"corrupt record": 1}
+    entry = manifest.read_entry(cache, "kinematics", bad.name)
+    assert [(s["record"], s["offset"], s["reason"]) for s in entry["skipped"]] == [(2, offset, "corrupt record")]
+    assert entry["rows"] == len(list(index_records(bad))) - 1
+
+
+def _custom_shard(tmp_path, frames):
+    data = tmp_path / "custom"
+    data.mkdir()
+    write_records(data / "val_202504211843.tfrecord-00000-of-00001", frames)
+    return data
+
+
+def test_undecodable_jpeg_and_bad_states_are_skipped_by_the_right_stages(synthetic_data, tmp_path):
+    shard = find_shards(synthetic_data, ("val",))[0].path
+    payloads = [p for _, p in read_records(shard)][:3]
+    good = parse_frame(payloads[0])
+    images = {c: bytes(v) for c, v in good.images.items()}
+    images[e2ed.CameraName.FRONT] = b"\xff\xd8 not a jpeg"
+    common = dict(intent=good.intent, future_states=good.future_states, rater_trajectories=[], rater_scores=[],
+                  calibrations=good.calibrations)
+    broken_jpeg = encode_frame(name="feed-1", past_states=good.past_states, images=images, **common)
+    short_past = encode_frame(name="feed-2", past_states=good.past_states[:10],
+                              images={c: bytes(v) for c, v in good.images.items()}, **common)
+    data = _custom_shard(tmp_path, [payloads[1], broken_jpeg, short_past, payloads[2]])
+    with pytest.raises(BadInput, match="record 1, byte .*, frame feed-1, field images\\[FRONT\\]"):
+        _run(data, tmp_path / "fail")
+    summary = _run(data, tmp_path / "cache", on_error="skip")
+    assert summary["stages"]["kinematics"]["skipped"] == {"bad frame": 1}
+    assert summary["stages"]["images/thumbnail"]["skipped"] == {"bad image": 1, "bad frame": 1}
+    kinematics = read_kinematics(tmp_path / "cache", "val").column("frame_name").to_pylist()
+    assert "feed-1" in kinematics and "feed-2" not in kinematics and len(kinematics) == 3
+    names, _ = read_embeddings(tmp_path / "cache", "thumbnail", "val")
+    assert "feed-1" not in names and len(names) == 2
+
+
+def test_truncated_shard_keeps_the_records_before_the_cut(synthetic_data, tmp_path):
+    data = _copy(synthetic_data, tmp_path)
+    shard = find_shards(data, ("test",))[0].path
+    records = list(index_records(shard))
+    shard.write_bytes(shard.read_bytes()[:records[-1][0] + 20])
+    with pytest.raises(BadInput, match="truncated"):
+        _run(data, tmp_path / "fail", splits=("test",))
+    summary = _run(data, tmp_path / "cache", splits=("test",), on_error="skip")
+    assert summary["stages"]["kinematics"]["rows"] == len(records) - 1
+    assert summary["stages"]["kinematics"]["skipped"] == {"corrupt record": 1}
+
+
+def test_a_second_run_on_the_same_cache_stops_at_once(synthetic_data, tmp_path):
+    cache = tmp_path / "cache"
+    with manifest.cache_lock(cache):
+        with pytest.raises(UsageError, match=f"cache {cache} is in use by another preprocess run \\(pid {os.getpid()}"):
+            _run(synthetic_data, cache)
+    # Tasks of one array job share the cache; a whole run or the same task twice does not.
+    with manifest.cache_lock(cache, (0, 2)):
+        with manifest.cache_lock(cache, (1, 2)):
+            with pytest.raises(UsageError, match="in use"):
+                with manifest.cache_lock(cache, (1, 2)):
+                    pass
+        with pytest.raises(UsageError, match="in use"):
+            _run(synthetic_data, cache)
+    assert _run(synthetic_data, cache, splits=("test",))["outputs_written"] > 0
+
+
+def test_array_job_tasks_split_the_shards_and_torchrun_ranks_split_further(synthetic_data, tmp_path, monkeypatch):
+    shards = find_shards(synthetic_data)
+    parts = [partition(shards, i, 3) for i in range(3)]
+    assert sorted(s.name for part in parts for s in part) == sorted(s.name for s in shards)
+    assert not set(parts[0]) & set(parts[1])
+    summary = _run(synthetic_data, tmp_path / "cache", shard_index=1, num_shards=3, stages=("kinematics",))
+    assert summary["outputs_written"] == len(parts[1])
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("RANK", "1")
+    summary = _run(synthetic_data, tmp_path / "ranked", shard_index=0, num_shards=2, stages=("kinematics",))
+    assert summary["part"] == (1, 4) and summary["outputs_written"] == len(partition(shards, 1, 4))
+    with pytest.raises(UsageError, match="--shard-index"):
+        _run(synthetic_data, tmp_path / "bad", shard_index=3, num_shards=3)
+
+
+def test_killed_run_resumes_to_the_same_result(synthetic_data, tmp_path):
+    reference = tmp_path / "reference"
+    _run(synthetic_data, reference, encoders=("thumbnail", "vit"), checkpoints={"vit": "tiny"})
+    cache = tmp_path / "killed"
+    command = [sys.executable, str(ROOT / "cli.py"), "preprocess", "--data", str(synthetic_data), "--cache",
+               str(cache), "--encoders", "thumbnail,vit", "--vit", "tiny", "--workers", "1", "--quiet"]
+    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not list((cache / "manifest").glob("*/*.json")) and time.time() < deadline and process.poll() is None:
+        time.sleep(0.05)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    done = len(list((cache / "manifest").glob("*/*.json")))
+    total = 3 * len(find_shards(synthetic_data))
+    assert 0 < done < total, "the run was not killed midway; the test proves nothing"
+    resumed = _run(synthetic_data, cache, encoders=("thumbnail", "vit"), checkpoints={"vit": "tiny"})
+    assert resumed["outputs_written"] == total - done
+    for split in e2ed.SPLITS:
+        assert read_kinematics(cache, split).equals(read_kinematics(reference, split))
+        for encoder in ("thumbnail", "vit"):
+            a, b = read_embeddings(cache, encoder, split), read_embeddings(reference, encoder, split)
+            assert list(a[0]) == list(b[0]) and np.array_equal(a[1], b[1])
+    assert not list(cache.rglob("*.tmp-*")), "the killed run's temporaries were not cleaned up"
