@@ -1,0 +1,134 @@
+"""`report.html`: one self-contained page (figures embedded as PNG data) that reads offline.
+
+Tables of the model against the kinematic baselines and against its blank-image self, RFS per
+cluster, the training curves, and for a sample of frames (rated ones first, worst RFS first) a
+bird's-eye view with the rater trust regions and the three front cameras with the trajectories
+projected through the frame's own calibration. Camera images are read back from the source shard
+at the record offset the kinematics table stores.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+from pathlib import Path
+
+import numpy as np
+
+from model import metrics, plots
+from model.evaluate import ScoringTargets
+from pipeline import manifest
+from pipeline.e2ed import RATERS_PER_FRAME
+from pipeline.atomic import atomic_file
+from pipeline.errors import BadInput
+from pipeline.frames import parse_frame
+from pipeline.tfrecord import read_record_at
+
+TABLE_KEYS = ("ade_3s_top1", "ade_5s_top1", "ade_3s_top5", "ade_5s_top5", "ade_3s_top10", "ade_5s_top10",
+              "ade_3s_rater", "ade_5s_rater", "rfs", "rfs_frame_mean", "rfs_all_modes", "trust_region_rate")
+SAMPLE_FRAMES = 6
+
+_STYLE = """
+body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1200px; color: #222; }
+table { border-collapse: collapse; margin: 1em 0; font-size: 0.9em; }
+th, td { border: 1px solid #ccc; padding: 0.3em 0.6em; text-align: right; }
+th:first-child, td:first-child { text-align: left; }
+.note { background: #fff6d5; border: 1px solid #e6d38a; padding: 0.6em 1em; }
+img { max-width: 100%; }
+"""
+
+
+def image_html(png: bytes, alt: str) -> str:
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(png).decode()}">'
+
+
+def metrics_table(rows: dict[str, dict], keys: tuple[str, ...] = TABLE_KEYS) -> str:
+    """An HTML table: one row per named metric set, one column per key present in any of them."""
+    keys = [k for k in keys if any(k in r for r in rows.values())]
+    head = "".join(f"<th>{html.escape(k)}</th>" for k in keys)
+    body = []
+    for label, result in rows.items():
+        cells = "".join(f"<td>{result[k]:.3f}</td>" if k in result else "<td>-</td>" for k in keys)
+        body.append(f"<tr><td>{html.escape(label)}</td>{cells}</tr>")
+    return f"<table><tr><th></th>{head}</tr>{''.join(body)}</table>"
+
+
+def _sample(scores: np.ndarray | None, rated: np.ndarray, ade: np.ndarray, count: int) -> list[int]:
+    """Rated frames first, worst RFS first, then the unrated ones with the largest ADE."""
+    rated_index = np.flatnonzero(rated)
+    first = rated_index[np.argsort(scores, kind="stable")] if scores is not None else rated_index
+    rest = np.flatnonzero(~rated)
+    rest = rest[np.argsort(-np.nan_to_num(ade[rest], nan=-1.0), kind="stable")]
+    return [int(i) for i in np.concatenate([first, rest])[:count]]
+
+
+def frame_figures(cache: str | Path, targets: ScoringTargets, trajectories: np.ndarray,
+                  probabilities: np.ndarray, count: int = SAMPLE_FRAMES) -> str:
+    """HTML of the per-frame views of predictions [N, K, 20, 2] / [N, K] aligned with `targets`."""
+    rated = metrics.rated_frames(targets.rater_scores)
+    feedback = None
+    if rated.any():
+        index = np.flatnonzero(rated)
+        top1 = trajectories[index, np.argmax(probabilities[index], axis=1)][:, None]
+        feedback = metrics.rater_feedback(top1, np.ones((len(index), 1)),
+                                          [targets.rater_trajectories[i] for i in index],
+                                          [targets.rater_scores[i] for i in index], targets.initial_speed[index])
+    top1_all = trajectories[np.arange(len(trajectories)), np.argmax(probabilities, axis=1)]
+    ade = np.where(targets.has_future, metrics.average_displacement_error(
+        top1_all, np.nan_to_num(targets.future), trajectories.shape[2]), np.nan)
+    parts = []
+    rated_position = {int(i): k for k, i in enumerate(np.flatnonzero(rated))}
+    for i in _sample(None if feedback is None else feedback.score, rated, ade, count):
+        name = targets.frame_names[i]
+        future = targets.future[i] if targets.has_future[i] else None
+        if i in rated_position:
+            k = rated_position[i]
+            shown = min(len(targets.rater_scores[i]), RATERS_PER_FRAME)  # padding repeats the last
+            title = f"{name}: RFS {feedback.score[k]:.2f} ({targets.cluster[i]})"
+            geometry = (feedback.raters[k, :shown], feedback.rater_scores[k, :shown], feedback.centers[k, :shown],
+                        feedback.lng_angles[k, :shown], feedback.lng_thresholds[k], feedback.lat_thresholds[k])
+        else:
+            title = f"{name}: ADE@5s {ade[i]:.2f} m" if future is not None else name
+            geometry = (np.zeros((0, 20, 2)), np.zeros(0), np.zeros((0, 2, 2)), np.zeros((0, 2)),
+                        np.zeros(2), np.zeros(2))
+        bev = plots.birds_eye(trajectories[i], probabilities[i], future, *geometry, title=title)
+        parts.append(f"<h3>{html.escape(name)}</h3>{image_html(bev, 'birds-eye view')}")
+        parts.append(_camera_view(cache, targets.source_file[i], int(targets.record_offset[i]), top1_all[i],
+                                  future, title))
+    return "\n".join(parts)
+
+
+def _camera_view(cache, source_file: str, offset: int, predicted_xy: np.ndarray,
+                 logged_xy: np.ndarray | None, title: str) -> str:
+    path = manifest.input_path(cache, source_file)
+    if path is None or not path.is_file():
+        return f"<p>Camera images unavailable: the source shard {html.escape(source_file)} is not where " \
+               f"preprocessing read it ({html.escape(str(path))}).</p>"
+    try:
+        frame = parse_frame(read_record_at(path, offset))
+    except BadInput as error:
+        return f"<p>Camera images unavailable: {html.escape(str(error))}</p>"
+    # Predictions are (x, y); they are drawn at the height of the logged future where there is one
+    # (the road under the car), else at z = 0.
+    heights = frame.future_states[:, 2] if frame.future_states is not None else np.zeros(len(predicted_xy))
+    predicted = np.column_stack([predicted_xy, heights])
+    logged = None if logged_xy is None else frame.future_states
+    png = plots.front_cameras(frame.images, frame.calibrations, predicted, logged, title)
+    return image_html(png, "front cameras")
+
+
+def write_report(path: str | Path, title: str, notes: list[str], sections: list[tuple[str, str]]) -> Path:
+    """Assemble and write (atomically) a report from (heading, HTML body) sections."""
+    note_html = "".join(f'<p class="note">{html.escape(n)}</p>' for n in notes)
+    body = "".join(f"<h2>{html.escape(heading)}</h2>\n{content}\n" for heading, content in sections)
+    page = (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+            f"<style>{_STYLE}</style></head><body><h1>{html.escape(title)}</h1>{note_html}{body}</body></html>")
+    with atomic_file(path) as tmp:
+        Path(tmp).write_text(page)
+    return Path(path)
+
+
+def read_training_log(run_dir: str | Path) -> list[dict]:
+    path = Path(run_dir) / "metrics.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []

@@ -1,0 +1,106 @@
+import json
+import re
+
+import numpy as np
+import pytest
+
+from features.dataset import load_split
+from features.kinematics import read_kinematics
+from model import score, submit
+from model.evaluate import ScoringTargets, metric_set
+from model.predict import load_run
+from model.submission import SubmissionInfo, read_submission, write_submission
+from model.train import TrainConfig, train
+from pipeline.errors import UsageError
+from pipeline.shards import load_submission_frames
+
+METRIC_KEYS = {"n_frames", "n_rated_frames", "ade_3s_top1", "ade_5s_top1", "ade_3s_top5", "ade_5s_top5",
+               "ade_3s_top10", "ade_5s_top10", "ade_3s_rater", "ade_5s_rater", "rfs", "rfs_frame_mean",
+               "rfs_all_modes", "rfs_by_cluster", "trust_region_rate", "by_intent"}
+
+
+@pytest.fixture(scope="module")
+def run_dir(synthetic_cache, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    train(TrainConfig(cache=str(synthetic_cache), out=str(out), size="compact", d_model=32, n_layers=1,
+                      d_feedforward=64, d_decoder=32, d_intent=16, modes=6, steps=30, batch_size=16,
+                      warmup_steps=5, eval_every=15, device="cpu"))
+    return out
+
+
+@pytest.fixture(scope="module")
+def scored(synthetic_cache, run_dir):
+    return score.score(score.ScoreConfig(cache=synthetic_cache, run=run_dir, split="val"))
+
+
+def test_metrics_file_has_every_key_for_model_blank_images_and_baselines(scored, run_dir):
+    written = json.loads((run_dir / "score-val" / score.METRICS_FILE).read_text())
+    assert written == json.loads(json.dumps(scored))
+    assert METRIC_KEYS <= set(written)
+    assert METRIC_KEYS <= set(written["blank_images"])
+    assert set(written["baselines"]) == {"constant_velocity", "constant_acceleration", "ctrv", "ctra"}
+    for baseline in written["baselines"].values():
+        assert METRIC_KEYS <= set(baseline)
+    assert written["n_rated_frames"] == 6  # one rated frame per val sequence
+    assert sum(c["n"] for c in written["rfs_by_cluster"].values()) == written["n_rated_frames"]
+    assert written["rfs"] == pytest.approx(np.mean([c["rfs"] for c in written["rfs_by_cluster"].values()]))
+    assert 0 <= written["rfs"] <= 10 and 0 <= written["trust_region_rate"] <= 1
+
+
+def test_saved_predictions_rescore_to_the_same_metrics(scored, synthetic_cache, run_dir):
+    names, trajectories, probabilities = score.load_predictions(run_dir / "score-val" / score.PREDICTIONS_FILE)
+    targets = ScoringTargets.from_kinematics(read_kinematics(synthetic_cache, "val")).select(names)
+    again = metric_set(trajectories, probabilities, targets)
+    assert again == {k: v for k, v in scored.items() if k in again}
+    assert trajectories.shape[1:] == (6, 20, 2)
+
+
+def test_report_is_self_contained_with_tables_and_figures(scored, run_dir):
+    page = (run_dir / "score-val" / score.REPORT_FILE).read_text()
+    assert "<table>" in page and "baseline: constant_velocity" in page and "model, blank images" in page
+    figures = re.findall(r'<img alt="([^"]+)" src="data:image/png;base64,', page)
+    assert "RFS by cluster" in figures and "training curves" in figures
+    assert figures.count("front cameras") >= 1 and figures.count("birds-eye view") >= 1
+    assert "not pretrained" in page
+    assert not re.search(r'src="(?!data:)', page), "the report must not link external files"
+
+
+def test_a_split_without_labels_gets_the_ade_keys_only_and_says_why(synthetic_cache, run_dir, tmp_path):
+    result = score.score(score.ScoreConfig(cache=synthetic_cache, run=run_dir, split="test", out=tmp_path,
+                                           report=False))
+    assert "rfs" not in result and "ade_5s_top1" not in result
+    assert "rfs_unavailable" in result and "ade_unavailable" in result
+
+
+def test_submission_round_trip_on_the_test_split(synthetic_data, synthetic_cache, run_dir, tmp_path):
+    out = tmp_path / "MTRVP.tar.gz"
+    summary = submit.submit(submit.SubmitConfig(cache=synthetic_cache, run=run_dir, out=out,
+                                                method_name="m", account="a@b.c", authors=("A",)))
+    expected = load_submission_frames(synthetic_data)
+    names, trajectories, messages = read_submission(out)
+    assert sorted(names) == sorted(expected) and summary["missing"] == []
+    assert messages[0].uses_public_model_pretraining is False  # tiny random encoders
+    run = load_run(run_dir)
+    assert messages[0].num_model_parameters.endswith("K") and run.num_parameters > 0
+    data = load_split(synthetic_cache, "test", run.encoders)
+    predicted, probabilities = run.predict(data)
+    row = list(data.frame_names).index(names[0])
+    np.testing.assert_allclose(trajectories[0], predicted[row, np.argmax(probabilities[row])], atol=1e-6)
+
+
+def test_a_submission_file_is_scored_like_the_model(synthetic_cache, run_dir, scored, tmp_path):
+    names, trajectories, probabilities = score.load_predictions(run_dir / "score-val" / score.PREDICTIONS_FILE)
+    top1 = trajectories[np.arange(len(names)), np.argmax(probabilities, axis=1)]
+    path = tmp_path / "val.tar.gz"
+    write_submission(path, list(names), top1, SubmissionInfo("a@b.c", "m", "1K", False))
+    result = score.score_submission(synthetic_cache, path, "val")
+    for key in ("ade_3s_top1", "ade_5s_top1", "ade_5s_rater", "rfs", "rfs_frame_mean", "trust_region_rate"):
+        assert result[key] == pytest.approx(scored[key], abs=1e-5)
+    assert result["n_split_frames_not_submitted"] == 0
+
+
+def test_scoring_a_frame_that_is_not_in_the_split_is_refused(synthetic_cache, tmp_path):
+    path = tmp_path / "stranger.tar.gz"
+    write_submission(path, ["nope-1"], np.zeros((1, 20, 2)), SubmissionInfo("a@b.c", "m", "1K", False))
+    with pytest.raises(UsageError, match="not in this split"):
+        score.score_submission(synthetic_cache, path, "val")
