@@ -59,6 +59,7 @@ RATER_POINTS = e2ed.FUTURE_STEPS + 1  # 0.25 .. 5.25 s; the metric truncates to 
 SHORT_RATER_POINTS = (7, 20)  # range of lengths of the truncated rater trajectories
 SHORT_RATER_SHARE = 0.15
 RATER_SCORES = {"driven": (8.0, 10.0), "alternative": (4.0, 7.0), "unsafe": (0.0, 3.0)}
+SEQUENCES_PER_VEHICLE = 4  # consecutive sequences of a split are logged by one vehicle (one calibration)
 _STEPS_PER_STATE = round(1.0 / (e2ed.STATE_HZ * SIM_DT_S))
 _STEPS_PER_FRAME = round(1.0 / (e2ed.FRAME_HZ * SIM_DT_S))
 
@@ -210,26 +211,39 @@ def _placeholders() -> tuple[list[np.ndarray], list[float]]:
             [e2ed.RATER_PLACEHOLDER_SCORE] * e2ed.RATERS_PER_FRAME)
 
 
-def _noise_bank(config: SynthConfig) -> np.ndarray:
-    """The sensor noise every image of a dataset draws its window from (a function of the seed)."""
-    return synth_render.noise_bank(np.random.default_rng([config.seed, len(e2ed.SPLITS)]), config.image_scale)
+class Resources:
+    """What many sequences of a dataset share: the sensor-noise bank every image draws its window
+    from, and the vehicle (calibrations and pixel rays) of the sequences being made. Both are
+    functions of the config, so a sequence comes out the same with or without a shared Resources."""
+
+    def __init__(self, config: SynthConfig):
+        self.config = config
+        self.noise_bank = synth_render.noise_bank(np.random.default_rng([config.seed, len(e2ed.SPLITS)]),
+                                                  config.image_scale)
+        self._vehicle_key, self._vehicle = None, None
+
+    def vehicle(self, split: str, index: int) -> synth_render.Vehicle:
+        key = (split, index // SEQUENCES_PER_VEHICLE)
+        if key != self._vehicle_key:
+            rng = np.random.default_rng([self.config.seed, e2ed.SPLITS.index(split), len(e2ed.SPLITS), key[1]])
+            self._vehicle_key, self._vehicle = key, synth_render.make_vehicle(rng, self.config.image_scale)
+        return self._vehicle
 
 
 def synthesize_sequence(config: SynthConfig, split: str, index: int,
-                        noise_bank: np.ndarray | None = None) -> SynthSequence:
-    """Sequence `index` of `split`: a function of the seed, split and index only (`noise_bank`, from
-    `_noise_bank(config)`, only saves making it again for every sequence)."""
+                        resources: Resources | None = None) -> SynthSequence:
+    """Sequence `index` of `split`: a function of the seed, split and index only (`resources` only
+    saves recomputing what consecutive sequences share)."""
+    resources = resources or Resources(config)
     rng = np.random.default_rng([config.seed, e2ed.SPLITS.index(split), index])
     sequence_id = rng.bytes(8).hex()
     world = synth_world.build_world(rng, config.frames_span_s)
     track = synth_world.drive(world, world.style, world.route, 0, len(world.clock))
-    calibrations = synth_render.make_calibrations(rng, config.image_scale)
+    vehicle = resources.vehicle(split, index)
     lighting = synth_render.random_lighting(rng)
     frame_indices = config.frame_stride * np.arange(config.frames_per_sequence)
     steps = round(synth_world.LEAD_IN_S / SIM_DT_S) + _STEPS_PER_FRAME * frame_indices
-    if noise_bank is None:
-        noise_bank = _noise_bank(config)
-    renderer = synth_render.Renderer(world, calibrations, lighting, track.xy[steps], rng, noise_bank,
+    renderer = synth_render.Renderer(world, vehicle, lighting, track.xy[steps], rng, resources.noise_bank,
                                      config.jpeg_quality)
     rated = config.frames_per_sequence // 2  # the one val frame with rater trajectories
     frames = []
@@ -244,7 +258,7 @@ def synthesize_sequence(config: SynthConfig, split: str, index: int,
         pose = (float(track.xy[step, 0]), float(track.xy[step, 1]), float(track.yaw[step]))
         images = renderer.encode(renderer.render(step, pose))
         frames.append(SynthFrame(f"{sequence_id}-{frame_index}", _intent(world, track, step),
-                                 past_states(track, step), future, raters, scores, images, calibrations))
+                                 past_states(track, step), future, raters, scores, images, vehicle.calibrations))
     return SynthSequence(sequence_id, world.scenario, world.cluster, lighting.name, frames, world, track)
 
 
@@ -266,7 +280,7 @@ def generate(out_dir: str | os.PathLike, config: SynthConfig = SynthConfig(), pr
         raise UsageError(f"{out_dir} already holds WOD-E2E shards: generate into an empty directory")
     out_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    noise_bank = _noise_bank(config)
+    resources = Resources(config)
     summary = {"out_dir": str(out_dir), "files": [], "frames": {}, "sequences": {}, "shards": {},
                "bytes": {}, "scenarios": {}}
     clusters, submission = {}, []
@@ -281,7 +295,7 @@ def generate(out_dir: str | os.PathLike, config: SynthConfig = SynthConfig(), pr
                 files = {shard: open(spools[split, shard], "wb") for shard in range(shards)}
                 try:
                     for index in range(config.sequences(split)):
-                        sequence = synthesize_sequence(config, split, index, noise_bank)
+                        sequence = synthesize_sequence(config, split, index, resources)
                         first = int(dealer.integers(shards))
                         for k, frame in enumerate(sequence.frames):
                             files[(first + k) % shards].write(encode_record(frame.encode()))

@@ -5,10 +5,11 @@ times a scale, with plausible focal lengths, mild lens distortion and a little p
 Images are rendered through exactly those calibrations with `pipeline.camera`:
 
 - Ground: the world's ground (grass, asphalt, sidewalks, lane markings, crosswalks, stop lines) is
-  drawn once per sequence into a top-down texture (`TEXEL_M` per texel). Each camera pixel's ray
-  (`pixel_rays`, which undistorts) is intersected with the ground plane once per sequence, in the
-  vehicle frame; a frame then only moves those hit points by the ego pose and samples the texture
-  with `cv2.remap`. Rays above the horizon see sky; distance fades the ground into haze.
+  drawn once per sequence into a top-down texture (`TEXEL_M` per texel, coarser at small image
+  scales). Each camera pixel's ray (`pixel_rays`, which undistorts) is intersected with the ground
+  plane once per vehicle, in the vehicle frame; a frame then only moves those hit points by the ego
+  pose and samples the texture with `cv2.remap`. Rays above the horizon see sky; distance fades the
+  ground into haze.
 - Boxes (vehicles, people, cones, barriers, debris, buildings, trees, signs): their faces are
   clipped to the camera's view, projected with `project_to_image`, and painted far to near.
 - Light: day, dusk or night tints the sky, scales sun and ambient light, and at night leaves mostly
@@ -30,7 +31,9 @@ from pipeline.frames import Calibration
 from pipeline.synth_world import (LIGHT_BRAKE, LIGHT_FLASH, LIGHT_HEAD, PATH_DS_M, SIDEWALK_M, BoxSet,
                                   Road, World)
 
-TEXEL_M = 0.1  # ground texture resolution
+TEXEL_M = 0.1  # ground texture resolution at image scales from FULL_TEXEL_SCALE up
+FULL_TEXEL_SCALE = 0.25  # below this image scale the texture coarsens with the pixels
+MAX_TEXEL_M = 0.4
 VIEW_RANGE_M = 110.0  # texture margin around the ego's positions, and how far boxes are drawn
 SHOULDER_M = 1.0
 DASH_M, DASH_PERIOD_M = 3.0, 12.0  # lane divider dashes (10 ft every 40 ft)
@@ -71,6 +74,19 @@ def _rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
     return rz @ ry @ rx
 
 
+@dataclasses.dataclass
+class Vehicle:
+    """One car of the fleet: its eight calibrations and their precomputed pixel rays."""
+
+    calibrations: dict[int, Calibration]
+    cameras: dict[int, "CameraGeometry"]
+
+
+def make_vehicle(rng: np.random.Generator, scale: float) -> Vehicle:
+    calibrations = make_calibrations(rng, scale)
+    return Vehicle(calibrations, {name: CameraGeometry(c) for name, c in calibrations.items()})
+
+
 def make_calibrations(rng: np.random.Generator, scale: float) -> dict[int, Calibration]:
     """The eight cameras of one vehicle: real sizes times `scale`, mounts jittered per vehicle."""
     calibrations = {}
@@ -107,8 +123,9 @@ class Lighting:
 
 
 def random_lighting(rng: np.random.Generator) -> Lighting:
-    """Day (70 %), dusk (20 %) or night (10 %)."""
-    kind = rng.choice(["day", "dusk", "night"], p=[0.7, 0.2, 0.1])
+    """Day (82 %), dusk (12 %) or night (6 %): enough of each to matter, few enough that the light
+    does not dominate what a low-resolution view of the scene varies with."""
+    kind = rng.choice(["day", "dusk", "night"], p=[0.82, 0.12, 0.06])
     azimuth = rng.uniform(0, 2 * math.pi)
     elevation = math.radians(rng.uniform(25, 65) if kind == "day" else rng.uniform(3, 12))
     sun = np.array([math.cos(azimuth) * math.cos(elevation), math.sin(azimuth) * math.cos(elevation),
@@ -118,8 +135,8 @@ def random_lighting(rng: np.random.Generator) -> Lighting:
         return Lighting("day", np.array([205, 150, 95]) * jitter, np.array([235, 220, 205]) * jitter,
                         np.full(3, rng.uniform(0.95, 1.2)), 0.55, sun, rng.uniform(400, 900), 0.0, 2.2)
     if kind == "dusk":
-        return Lighting("dusk", np.array([120, 75, 65]) * jitter, np.array([120, 160, 230]) * jitter,
-                        np.array([0.45, 0.6, 0.8]) * rng.uniform(0.8, 1.1), 0.45, sun,
+        return Lighting("dusk", np.array([150, 110, 95]) * jitter, np.array([150, 175, 215]) * jitter,
+                        np.array([0.55, 0.65, 0.8]) * rng.uniform(0.85, 1.05), 0.5, sun,
                         rng.uniform(300, 600), 0.35, 3.5)
     return Lighting("night", np.array([28, 16, 10]) * jitter, np.array([45, 40, 38]) * jitter,
                     np.full(3, rng.uniform(0.08, 0.16)), 1.0, sun, rng.uniform(200, 400), 1.0, 5.0)
@@ -142,14 +159,14 @@ def headlight_gain(points: np.ndarray, strength: float) -> np.ndarray:
 
 class GroundTexture:
     """The world's ground drawn top-down over the area the cameras can see: `image` (H, W, 3) BGR
-    albedo; texel (col, row) covers world (x0 + col * TEXEL_M, y0 + row * TEXEL_M)."""
+    albedo; texel (col, row) covers world (x0 + col * texel_m, y0 + row * texel_m)."""
 
     SHIFT = 3  # fixed-point bits for sub-texel drawing precision
 
-    def __init__(self, world: World, ego_xy: np.ndarray, rng: np.random.Generator):
+    def __init__(self, world: World, ego_xy: np.ndarray, rng: np.random.Generator, texel_m: float):
         low, high = ego_xy.min(axis=0) - VIEW_RANGE_M, ego_xy.max(axis=0) + VIEW_RANGE_M
-        self.x0, self.y0 = float(low[0]), float(low[1])
-        width, height = (int(math.ceil(v / TEXEL_M)) for v in high - low)
+        self.x0, self.y0, self.texel_m = float(low[0]), float(low[1]), texel_m
+        width, height = (int(math.ceil(v / texel_m)) for v in high - low)
         rural = not any(road.urban for road in world.roads)
         self.background = np.array([55, 120, 80]) * rng.uniform(0.92, 1.05, 3) if rural or rng.random() < 0.6 \
             else np.array([70, 105, 110]) * rng.uniform(0.92, 1.05, 3)
@@ -182,7 +199,7 @@ class GroundTexture:
 
     def texel(self, xy: np.ndarray) -> np.ndarray:
         """Fixed-point texel coordinates (N, 2) int32 of world points, for cv2 drawing."""
-        scale = (1 << self.SHIFT) / TEXEL_M
+        scale = (1 << self.SHIFT) / self.texel_m
         return np.round((np.asarray(xy) - (self.x0, self.y0)) * scale).astype(np.int32)
 
     def _band(self, road: Road, right: float, left: float, colour, s_from: float = 0.0,
@@ -205,7 +222,7 @@ class GroundTexture:
         points = self.texel(line.offset(lateral))
         breaks = np.flatnonzero(np.diff(keep.astype(np.int8))) + 1
         runs = [run for run in np.split(np.arange(len(s)), breaks) if keep[run[0]] and len(run) > 1]
-        thickness = max(1, round(width / TEXEL_M))
+        thickness = max(1, round(width / self.texel_m))
         cv2.polylines(self.image, [points[run] for run in runs], False, colour, thickness, cv2.LINE_AA,
                       self.SHIFT)
 
@@ -240,36 +257,22 @@ _CORNER_SIGNS = np.array([[(i & 1) * 2 - 1, ((i >> 1) & 1) * 2 - 1, (i >> 2) & 1
                          dtype=np.float64)
 
 
-class _CameraView:
-    """What one camera needs per frame, precomputed per sequence: ground hits of its pixel rays in
-    the vehicle frame, the light and haze of each ground pixel, the sky, and its view frustum."""
+class CameraGeometry:
+    """One camera's pixel rays, cast once per vehicle: where each ray meets the ground in the
+    vehicle frame (`hits` (H, W, 2)), how far that is, which rays look at the sky, and the view
+    frustum used to clip boxes."""
 
-    def __init__(self, calibration: Calibration, lighting: Lighting):
+    def __init__(self, calibration: Calibration):
         self.calibration = calibration
         w, h = calibration.width, calibration.height
         cols, rows = np.meshgrid(np.arange(w, dtype=np.float64) + 0.5, np.arange(h, dtype=np.float64) + 0.5)
-        origin, rays = camera.pixel_rays(calibration, np.stack([cols.ravel(), rows.ravel()], axis=1))
-        self.origin = origin
+        self.origin, rays = camera.pixel_rays(calibration, np.stack([cols.ravel(), rows.ravel()], axis=1))
         rays = rays.astype(np.float32)
-        down = rays[:, 2] < -1e-4
-        distance = np.full(len(rays), MAX_HIT_M, dtype=np.float32)
-        distance[down] = np.minimum(-origin[2] / rays[down, 2], MAX_HIT_M)
-        hits = (origin[:2] + distance[:, None] * rays[:, :2]).astype(np.float32)
-        self.hits = hits.reshape(h, w, 2)
-
-        # Ground pixels show albedo * gain + bias (light, then haze); sky pixels gain 0, bias = sky.
-        haze = np.exp(-distance[down] / np.float32(lighting.fog_m))[:, None]
-        sun_on_ground = lighting.ambient + (1 - lighting.ambient) * max(lighting.sun[2], 0.0)
-        light = (lighting.light * sun_on_ground).astype(np.float32)[None]
-        if lighting.headlights:
-            light = light + headlight_gain(hits[down], lighting.headlights).astype(np.float32)[:, None]
-        gain = np.zeros((len(rays), 3), dtype=np.float32)
-        gain[down] = light * haze
-        bias = np.empty((len(rays), 3), dtype=np.float32)
-        bias[down] = lighting.horizon.astype(np.float32) * (1 - haze)
-        elevation = np.maximum(rays[~down, 2:3], 0.0) ** np.float32(0.6)
-        bias[~down] = lighting.horizon + (lighting.zenith - lighting.horizon) * elevation
-        self.gain, self.bias = gain.reshape(h, w, 3), bias.reshape(h, w, 3)
+        self.down = rays[:, 2] < -1e-4  # (H*W,) rays that meet the ground
+        self.distance = np.full(len(rays), MAX_HIT_M, dtype=np.float32)
+        self.distance[self.down] = np.minimum(-self.origin[2] / rays[self.down, 2], MAX_HIT_M)
+        self.hits = (self.origin[:2] + self.distance[:, None] * rays[:, :2]).astype(np.float32).reshape(h, w, 2)
+        self.sky_elevation = np.maximum(rays[~self.down, 2:3], 0.0)  # sine of the elevation of sky rays
 
         # View frustum for clipping, in OpenCV camera coordinates: |x| <= ax z, |y| <= ay z.
         border = np.array([[0, 0], [w, 0], [0, h], [w, h], [w / 2, 0], [w / 2, h], [0, h / 2], [w, h / 2]])
@@ -278,11 +281,31 @@ class _CameraView:
         self.ax, self.ay = 1.15 * np.abs(normalized).max(axis=0)
         self.R, self.t = camera.vehicle_to_opencv_camera(calibration)
 
+    def light(self, lighting: Lighting) -> tuple[np.ndarray, np.ndarray]:
+        """(gain, bias), both (H, W, 3) float32: a ground pixel shows albedo * gain + bias (sun,
+        ambient and headlights, then haze); a sky pixel has gain 0 and shows the sky in bias."""
+        h, w = self.calibration.height, self.calibration.width
+        down = self.down
+        haze = np.exp(-self.distance[down] / np.float32(lighting.fog_m))[:, None]
+        sun_on_ground = lighting.ambient + (1 - lighting.ambient) * max(lighting.sun[2], 0.0)
+        light = (lighting.light * sun_on_ground).astype(np.float32)[None]
+        if lighting.headlights:
+            hits = self.hits.reshape(-1, 2)[down]
+            light = light + headlight_gain(hits, lighting.headlights).astype(np.float32)[:, None]
+        gain = np.zeros((len(down), 3), dtype=np.float32)
+        gain[down] = light * haze
+        bias = np.empty((len(down), 3), dtype=np.float32)
+        bias[down] = lighting.horizon.astype(np.float32) * (1 - haze)
+        bias[~down] = lighting.horizon + (lighting.zenith - lighting.horizon) * self.sky_elevation ** np.float32(0.6)
+        return gain.reshape(h, w, 3), bias.reshape(h, w, 3)
+
     def clip(self, polygon: np.ndarray) -> np.ndarray:
-        """Sutherland-Hodgman: the part of a convex polygon (n, 3), OpenCV camera frame, in view."""
-        planes = ((0.0, 0.0, 1.0, -NEAR_M), (-1.0, 0.0, self.ax, 0.0), (1.0, 0.0, self.ax, 0.0),
-                  (0.0, -1.0, self.ay, 0.0), (0.0, 1.0, self.ay, 0.0))
-        for a, b, c, d in planes:
+        """Sutherland-Hodgman: the part of a convex polygon (n, 3), OpenCV camera frame, in view,
+        clipped only against the frustum planes that some vertex is outside of."""
+        planes = np.array([(0.0, 0.0, 1.0, -NEAR_M), (-1.0, 0.0, self.ax, 0.0), (1.0, 0.0, self.ax, 0.0),
+                           (0.0, -1.0, self.ay, 0.0), (0.0, 1.0, self.ay, 0.0)])
+        crossed = ((polygon @ planes[:, :3].T + planes[:, 3]) < 0).any(axis=0)
+        for a, b, c, d in planes[crossed]:
             if len(polygon) == 0:
                 break
             side = polygon @ np.array([a, b, c]) + d
@@ -335,11 +358,13 @@ def _box_faces(boxes: BoxSet, braking: np.ndarray, pose: tuple[float, float, flo
 class Renderer:
     """Renders the frames of one sequence: eight JPEGs per call."""
 
-    def __init__(self, world: World, calibrations: dict[int, Calibration], lighting: Lighting,
-                 frame_xy: np.ndarray, rng: np.random.Generator, noise_bank: np.ndarray, jpeg_quality: int):
-        self.world, self.lighting = world, lighting
-        self.ground = GroundTexture(world, frame_xy, rng)
-        self.views = {name: _CameraView(calibration, lighting) for name, calibration in calibrations.items()}
+    def __init__(self, world: World, vehicle: Vehicle, lighting: Lighting, frame_xy: np.ndarray,
+                 rng: np.random.Generator, noise_bank: np.ndarray, jpeg_quality: int):
+        self.world, self.vehicle, self.lighting = world, vehicle, lighting
+        scale = vehicle.calibrations[CameraName.FRONT].width / CAMERA_SIZES[CameraName.FRONT][0]
+        texel_m = min(TEXEL_M * max(1.0, FULL_TEXEL_SCALE / scale), MAX_TEXEL_M)
+        self.ground = GroundTexture(world, frame_xy, rng, texel_m)
+        self.light = {name: geometry.light(lighting) for name, geometry in vehicle.cameras.items()}
         self.noise_bank, self.rng = noise_bank, rng
         self.noise_gain = lighting.noise / 8.0  # the bank holds noise of standard deviation 8
         self.jpeg = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
@@ -351,15 +376,16 @@ class Renderer:
         colours = self._face_colours(faces, pose, self.world.clock[step])
         x, y, yaw = pose
         c, s = math.cos(yaw), math.sin(yaw)
-        texel = 1.0 / TEXEL_M
+        texel = 1.0 / self.ground.texel_m
         to_texture = np.array([[c * texel, -s * texel, (x - self.ground.x0) * texel],
                                [s * texel, c * texel, (y - self.ground.y0) * texel]], dtype=np.float32)
         images = {}
-        for name, view in self.views.items():
+        for name, view in self.vehicle.cameras.items():
             maps = cv2.transform(view.hits, to_texture)
             ground = cv2.remap(self.ground.image, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                                borderValue=tuple(float(v) for v in self.ground.background))
-            image = cv2.convertScaleAbs(ground.astype(np.float32) * view.gain + view.bias)
+            gain, bias = self.light[name]
+            image = cv2.convertScaleAbs(ground.astype(np.float32) * gain + bias)
             self._paint(image, view, faces, colours)
             images[name] = self._noisy(image)
         return images
@@ -396,7 +422,7 @@ class Renderer:
         colour = np.where(flash_on[:, None], np.minimum(faces.albedo * 1.3 + 60.0, 255.0), colour)
         return colour
 
-    def _paint(self, image: np.ndarray, view: _CameraView, faces: _Faces, colours: np.ndarray) -> None:
+    def _paint(self, image: np.ndarray, view: CameraGeometry, faces: _Faces, colours: np.ndarray) -> None:
         """Paint the faces that this camera sees, far to near."""
         if not len(faces.normals):
             return

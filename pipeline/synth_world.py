@@ -22,6 +22,7 @@ starts `LEAD_IN_S` before frame 0 so that every frame has a full past.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Callable
 
@@ -50,6 +51,7 @@ ROAD_BEHIND_M = 150.0  # road built behind the ego's start, so the rear cameras 
 ROUTE_AHEAD_M = 420.0  # route length from the ego's start: more than it can drive in a sequence
 CROSS_ROAD_HALF_LENGTH_M = 220.0
 SIDEWALK_M = 2.5  # urban roads: curb and sidewalk beyond the outer lanes
+_COARSE = 10  # Polyline.project looks at every 10th vertex (5 m) first
 
 # --- Scenario clusters --------------------------------------------------------------------------
 # The 11 cluster names of the WOD-E2E metrics proto. Readers treat them as opaque labels read from
@@ -93,19 +95,19 @@ class Polyline:
     def length(self) -> float:
         return (len(self.points) - 1) * PATH_DS_M
 
-    @property
+    @functools.cached_property
     def headings(self) -> np.ndarray:
         """(N,) direction of travel at each point."""
         step = np.gradient(self.points, axis=0)
         return np.arctan2(step[:, 1], step[:, 0])
 
-    @property
+    @functools.cached_property
     def normals(self) -> np.ndarray:
         """(N, 2) unit vectors to the left of the direction of travel."""
         h = self.headings
         return np.stack([-np.sin(h), np.cos(h)], axis=1)
 
-    @property
+    @functools.cached_property
     def curvature(self) -> np.ndarray:
         """(N,) signed curvature (1/m, positive turning left), lightly smoothed."""
         dh = np.gradient(np.unwrap(self.headings)) / PATH_DS_M
@@ -120,13 +122,21 @@ class Polyline:
         return self.points + np.asarray(lateral, dtype=np.float64).reshape(-1, 1) * self.normals
 
     def project(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Arc length (M,) of the nearest vertex and signed lateral offset (M,, left positive)."""
+        """Arc length (M,) of the nearest vertex and signed lateral offset (M,, left positive).
+
+        Coarse to fine: the nearest of every `_COARSE`-th vertex, then the nearest within a
+        window around it. Exact for points within a few metres of the line, which is what
+        lane and clearance tests ask about.
+        """
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        coarse = self.points[::_COARSE]
         nearest = np.empty(len(xy), dtype=np.int64)
-        for start in range(0, len(xy), 256):  # bounded memory: (256, N) distances at a time
+        for start in range(0, len(xy), 256):  # bounded memory: (256, N / _COARSE) distances at a time
             chunk = xy[start:start + 256]
-            d2 = ((chunk[:, None, :] - self.points[None]) ** 2).sum(axis=2)
-            nearest[start:start + 256] = d2.argmin(axis=1)
+            nearest[start:start + 256] = ((chunk[:, None] - coarse[None]) ** 2).sum(axis=2).argmin(axis=1)
+        window = np.clip(nearest[:, None] * _COARSE + np.arange(-_COARSE, _COARSE + 1), 0, len(self.points) - 1)
+        d2 = ((xy[:, None] - self.points[window]) ** 2).sum(axis=2)
+        nearest = window[np.arange(len(xy)), d2.argmin(axis=1)]
         lateral = ((xy - self.points[nearest]) * self.normals[nearest]).sum(axis=1)
         return nearest * PATH_DS_M, lateral
 
@@ -655,8 +665,8 @@ def _curve(setting: _Setting) -> World:
 
 
 def _intersection(setting: _Setting) -> World:
-    """A crossing road ahead: turn left or right (the intent says which, the images say where) or
-    go straight, after stopping at the stop line where the junction has a stop sign."""
+    """A crossing road ahead, with a stop line and a stop sign: stop, then turn left or right (the
+    intent says which, the images say where) or go straight."""
     rng = setting.rng
     road = _road(rng)
     s_junction = ROAD_BEHIND_M + max(25.0, setting.reached_at(1.0, setting.frames_span_s + 5.0))
@@ -679,9 +689,9 @@ def _intersection(setting: _Setting) -> World:
         sigma = 1.0 if direction == Intent.GO_LEFT else -1.0
         lane_in = road.lane_center(lane)
         if direction == Intent.GO_LEFT:
-            lane_out, radius = 0.5 * cross.lane_width, rng.uniform(10.0, 15.0)
+            lane_out, radius = 0.5 * cross.lane_width, rng.uniform(11.0, 13.0)
         else:
-            lane_out, radius = -(cross.lanes_backward - 0.5) * cross.lane_width, rng.uniform(6.0, 9.0)
+            lane_out, radius = -(cross.lanes_backward - 0.5) * cross.lane_width, rng.uniform(7.0, 8.0)
         center = np.array([lane_out - radius, lane_in + sigma * radius])
         phi = np.linspace(-sigma * math.pi / 2, 0.0, 60)
         arc = center + radius * np.stack([np.cos(phi), np.sin(phi)], axis=1)
@@ -700,13 +710,11 @@ def _intersection(setting: _Setting) -> World:
     crosswalks = [Crosswalk(0, s_junction - half_cross - 2.5), Crosswalk(0, s_junction + half_cross + 2.5),
                   Crosswalk(1, CROSS_ROAD_HALF_LENGTH_M - half_road - 2.5),
                   Crosswalk(1, CROSS_ROAD_HALF_LENGTH_M + half_road + 2.5)]
-    stops, stop_lines = [], []
+    stop_s = s_junction - half_cross - 5.0
+    stops = [Stop(stop_s - ROAD_BEHIND_M, wait_s=float(rng.uniform(1.0, 1.3)))]
+    stop_lines = [StopLine(0, stop_s), StopLine(1, CROSS_ROAD_HALF_LENGTH_M - half_road - 5.0)]
     static = _mast_arm(road, s_junction - half_cross - 1.0, _YELLOW, road.lanes_forward)
-    if rng.random() < 0.85:
-        stop_s = s_junction - half_cross - 5.0
-        stops.append(Stop(stop_s - ROAD_BEHIND_M, wait_s=float(rng.uniform(0.8, 2.0))))
-        stop_lines += [StopLine(0, stop_s), StopLine(1, CROSS_ROAD_HALF_LENGTH_M - half_road - 5.0)]
-        static += _sign(road, stop_s, (0.1, 0.1, 0.85))
+    static += _sign(road, stop_s, (0.1, 0.1, 0.85))
     agents = []
     if rng.random() < 0.6:  # a car waiting on the cross road, out of the ego's way
         xy = cross.at(CROSS_ROAD_HALF_LENGTH_M - half_road - 9.0, cross.lane_center(0))
@@ -796,7 +804,7 @@ def _crossing(setting: _Setting, road: Road, lane: int, s_cross: float, speed: f
     curb = (road.right_edge if side > 0 else road.left_edge) + 2.0
     far = (road.left_edge if side > 0 else road.right_edge) + 3.0
     arrive = (s_cross - ROAD_BEHIND_M) / setting.style.cruise_speed - LEAD_IN_S
-    start = arrive - rng.uniform(1.0, 5.0)
+    start = arrive - rng.uniform(1.5, 2.5)
     walked = np.minimum(np.clip(setting.clock - start, 0.0, None) * speed, curb + far)
     lateral = side * (walked - curb)
     agent = _agent_on_road(parts, road, np.full(len(lateral), s_cross), lateral,
@@ -813,7 +821,7 @@ def _pedestrian_crossing(setting: _Setting) -> World:
     road = _road(rng, urban=True)
     lane = int(rng.integers(road.lanes_forward))
     s_cross = ROAD_BEHIND_M + setting.event_distance()
-    agent, stop = _crossing(setting, road, lane, s_cross, rng.uniform(1.1, 1.7), _pedestrian(rng))
+    agent, stop = _crossing(setting, road, lane, s_cross, rng.uniform(1.3, 1.5), _pedestrian(rng))
     agents = [agent]
     if rng.random() < 0.4:
         agents.append(dataclasses.replace(agent, parts=_pedestrian(rng), xy=agent.xy + (0.8, 0.5)))
@@ -831,7 +839,7 @@ def _cyclist_scenario(setting: _Setting) -> World:
     route = _lane_route(road, lane)
     if rng.random() < 0.5:
         s_cross = ROAD_BEHIND_M + setting.event_distance()
-        agent, stop = _crossing(setting, road, lane, s_cross, rng.uniform(3.0, 5.0), _cyclist(rng))
+        agent, stop = _crossing(setting, road, lane, s_cross, rng.uniform(3.5, 4.5), _cyclist(rng))
         return _world(setting, "cyclist", "Cyclist", [road], route, stops=[stop], agents=[agent],
                       crosswalks=[Crosswalk(0, s_cross, bike=True)])
     v = setting.style.cruise_speed
@@ -996,9 +1004,11 @@ def _dress(world: World, rng: np.random.Generator) -> None:
 
 
 def random_style(rng: np.random.Generator) -> DriverStyle:
-    return DriverStyle(cruise_speed=float(rng.uniform(4.0, 15.0)), brake_decel=float(rng.uniform(1.8, 3.2)),
-                       max_accel=float(rng.uniform(1.2, 2.2)), lateral_accel=float(rng.uniform(1.8, 2.8)),
-                       time_headway=float(rng.uniform(1.1, 1.8)))
+    """A driver: the cruise speed varies widely (the past states show it); the rest varies little,
+    because no camera can show it and the future should depend on what the cameras show."""
+    return DriverStyle(cruise_speed=float(rng.uniform(4.0, 15.0)), brake_decel=float(rng.uniform(2.2, 3.0)),
+                       max_accel=float(rng.uniform(1.5, 2.0)), lateral_accel=float(rng.uniform(2.0, 2.6)),
+                       time_headway=float(rng.uniform(1.2, 1.6)))
 
 
 def build_world(rng: np.random.Generator, frames_span_s: float) -> World:

@@ -8,9 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from features.encoders import ThumbnailEncoder
-from features.images import PANORAMA_SIZE, front_panorama
-from pipeline import e2ed, synth
+from pipeline import e2ed, synth, synth_probe
 from pipeline.camera import project_to_image
 from pipeline.errors import UsageError
 from pipeline.frames import parse_frame
@@ -235,19 +233,49 @@ def test_future_projected_through_the_front_camera_lands_on_the_road(tmp_path):
     assert np.mean(off_road) < 0.5
 
 
-def test_intent_follows_the_route(tmp_path):
-    """Left and right intents come from turns: futures bend that way (once the turn is near) and
-    never the other way."""
-    config = dataclasses.replace(SMALL, training_sequences=30, val_sequences=0, test_sequences=0,
-                                 frames_per_sequence=4, image_scale=0.05)
-    ends = {intent: [] for intent in e2ed.Intent}
+def test_intent_follows_the_route():
+    """GO_LEFT / GO_RIGHT come from the route turning that way by about 90 degrees at a junction;
+    futures never bend the other way, and some already turn within the 5 s horizon."""
+    config = dataclasses.replace(SMALL, training_sequences=40, val_sequences=0, test_sequences=0,
+                                 frames_per_sequence=8, frame_stride=10, image_scale=0.05)
+    resources = synth.Resources(config)
+    turning = {e2ed.Intent.GO_LEFT: [], e2ed.Intent.GO_RIGHT: []}
     for index in range(config.training_sequences):
-        for frame in synth.synthesize_sequence(config, "training", index).frames:
-            ends[e2ed.Intent(frame.intent)].append(frame.future_states[-1, 1])
-    assert not ends[e2ed.Intent.UNKNOWN]
-    assert ends[e2ed.Intent.GO_LEFT] and ends[e2ed.Intent.GO_RIGHT]
-    assert max(ends[e2ed.Intent.GO_LEFT]) > 1.5 and min(ends[e2ed.Intent.GO_RIGHT]) < -1.5
-    assert min(ends[e2ed.Intent.GO_LEFT]) > -1.0 and max(ends[e2ed.Intent.GO_RIGHT]) < 1.0
+        sequence = synth.synthesize_sequence(config, "training", index, resources)
+        route = sequence.world.route
+        for frame in sequence.frames:
+            assert frame.intent != e2ed.Intent.UNKNOWN
+            if frame.intent == e2ed.Intent.GO_STRAIGHT:
+                continue
+            sign = 1.0 if frame.intent == e2ed.Intent.GO_LEFT else -1.0
+            assert sequence.world.turn == frame.intent
+            headings = np.unwrap(route.headings)
+            turn = headings[route.index(sequence.world.turn_end_s)] - headings[0]
+            assert sign * turn == pytest.approx(np.pi / 2, abs=0.2)
+            end_y = float(frame.future_states[-1, 1])
+            assert sign * end_y > -1.0
+            turning[e2ed.Intent(frame.intent)].append(sign * end_y)
+    assert all(values and max(values) > 1.5 for values in turning.values())
+
+
+VISION = dataclasses.replace(SMALL, seed=0, training_sequences=150, val_sequences=0, test_sequences=0,
+                             frames_per_sequence=8, frame_stride=7, training_shards=2, image_scale=0.05)
+# Measured with seeds 0-3 at these settings: images cut ridge ADE@5s by 7.0-8.6 % (2.58 -> 2.36 m
+# for seed 0); on 200 sequences by 9-10 %. The assertion asks for half of that.
+VISION_MIN_GAIN = 0.04
+
+
+def test_the_cameras_tell_what_the_past_states_do_not(tmp_path):
+    """Ridge regression from past states + intent, and from the same plus the front-panorama
+    thumbnail, to the future: on held-out sequences the images must clearly help."""
+    synth.generate(tmp_path, VISION, progress=False)
+    frames = (parse_frame(payload) for shard in find_shards(tmp_path, ("training",))
+              for _, payload in read_records(shard.path))
+    data = synth_probe.probe_data(frames)
+    assert len(data.future) == VISION.training_sequences * VISION.frames_per_sequence
+    states_only = synth_probe.ridge_ade(data, with_images=False)
+    with_images = synth_probe.ridge_ade(data, with_images=True)
+    assert with_images < (1 - VISION_MIN_GAIN) * states_only, (states_only, with_images)
 
 
 @pytest.mark.parametrize("change, message", [
