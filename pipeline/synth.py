@@ -78,7 +78,7 @@ class SynthConfig:
     val_shards: int = 2  # TFRecord shards of the val split
     test_shards: int = 2  # TFRecord shards of the test split
     image_scale: float = 0.25  # camera image size relative to the real one (1.0 = 972x1079 front cameras)
-    jpeg_quality: int = 90  # JPEG quality of the camera images (1-100)
+    jpeg_quality: int = 95  # JPEG quality of the camera images (1-100)
 
     def sequences(self, split: str) -> int:
         return {"training": self.training_sequences, "val": self.val_sequences,

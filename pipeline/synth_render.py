@@ -133,13 +133,13 @@ def random_lighting(rng: np.random.Generator) -> Lighting:
     jitter = rng.uniform(0.95, 1.05) * rng.uniform(0.98, 1.02, 3)
     if kind == "day":
         return Lighting("day", np.array([205, 150, 95]) * jitter, np.array([235, 220, 205]) * jitter,
-                        np.full(3, rng.uniform(0.95, 1.2)), 0.55, sun, rng.uniform(400, 900), 0.0, 2.2)
+                        np.full(3, rng.uniform(0.95, 1.2)), 0.55, sun, rng.uniform(400, 900), 0.0, 4.0)
     if kind == "dusk":
         return Lighting("dusk", np.array([150, 110, 95]) * jitter, np.array([150, 175, 215]) * jitter,
                         np.array([0.55, 0.65, 0.8]) * rng.uniform(0.85, 1.05), 0.5, sun,
-                        rng.uniform(300, 600), 0.35, 3.5)
+                        rng.uniform(300, 600), 0.35, 5.0)
     return Lighting("night", np.array([28, 16, 10]) * jitter, np.array([45, 40, 38]) * jitter,
-                    np.full(3, rng.uniform(0.08, 0.16)), 1.0, sun, rng.uniform(200, 400), 1.0, 5.0)
+                    np.full(3, rng.uniform(0.08, 0.16)), 1.0, sun, rng.uniform(200, 400), 1.0, 6.5)
 
 
 EGO_HEADLIGHT_X_M = 3.7  # the ego's headlights, ahead of the rear axle

@@ -1,0 +1,100 @@
+"""What the synthetic WOD-E2E costs and holds: the demo dataset's generation time and bytes per
+split, a full-size (scale 1.0) frame's bytes and time, and the ridge check that its images carry
+what the past states do not (pipeline.synth_probe) on the demo's training split.
+
+    python -m bench.synth [--quick] [--keep DIR]
+
+One core; other jobs on the machine slow it down, so compare figures from the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from pipeline import synth, synth_probe
+from pipeline.e2ed import CAMERA_SIZES, CameraName
+from pipeline.frames import parse_frame
+from pipeline.shards import find_shards
+from pipeline.tfrecord import read_records
+
+REAL_FRAME_MB = 2.27  # a real WOD-E2E frame, eight JPEGs (WOD-E2E.md)
+REAL_CAMERA_KB = 330  # a real 972x1079 camera JPEG
+FULL_SIZE_FRAMES = 4  # frames of the scale-1.0 sequence (after one to warm the vehicle up)
+
+
+def demo_dataset(config: synth.SynthConfig, out: Path) -> dict:
+    """Generate `config` into `out`: seconds, frames/s and MB per split."""
+    summary = synth.generate(out, config, progress=False)
+    frames = sum(summary["frames"].values())
+    return {"seconds": summary["seconds"], "frames_per_s": frames / summary["seconds"],
+            "sequences": summary["sequences"], "frames": summary["frames"],
+            "mb": {split: size / 1e6 for split, size in summary["bytes"].items()}}
+
+
+def full_size_frame(seed: int) -> dict:
+    """Bytes and seconds of frames at the real camera sizes. The first sequence pays for its
+    vehicle's pixel rays; the second, on the same vehicle, shows the cost of a frame."""
+    config = synth.SynthConfig(seed=seed, image_scale=1.0, frames_per_sequence=FULL_SIZE_FRAMES)
+    resources = synth.Resources(config)
+    start = time.perf_counter()
+    synth.synthesize_sequence(dataclasses.replace(config, frames_per_sequence=1), "training", 0, resources)
+    first = time.perf_counter() - start
+    start = time.perf_counter()
+    sequence = synth.synthesize_sequence(config, "training", 1, resources)
+    per_frame = (time.perf_counter() - start) / FULL_SIZE_FRAMES
+    payloads = [frame.encode() for frame in sequence.frames]
+    cameras = {CameraName(c).name: statistics.mean(len(f.images[c]) for f in sequence.frames) / 1e3
+               for c in CAMERA_SIZES}
+    return {"first_sequence_s": first, "seconds_per_frame": per_frame,
+            "frame_mb": statistics.mean(len(p) for p in payloads) / 1e6, "camera_kb": cameras,
+            "lighting": sequence.lighting}
+
+
+def vision_check(out: Path) -> dict:
+    """Ridge ADE@5s (m) on held-out training sequences, without and with the thumbnail."""
+    frames = (parse_frame(payload) for shard in find_shards(out, ("training",)) for _, payload in read_records(shard.path))
+    data = synth_probe.probe_data(frames)
+    states = synth_probe.ridge_ade(data, with_images=False)
+    images = synth_probe.ridge_ade(data, with_images=True)
+    return {"frames": len(data.future), "ade_5s_states": states, "ade_5s_with_images": images,
+            "gain": 1 - images / states}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(prog="python -m bench.synth", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="a quarter of the demo dataset")
+    parser.add_argument("--keep", type=Path, help="generate into this (empty) directory and keep it")
+    args = parser.parse_args(argv)
+    config = synth.SynthConfig()
+    if args.quick:
+        config = dataclasses.replace(config, training_sequences=config.training_sequences // 4,
+                                     val_sequences=config.val_sequences // 4, test_sequences=config.test_sequences // 4)
+    with tempfile.TemporaryDirectory() as scratch:
+        out = args.keep or Path(scratch) / "synth"
+        results = {"config": dataclasses.asdict(config), "demo": demo_dataset(config, out)}
+        results["vision"] = vision_check(out)
+    results["full_size"] = full_size_frame(config.seed)
+
+    demo, full, vision = results["demo"], results["full_size"], results["vision"]
+    print(f"demo dataset: {sum(demo['sequences'].values())} sequences, {sum(demo['frames'].values())} frames "
+          f"in {demo['seconds']:.1f} s ({demo['frames_per_s']:.1f} frames/s) at scale {config.image_scale}")
+    for split in demo["mb"]:
+        print(f"  {split:<9} {demo['sequences'][split]:4d} sequences {demo['frames'][split]:5d} frames "
+              f"{demo['mb'][split]:8.1f} MB")
+    print(f"full size (scale 1.0): {full['frame_mb']:.2f} MB/frame (real {REAL_FRAME_MB}), "
+          f"{full['seconds_per_frame']:.2f} s/frame, first sequence of a vehicle {full['first_sequence_s']:.1f} s")
+    print("  camera KB: " + ", ".join(f"{name} {kb:.0f}" for name, kb in full["camera_kb"].items())
+          + f" (real 972x1079: ~{REAL_CAMERA_KB})")
+    print(f"vision check on {vision['frames']} training frames: ridge ADE@5s {vision['ade_5s_states']:.3f} m "
+          f"from states, {vision['ade_5s_with_images']:.3f} m with the thumbnail ({100 * vision['gain']:.1f} % lower)")
+    return results
+
+
+if __name__ == "__main__":
+    main()
