@@ -60,8 +60,8 @@ def _add_dataclass_options(parser: argparse.ArgumentParser, cls, required: tuple
         if hint is bool:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_text)
         elif typing.get_origin(hint) is tuple:
-            parser.add_argument(flag, type=_comma_list, default=default, metavar="A,B",
-                                help=f"{help_text} (default: {','.join(map(str, default))})")
+            parser.add_argument(flag, nargs="+", default=default, metavar=field.name.upper().rstrip("S"),
+                                help=f"{help_text} (default: {' '.join(map(str, default)) or 'none'})")
         else:
             parser.add_argument(flag, type=kind, default=default, help=f"{help_text} (default: %(default)s)")
 

@@ -35,15 +35,16 @@ def random_frames(num_frames: int, num_modes: int, rng: np.random.Generator):
     return predictions, probabilities, raters, scores, speeds
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=100_000)
     parser.add_argument("--modes", type=int, default=20)
     parser.add_argument("--repeats", type=int, default=3)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
 
     predictions, probabilities, raters, scores, speeds = random_frames(
         args.frames, args.modes, np.random.default_rng(SEED))
+    rates = {}
     for name, run in (("pad_raters", lambda: pad_raters(raters, scores)),
                       ("rater_feedback_score", lambda: rater_feedback_score(
                           predictions, probabilities, raters, scores, speeds))):
@@ -52,6 +53,7 @@ def main() -> None:
             start = time.perf_counter()
             run()
             seconds.append(time.perf_counter() - start)
+        rates[name] = args.frames / statistics.median(seconds)
         print(f"{name:>22}: {args.frames / statistics.median(seconds):>12,.0f} frames/s median, "
               f"{args.frames / min(seconds):>12,.0f} best ({args.frames} frames, {args.modes} modes, "
               f"{args.repeats} runs)")
@@ -60,6 +62,7 @@ def main() -> None:
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     print(f"{'peak memory':>22}: {peak / 2**20:,.0f} MiB in one rater_feedback_score call")
+    return {"frames": args.frames, "modes": args.modes, "frames_per_s": rates, "peak_mib": peak / 2**20}
 
 
 if __name__ == "__main__":

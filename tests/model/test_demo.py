@@ -1,0 +1,66 @@
+import dataclasses
+import json
+import re
+
+import pytest
+
+from model import demo
+from pipeline.errors import UsageError
+from tests.conftest import SMALL_SYNTH
+
+# The demo's whole path on the test suite's small dataset, with runs a few steps long: this checks
+# the plumbing (every run, score, submission, report, rerun), not the numbers.
+TINY = demo.DemoSettings(
+    synth=dataclasses.replace(SMALL_SYNTH, training_sequences=8, val_sequences=4, test_sequences=2,
+                              frames_per_sequence=5),
+    training={"size": "compact", "d_model": 16, "n_heads": 2, "n_layers": 1, "d_feedforward": 32,
+              "d_intent": 8, "d_decoder": 16, "decoder_heads": 2, "steps": 4, "batch_size": 8,
+              "warmup_steps": 1, "eval_every": 4})
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    return out, demo.run_demo(demo.DemoConfig(out=out), TINY)
+
+
+def test_every_run_is_scored_and_reported(finished):
+    out, summary = finished
+    assert set(summary["results"]) == {run.name for run in demo.DEMO_RUNS}
+    for run in demo.DEMO_RUNS:
+        assert (out / "runs" / run.name / "score-val" / "report.html").is_file()
+    page = (out / "report.html").read_text()
+    for run in demo.DEMO_RUNS:
+        assert run.label in page and f'href="runs/{run.name}/score-val/report.html"' in page
+    assert "baseline: constant_velocity" in page and "synthetic" in page and "not pretrained" in page
+    header = re.search(r"<table><tr><th></th>(.*?)</tr>", page).group(1)
+    for column in ("ade_3s_top1", "ade_5s_top1", "ade_3s_top5", "ade_5s_top5", "ade_3s_top10", "ade_5s_top10",
+                   "rfs", "RFS "):
+        assert column in header
+    assert (out / "submission.tar.gz").is_file() and summary["submission"]["missing"] == []
+
+
+def test_vision_checks_compare_each_run_with_its_blank_twin(finished):
+    _, summary = finished
+    checks = {c["run"]: c for c in summary["vision"]}
+    assert set(checks) == {"mtrvp-thumbnail", "mtrvp", "fusion"}
+    for check in checks.values():
+        assert check["gain"] == pytest.approx(1 - check["ade_5s_top1"] / check["blank_ade_5s_top1"])
+        assert check["passes"] == (check["gain"] >= demo.VISION_MARGIN)
+        assert check["ade_5s_top1"] == summary["results"][check["run"]]["ade_5s_top1"]
+
+
+def test_a_rerun_reuses_everything(finished):
+    out, summary = finished
+    checkpoints = {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("*.pt")}
+    scores = {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("metrics.json")}
+    again = demo.run_demo(demo.DemoConfig(out=out), TINY)
+    assert {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("*.pt")} == checkpoints
+    assert {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("metrics.json")} == scores
+    assert again["results"] == json.loads(json.dumps(summary["results"]))
+
+
+def test_a_directory_holds_one_demo(finished):
+    out, _ = finished
+    with pytest.raises(UsageError, match="holds a demo made with other settings"):
+        demo.run_demo(demo.DemoConfig(out=out), dataclasses.replace(TINY, training={**TINY.training, "steps": 5}))
