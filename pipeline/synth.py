@@ -137,7 +137,7 @@ class SynthSequence:
     track: Track
 
 
-def _ego_frame(track: Track, step: int):
+def _ego_frame(track: Track, step: int) -> tuple[np.ndarray, np.ndarray]:
     """Rotation (2, 2) and origin (2,) taking world points to the ego frame at `step`."""
     c, s = math.cos(track.yaw[step]), math.sin(track.yaw[step])
     return np.array([[c, s], [-s, c]]), track.xy[step]
@@ -162,8 +162,9 @@ def future_positions(track: Track, step: int, points: int = e2ed.FUTURE_STEPS, f
     return track.xy[steps]
 
 
-def _to_ego(points: np.ndarray, frame_track: Track, step: int) -> np.ndarray:
-    rotation, origin = _ego_frame(frame_track, step)
+def _to_ego(points: np.ndarray, track: Track, step: int) -> np.ndarray:
+    """World points (N, 2) in the ego frame of `track` at `step`."""
+    rotation, origin = _ego_frame(track, step)
     return (points - origin) @ rotation.T
 
 

@@ -455,10 +455,11 @@ def drive(world: World, style: DriverStyle, route: Polyline, first_step: int, st
 
 # --- Object shapes (local frames, x forward) -------------------------------------------------------
 
-def _car(rng, colour=None) -> BoxSet:
+def _car(rng) -> BoxSet:
+    """A car: dark underbody, painted body, dark cabin, brake lights at the back, headlights at the front."""
     length = rng.uniform(4.2, 5.0)
     width = rng.uniform(1.8, 1.95)
-    colour = colour or _CAR_COLOURS[rng.integers(len(_CAR_COLOURS))]
+    colour = _CAR_COLOURS[rng.integers(len(_CAR_COLOURS))]
     half = length / 2
     return BoxSet.of([
         (0.0, 0.0, 0.0, length - 0.3, width - 0.1, 0.4, 0.0, (0.08, 0.08, 0.08), LIGHT_NONE),
@@ -660,7 +661,7 @@ def _curve(setting: _Setting) -> World:
         heading = float(road.line.headings[road.line.index(s)])
         static += [(x, y, 0.0, 0.1, 0.1, 1.0, 0.0, (0.5, 0.5, 0.5), LIGHT_NONE),
                    (x, y, heading, 0.08, 1.0, 1.0, 1.0, _YELLOW, LIGHT_NONE)]
-    return _world(setting, "curve", "Others", [road], route, static=static,
+    return _world(setting, "curve", "Single-Lane Maneuvers", [road], route, static=static,
                   wrong_route=_tangent_route(route, start - ROAD_BEHIND_M))
 
 
@@ -679,7 +680,7 @@ def _intersection(setting: _Setting) -> World:
     road = dataclasses.replace(road, marking_gaps=((s_junction - half_cross - 1, s_junction + half_cross + 1),))
     cross = dataclasses.replace(cross, marking_gaps=(
         (CROSS_ROAD_HALF_LENGTH_M - half_road - 1, CROSS_ROAD_HALF_LENGTH_M + half_road + 1),))
-    turn = Intent(rng.choice([Intent.GO_LEFT, Intent.GO_RIGHT, Intent.GO_STRAIGHT], p=[0.4, 0.4, 0.2]))
+    turn = Intent(rng.choice([Intent.GO_LEFT, Intent.GO_RIGHT, Intent.GO_STRAIGHT], p=[0.3, 0.3, 0.4]))
     # Left turns go from the inner lane to the inner lane, right turns from outer to outer.
     lane = road.lanes_forward - 1 if turn == Intent.GO_RIGHT else 0
 
@@ -926,9 +927,10 @@ def _special_vehicle(setting: _Setting) -> World:
                   moves=moves, stops=stops, agents=[agent])
 
 
-# name -> (builder, share of sequences). Intersections are frequent because turns must make up about
-# 15 % of frames (the real val intent mix); plain cruising is rare, and so are the events whose
-# timing no camera can see coming (a cut-in, a lead vehicle that suddenly brakes).
+# name -> (builder, share of sequences). Bends and junctions are frequent: they are what a low-resolution
+# view shows best, and junction turns (60 % of junctions) make about 15 % of frames GO_LEFT or
+# GO_RIGHT, the real val intent mix. Plain cruising is rare, and so are the events whose timing no
+# camera can see coming (a cut-in, a lead vehicle that suddenly brakes).
 SCENARIOS: dict[str, tuple[Callable[[_Setting], World], float]] = {
     "intersection": (_intersection, 0.27),
     "curve": (_curve, 0.30),
