@@ -5,22 +5,27 @@ training, scoring, submission) runs on these files as it would on the real shard
 same protobuf records, same side files, same quirks.
 
 What a sequence contains (see `pipeline.synth_world` and `pipeline.synth_render`):
-- A flat world with a road that runs straight or curves, single- or multi-lane, urban (curbs,
-  sidewalks, buildings) or rural (grass, trees), sometimes meeting a crossing road at a junction with
-  crosswalks, stop lines and a stop sign.
-- One event that makes the ego react: a curve to follow, a turn at the junction, a construction zone
-  or debris to get around, a pedestrian or cyclist crossing, a lead vehicle braking, a queue, a
-  cut-in, a stopped or special vehicle. Oncoming traffic, parked and waiting cars add clutter.
+- A flat world with a road that runs straight or bends (once or in an S), single- or multi-lane,
+  urban (curbs, sidewalks, a continuous row of buildings) or rural (grass, a continuous tree line),
+  sometimes meeting a crossing road at a junction with a stop line, a stop sign, crosswalks and a
+  yellow signal mast arm over the lanes.
+- One event that makes the ego react: a bend to follow, a stop and a turn at the junction, a
+  construction zone (cones, barriers, arrow board) or debris to get around, a pedestrian or cyclist
+  crossing, a queue or a lead vehicle braking, a cut-in, a stopped truck or a special vehicle.
+  Oncoming traffic and waiting cars add clutter.
 - The ego, a kinematic bicycle model, follows its route (the route decides the intent: left/right
   only for a turn at a junction) and reacts: brakes to a stop, swerves, changes lanes, turns.
-- Eight cameras with realistic calibrations, rendered through those calibrations in day, dusk or
-  night light, JPEG encoded.
+- Eight cameras with realistic calibrations (one vehicle logs `SEQUENCES_PER_VEHICLE` consecutive
+  sequences), rendered through those calibrations in day, dusk or night light, JPEG encoded.
 
 Why vision matters: at a frame's time the past states show steady driving while the cameras already
 show what comes: the bend 5-40 m ahead, the junction where the intent says turn, the barrier, the
-pedestrian at the curb, the stopped truck. Distances, speeds, road widths and light are varied so
-that only the images tell where and whether the ego must react, so a model that uses the images can
-beat one that does not (tests/pipeline/test_synth.py checks this with a ridge regression).
+crosswalk, the stopped truck. Event distances, speeds (4-15 m/s), road widths and light vary, so
+only the images tell where and whether the ego must react; what no camera could show (how hard this
+driver brakes, how long it waits at a stop line) varies little. The cues are big enough for a 16x16
+thumbnail of the front panorama: the walls along the road make a bend or a junction ahead a large
+change in where the sky shows. `pipeline.synth_probe` measures it: a ridge regression on past
+states and intent gets clearly better with the thumbnail (tests/pipeline/test_synth.py).
 
 What a frame holds, as WOD-E2E.md describes the real data: a name `<sequence id>-<frame index>` with
 frame index i at t = i / FRAME_HZ; 16 past states at 4 Hz for (-3.75 s .. 0 s] in the ego frame at

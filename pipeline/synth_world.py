@@ -582,11 +582,12 @@ def _travelled(speed: np.ndarray, s0: float) -> np.ndarray:
     return s0 + np.concatenate([[0.0], np.cumsum(speed[:-1] * SIM_DT_S)])
 
 
-def _world(setting: _Setting, scenario: str, cluster: str, roads: list[Road], route: Polyline, *,
-           turn=Intent.GO_STRAIGHT, turn_end_s=0.0, stops=(), moves=(), slow_zones=(), static=(),
-           agents=(), crosswalks=(), stop_lines=(), wrong_route=None) -> World:
+def _world(setting: _Setting, roads: list[Road], route: Polyline, *, turn=Intent.GO_STRAIGHT,
+           turn_end_s=0.0, stops=(), moves=(), slow_zones=(), static=(), agents=(), crosswalks=(),
+           stop_lines=(), wrong_route=None) -> World:
+    """A World for a builder; `build_world` names its scenario and cluster."""
     return World(
-        scenario=scenario, cluster=cluster, clock=setting.clock, roads=roads,
+        scenario="", cluster="", clock=setting.clock, roads=roads,
         crosswalks=list(crosswalks), stop_lines=list(stop_lines), static=BoxSet.of(list(static)),
         agents=list(agents), route=route, turn=turn, turn_end_s=turn_end_s, stops=list(stops),
         moves=list(moves), slow_zones=list(slow_zones), style=setting.style,
@@ -635,7 +636,7 @@ def _cruise(setting: _Setting) -> World:
     """A straight road with nothing to react to."""
     road = _road(setting.rng)
     lane = int(setting.rng.integers(road.lanes_forward))
-    return _world(setting, "cruise", "Others", [road], _lane_route(road, lane))
+    return _world(setting, [road], _lane_route(road, lane))
 
 
 def _curve(setting: _Setting) -> World:
@@ -661,7 +662,7 @@ def _curve(setting: _Setting) -> World:
         heading = float(road.line.headings[road.line.index(s)])
         static += [(x, y, 0.0, 0.1, 0.1, 1.0, 0.0, (0.5, 0.5, 0.5), LIGHT_NONE),
                    (x, y, heading, 0.08, 1.0, 1.0, 1.0, _YELLOW, LIGHT_NONE)]
-    return _world(setting, "curve", "Single-Lane Maneuvers", [road], route, static=static,
+    return _world(setting, [road], route, static=static,
                   wrong_route=_tangent_route(route, start - ROAD_BEHIND_M))
 
 
@@ -720,7 +721,7 @@ def _intersection(setting: _Setting) -> World:
     if rng.random() < 0.6:  # a car waiting on the cross road, out of the ego's way
         xy = cross.at(CROSS_ROAD_HALF_LENGTH_M - half_road - 9.0, cross.lane_center(0))
         agents.append(_static_agent(_car(rng), xy, math.pi / 2, setting.clock, lead=False))
-    return _world(setting, "intersection", "Intersection", [road, cross], route, turn=turn,
+    return _world(setting, [road, cross], route, turn=turn,
                   turn_end_s=turn_end, stops=stops, static=static, agents=agents,
                   crosswalks=crosswalks, stop_lines=stop_lines, wrong_route=wrong)
 
@@ -763,7 +764,7 @@ def _construction(setting: _Setting) -> World:
         moves = _lane_change(s_taper, road.lane_change_shift(lane), setting.style.cruise_speed)
     else:
         moves, slow = _swerve(s_taper, zone + 12.0, 0.95 * lane_w, setting.style.cruise_speed)
-    return _world(setting, "construction", "Construction", [road], _lane_route(road, lane), stops=stops,
+    return _world(setting, [road], _lane_route(road, lane), stops=stops,
                   moves=moves, slow_zones=slow, static=static)
 
 
@@ -792,7 +793,7 @@ def _debris(setting: _Setting) -> World:
         moves, slow = _lane_change(s_route, road.lane_change_shift(lane), setting.style.cruise_speed), []
     else:
         moves, slow = _swerve(s_route - 2.0, 6.0, offset + 1.6 + EGO_HALF_WIDTH_M, setting.style.cruise_speed)
-    return _world(setting, "debris", "Foreign Object Debris", [road], _lane_route(road, lane),
+    return _world(setting, [road], _lane_route(road, lane),
                   moves=moves, slow_zones=slow, static=static)
 
 
@@ -827,7 +828,7 @@ def _pedestrian_crossing(setting: _Setting) -> World:
     if rng.random() < 0.4:
         agents.append(dataclasses.replace(agent, parts=_pedestrian(rng), xy=agent.xy + (0.8, 0.5)))
     static = _mast_arm(road, s_cross - 2.0, (0.1, 0.85, 0.95), road.lanes_forward)
-    return _world(setting, "pedestrian", "Pedestrian", [road], _lane_route(road, lane), stops=[stop],
+    return _world(setting, [road], _lane_route(road, lane), stops=[stop],
                   agents=agents, static=static, crosswalks=[Crosswalk(0, s_cross)])
 
 
@@ -841,7 +842,7 @@ def _cyclist_scenario(setting: _Setting) -> World:
     if rng.random() < 0.5:
         s_cross = ROAD_BEHIND_M + setting.event_distance()
         agent, stop = _crossing(setting, road, lane, s_cross, rng.uniform(3.5, 4.5), _cyclist(rng))
-        return _world(setting, "cyclist", "Cyclist", [road], route, stops=[stop], agents=[agent],
+        return _world(setting, [road], route, stops=[stop], agents=[agent],
                       crosswalks=[Crosswalk(0, s_cross, bike=True)])
     v = setting.style.cruise_speed
     speed = min(rng.uniform(2.5, 5.0), 0.6 * v)
@@ -850,7 +851,7 @@ def _cyclist_scenario(setting: _Setting) -> World:
     s = _travelled(np.full(len(setting.clock), speed), s0)
     lateral = np.full(len(s), road.lane_center(lane) - 0.25 * road.lane_width)
     agent = _agent_on_road(_cyclist(rng), road, s, lateral, np.zeros(len(s), dtype=bool))
-    return _world(setting, "cyclist", "Cyclist", [road], route, agents=[agent])
+    return _world(setting, [road], route, agents=[agent])
 
 
 def _lead_vehicle(setting: _Setting) -> World:
@@ -873,7 +874,7 @@ def _lead_vehicle(setting: _Setting) -> World:
         for k in range(int(rng.integers(1, 4))):
             parts = _truck(rng, "box") if rng.random() < 0.3 else _car(rng)
             agents.append(_static_agent(parts, road.at(s_queue + 9.0 * k, road.lane_center(lane)), 0.0, clock))
-    return _world(setting, "lead_vehicle", "Single-Lane Maneuvers", [road], _lane_route(road, lane),
+    return _world(setting, [road], _lane_route(road, lane),
                   agents=agents)
 
 
@@ -891,7 +892,7 @@ def _cut_in(setting: _Setting) -> World:
     u = np.clip((clock - cut_at) / rng.uniform(2.0, 3.5), 0.0, 1.0)
     lateral = road.lane_center(1 - lane) + road.lane_change_shift(1 - lane) * (0.5 - 0.5 * np.cos(np.pi * u))
     agent = _agent_on_road(_car(rng), road, s, lateral, np.zeros(len(s), dtype=bool))
-    return _world(setting, "cut_in", "Cut-ins", [road], _lane_route(road, lane), agents=[agent])
+    return _world(setting, [road], _lane_route(road, lane), agents=[agent])
 
 
 def _stopped_vehicle(setting: _Setting) -> World:
@@ -904,7 +905,7 @@ def _stopped_vehicle(setting: _Setting) -> World:
     agent = _static_agent(parts, road.at(s_vehicle, road.lane_center(lane)), 0.0, setting.clock)
     moves = _lane_change(s_vehicle - ROAD_BEHIND_M - agent.length / 2, road.lane_change_shift(lane),
                          setting.style.cruise_speed)
-    return _world(setting, "stopped_vehicle", "Multi-Lane Maneuvers", [road], _lane_route(road, lane),
+    return _world(setting, [road], _lane_route(road, lane),
                   moves=moves, agents=[agent])
 
 
@@ -923,26 +924,26 @@ def _special_vehicle(setting: _Setting) -> World:
         moves = _lane_change(s_rear, road.lane_change_shift(lane), setting.style.cruise_speed)
     else:
         stops = [Stop(s_rear - 4.0)]
-    return _world(setting, "special_vehicle", "Special Vehicles", [road], _lane_route(road, lane),
+    return _world(setting, [road], _lane_route(road, lane),
                   moves=moves, stops=stops, agents=[agent])
 
 
-# name -> (builder, share of sequences). Bends and junctions are frequent: they are what a low-resolution
-# view shows best, and junction turns (60 % of junctions) make about 15 % of frames GO_LEFT or
-# GO_RIGHT, the real val intent mix. Plain cruising is rare, and so are the events whose timing no
-# camera can see coming (a cut-in, a lead vehicle that suddenly brakes).
-SCENARIOS: dict[str, tuple[Callable[[_Setting], World], float]] = {
-    "intersection": (_intersection, 0.27),
-    "curve": (_curve, 0.30),
-    "construction": (_construction, 0.07),
-    "debris": (_debris, 0.04),
-    "pedestrian": (_pedestrian_crossing, 0.07),
-    "cyclist": (_cyclist_scenario, 0.04),
-    "lead_vehicle": (_lead_vehicle, 0.06),
-    "cut_in": (_cut_in, 0.02),
-    "stopped_vehicle": (_stopped_vehicle, 0.05),
-    "special_vehicle": (_special_vehicle, 0.04),
-    "cruise": (_cruise, 0.04),
+# name -> (builder, cluster, share of sequences). Bends and junctions are frequent: they are what a
+# low-resolution view shows best, and junction turns (60 % of junctions) make about 15 % of frames
+# GO_LEFT or GO_RIGHT, the real val intent mix. Plain cruising is rare, and so are the events whose
+# timing no camera can see coming (a cut-in, a lead vehicle that suddenly brakes).
+SCENARIOS: dict[str, tuple[Callable[[_Setting], World], str, float]] = {
+    "intersection": (_intersection, "Intersection", 0.27),
+    "curve": (_curve, "Single-Lane Maneuvers", 0.30),
+    "construction": (_construction, "Construction", 0.07),
+    "debris": (_debris, "Foreign Object Debris", 0.04),
+    "pedestrian": (_pedestrian_crossing, "Pedestrian", 0.07),
+    "cyclist": (_cyclist_scenario, "Cyclist", 0.04),
+    "lead_vehicle": (_lead_vehicle, "Single-Lane Maneuvers", 0.06),
+    "cut_in": (_cut_in, "Cut-ins", 0.02),
+    "stopped_vehicle": (_stopped_vehicle, "Multi-Lane Maneuvers", 0.05),
+    "special_vehicle": (_special_vehicle, "Special Vehicles", 0.04),
+    "cruise": (_cruise, "Others", 0.04),
 }
 
 
@@ -1016,10 +1017,12 @@ def random_style(rng: np.random.Generator) -> DriverStyle:
 def build_world(rng: np.random.Generator, frames_span_s: float) -> World:
     """A random world whose event falls within (or just after) frames 0 .. frames_span_s."""
     names = list(SCENARIOS)
-    weights = np.array([SCENARIOS[n][1] for n in names])
+    weights = np.array([SCENARIOS[n][2] for n in names])
     name = names[rng.choice(len(names), p=weights / weights.sum())]
     clock = -LEAD_IN_S + np.arange(int(round((LEAD_IN_S + frames_span_s + TAIL_S) / SIM_DT_S))) * SIM_DT_S
     setting = _Setting(rng, clock, random_style(rng), frames_span_s)
-    world = SCENARIOS[name][0](setting)
+    builder, cluster, _ = SCENARIOS[name]
+    world = builder(setting)
+    world.scenario, world.cluster = name, cluster
     _dress(world, rng)
     return world
