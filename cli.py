@@ -285,7 +285,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         p = commands.add_parser(name, help=help_text, description=description)
         if name == command:
             options(p)
-        p.set_defaults(run=run)
+        p.set_defaults(handler=run)  # not `run`: score has a --run option
     return parser
 
 
@@ -294,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
     command = next((a for a in argv if not a.startswith("-")), None)
     args = build_parser(command).parse_args(argv)
     try:
-        args.run(args)
+        args.handler(args)
     except UsageError as error:
         print(f"mtrvp {args.command}: error: {error}", file=sys.stderr)
         return 2

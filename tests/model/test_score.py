@@ -4,6 +4,7 @@ import re
 import numpy as np
 import pytest
 
+import cli
 from features.dataset import load_split
 from features.kinematics import read_kinematics
 from model import score, submit
@@ -104,3 +105,11 @@ def test_scoring_a_frame_that_is_not_in_the_split_is_refused(synthetic_cache, tm
     write_submission(path, ["nope-1"], np.zeros((1, 20, 2)), SubmissionInfo("a@b.c", "m", "1K", False))
     with pytest.raises(UsageError, match="not in this split"):
         score.score_submission(synthetic_cache, path, "val")
+
+
+def test_the_score_command_prints_the_headline(synthetic_cache, run_dir, tmp_path, capsys):
+    assert cli.main(["score", "--cache", str(synthetic_cache), "--run", str(run_dir), "--out", str(tmp_path),
+                     "--no-report"]) == 0
+    printed = capsys.readouterr().out
+    assert "blank images" in printed and "constant_velocity" in printed and "rfs" in printed
+    assert (tmp_path / score.METRICS_FILE).is_file() and not (tmp_path / score.REPORT_FILE).exists()
