@@ -16,12 +16,13 @@ from pathlib import Path
 
 import torch
 
-from bench import encoders, metrics, panorama, preprocess, train
+from bench import encoders, metrics, panorama, preprocess, synth, train
 
 
 def run_all(quick: bool) -> dict:
     """Each benchmark's own figures, keyed by benchmark."""
     return {
+        "synth": synth.main(["--quick"] if quick else []),
         "preprocess": preprocess.main(["--records", "48" if quick else "120", "--repeats", "2" if quick else "3"]),
         "panorama": panorama.main(["--frames", "3" if quick else "6", "--repeats", "3" if quick else "5"]),
         "encoders": encoders.main([]),
@@ -32,10 +33,18 @@ def run_all(quick: bool) -> dict:
 
 
 def table(results: dict) -> list[tuple[str, str, str, str]]:
-    pre, pano, enc, tr, met = (results[k] for k in ("preprocess", "panorama", "encoders", "train", "metrics"))
+    syn, pre, pano, enc, tr, met = (results[k] for k in ("synth", "preprocess", "panorama", "encoders", "train",
+                                                         "metrics"))
     rates = pre["records_per_s"]
     bare = rates["bare loop: read + full protobuf parse, CRCs checked"]
+    demo = syn["demo"]
     rows = [
+        (f"synth: demo dataset ({sum(demo['frames'].values())} frames, scale {syn['config']['image_scale']})",
+         f"{demo['seconds']:.0f} s", f"{sum(demo['mb'].values()):.0f} MB", "a minute or two on one core"),
+        ("synth: full-size frame", f"{syn['full_size']['frame_mb']:.2f} MB, {syn['full_size']['seconds_per_frame']:.2f} s",
+         "real frame 2.27 MB", "realistic size"),
+        ("synth: ridge ADE@5s, states vs + thumbnail", f"{syn['vision']['ade_5s_states']:.2f} / "
+         f"{syn['vision']['ade_5s_with_images']:.2f} m", f"{100 * syn['vision']['gain']:.1f} % lower", "images help"),
         (f"read_records + parse_frame ({pre['record_mb']:.1f} MB frames, 1 core)",
              f"{rates['read_records + parse_frame']:.0f} rec/s",
              f"bare read + protobuf parse {bare:.0f} rec/s", f">= 1.0x bare: {pre['ours_over_bare']:.2f}x"),

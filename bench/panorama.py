@@ -6,7 +6,7 @@ decoding alone: the floor for any decoder of these files).
 The frames are synthetic WOD-E2E frames at full camera size (972x1079), their JPEG quality raised so
 that a camera is about 330 KB like a real one; entropy decoding, the floor, scales with those bytes.
 
-    python -m bench.panorama [--frames 6] [--repeats 5] [--jpeg-quality 97]
+    python -m bench.panorama [--frames 6] [--repeats 5] [--jpeg-quality 95]
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from pipeline.e2ed import PANORAMA_CAMERAS
 from pipeline.synth import SynthConfig, synthesize_sequence
 
 REAL_CAMERA_KB = 330  # a real WOD-E2E front camera JPEG
-JPEG_QUALITY = 97  # makes the synthetic full-size cameras about REAL_CAMERA_KB
+JPEG_QUALITY = SynthConfig().jpeg_quality  # the generator's default: cameras of about REAL_CAMERA_KB
 
 
 def synthetic_frames(count: int, jpeg_quality: int) -> list[dict[int, bytes]]:

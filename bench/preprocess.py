@@ -31,7 +31,6 @@ from pipeline.preprocess import PreprocessConfig, preprocess
 from pipeline.synth import SHARD_STAMPS, SynthConfig, synthesize_sequence
 from pipeline.tfrecord import masked_crc, read_records, write_records
 
-JPEG_QUALITY = 97  # full-size synthetic cameras of ~330 KB, like the real ones
 ENCODERS = ("thumbnail", "vit", "clip", "dino")
 TINY = {"vit": "tiny", "clip": "tiny", "dino": "tiny"}
 
@@ -39,7 +38,8 @@ TINY = {"vit": "tiny", "clip": "tiny", "dino": "tiny"}
 def realistic_shards(directory: Path, records: int, distinct: int, shards: int = 2) -> list[Path]:
     """`shards` identical training shards of `records` full-size frames, cycling through `distinct`
     synthetic ones (timings are taken on the last shard, after worker start-up and warm-up)."""
-    config = SynthConfig(image_scale=1.0, frames_per_sequence=distinct, jpeg_quality=JPEG_QUALITY)
+    # The generator's defaults at scale 1.0 give real-sized frames (~2.3 MB, ~330 KB per front camera).
+    config = SynthConfig(image_scale=1.0, frames_per_sequence=distinct)
     messages = [e2ed.E2EDFrame.FromString(frame.encode())
                 for frame in synthesize_sequence(config, "training", 0).frames]
 
