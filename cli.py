@@ -63,7 +63,8 @@ def _add_dataclass_options(parser: argparse.ArgumentParser, cls, required: tuple
             parser.add_argument(flag, nargs="+", default=default, metavar=field.name.upper().rstrip("S"),
                                 help=f"{help_text} (default: {' '.join(map(str, default)) or 'none'})")
         else:
-            parser.add_argument(flag, type=kind, default=default, help=f"{help_text} (default: %(default)s)")
+            shown = "" if default is None or "default" in help_text else " (default: %(default)s)"
+            parser.add_argument(flag, type=kind, default=default, help=help_text + shown)
 
 
 def _dataclass_from_args(cls, args: argparse.Namespace, **extra):
