@@ -85,7 +85,8 @@ def format_summary(summary: dict) -> str:
     lines = [
         f"{summary['shards']} shards, {summary['bytes'] / 1e9:.3f} GB: {summary['frames']} frames of "
         f"{summary['sequences']} sequences",
-        "splits: " + ", ".join(f"{s} {n}" for s, n in summary["splits"].items()),
+        "splits: " + ", ".join(f"{s} {summary['splits'][s]}" for s in (*e2ed.SPLITS, "unknown")
+                               if s in summary["splits"]),
         "intent: " + ", ".join(f"{name} {n} ({100 * n / max(summary['frames'], 1):.1f} %)"
                                for name, n in sorted(summary["intents"].items())),
         f"frames with a logged future: {summary['frames_with_future']}; rated frames: {summary['rated_frames']}",
