@@ -11,6 +11,7 @@ import argparse
 import dataclasses
 import io
 import inspect
+import os
 import sys
 import tokenize
 import typing
@@ -302,6 +303,9 @@ def main(argv: list[str] | None = None) -> int:
     except BadInput as error:
         print(f"mtrvp {args.command}: bad input: {error}", file=sys.stderr)
         return 1
+    except BrokenPipeError:  # the reader went away (`mtrvp inspect ... | head`): not an error of ours
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except KeyboardInterrupt:
         print(f"mtrvp {args.command}: interrupted; finished outputs are kept, rerun to continue", file=sys.stderr)
         return 130
