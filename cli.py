@@ -86,7 +86,7 @@ def _synth(args) -> None:
     from pipeline import synth
 
     config = _dataclass_from_args(synth.SynthConfig, args)
-    summary = synth.generate(args.out, config, progress=not args.quiet)
+    summary = synth.generate(args.out, config, progress=not args.quiet, workers=args.workers)
     print(synth.format_summary(summary))
     if args.inspect:
         _print_inspection(sorted(p for p in Path(args.out).iterdir() if ".tfrecord-" in p.name), args.quiet)
@@ -164,6 +164,8 @@ def _synth_options(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--out", type=Path, required=True, help="directory to write the dataset into")
     _add_dataclass_options(p, synth.SynthConfig)
+    p.add_argument("--workers", type=int, default=synth.default_workers(),
+                   help="processes making the sequences; the files are the same for any number (default: %(default)s)")
     p.add_argument("--inspect", action="store_true", help="summarise the written shards afterwards")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 

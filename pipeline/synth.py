@@ -39,12 +39,16 @@ frames. Frames of many sequences are shuffled across each split's shards.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import itertools
 import json
 import math
+import multiprocessing
 import os
 import time
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 from tqdm import tqdm
@@ -272,61 +276,106 @@ def shard_path(out_dir: Path, split: str, shard: int, shards: int) -> Path:
     return out_dir / f"{split}_{SHARD_STAMPS[split]}.tfrecord-{shard:05d}-of-{shards:05d}"
 
 
-def generate(out_dir: str | os.PathLike, config: SynthConfig = SynthConfig(), progress: bool = True) -> dict:
+@dataclasses.dataclass(frozen=True)
+class _SequenceRecords:
+    """What the writer needs of one synthesized sequence: its records, encoded, and its labels."""
+
+    sequence_id: str
+    scenario: str
+    cluster: str
+    records: list[bytes]  # TFRecord-framed frames, in frame order
+    last_frame: str
+
+
+_worker_resources: Resources | None = None  # one per process: consecutive sequences share it
+
+
+def _sequence_records(config: SynthConfig, split: str, index: int) -> _SequenceRecords:
+    global _worker_resources
+    if _worker_resources is None or _worker_resources.config != config:
+        _worker_resources = Resources(config)
+    sequence = synthesize_sequence(config, split, index, _worker_resources)
+    return _SequenceRecords(sequence.sequence_id, sequence.scenario, sequence.cluster,
+                            [encode_record(frame.encode()) for frame in sequence.frames], sequence.frames[-1].name)
+
+
+def _synthesized(config: SynthConfig, tasks: list[tuple[str, int]], workers: int) -> Iterator[_SequenceRecords]:
+    """The sequences of `tasks` in order, made by `workers` processes. Each sequence depends only on
+    the seed, split and index, so the files do not depend on the number of workers."""
+    if workers <= 1:
+        yield from (_sequence_records(config, split, index) for split, index in tasks)
+        return
+    context = multiprocessing.get_context("spawn")  # no fork of a parent that may hold torch threads
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
+        # consecutive sequences share a vehicle: hand them to one worker together
+        yield from pool.map(_sequence_records, itertools.repeat(config), *zip(*tasks),
+                            chunksize=SEQUENCES_PER_VEHICLE)
+
+
+def default_workers() -> int:
+    return min(os.cpu_count() or 1, 8)
+
+
+def generate(out_dir: str | os.PathLike, config: SynthConfig = SynthConfig(), progress: bool = True,
+             workers: int | None = None) -> dict:
     """Write the three splits and the two side files into `out_dir` (created; must hold no shards).
 
-    Frames are spooled to one temporary file per shard as they are made, each sequence's frames
-    dealt round-robin over its split's shards from a random first shard, then every shard is
-    shuffled into its final file, so memory holds one shard at a time. Returns a summary: files
-    written, frames, sequences and bytes per split, scenarios, seconds.
+    `workers` processes (default: one per core, at most 8) make the sequences; the files are the
+    same for any number. Frames are spooled to one temporary file per shard as they come, each
+    sequence's frames dealt round-robin over its split's shards from a random first shard, then
+    every shard is shuffled into its final file, so memory holds one shard at a time. Returns a
+    summary: files written, frames, sequences and bytes per split, scenarios, seconds.
     """
     config.validate()
+    workers = default_workers() if workers is None else workers
+    if workers < 1:
+        raise UsageError(f"workers must be >= 1, got {workers}")
     out_dir = Path(out_dir)
     if out_dir.exists() and any(split_of(p.name) for p in out_dir.iterdir()):
         raise UsageError(f"{out_dir} already holds WOD-E2E shards: generate into an empty directory")
     out_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    resources = Resources(config)
     summary = {"out_dir": str(out_dir), "files": [], "frames": {}, "sequences": {}, "shards": {},
                "bytes": {}, "scenarios": {}}
     clusters, submission = {}, []
     spools = {(split, shard): temporary_path(shard_path(out_dir, split, shard, config.shards(split)))
               for split in e2ed.SPLITS for shard in range(config.shards(split))}
-    total = sum(config.sequences(split) for split in e2ed.SPLITS)
+    tasks = [(split, index) for split in e2ed.SPLITS for index in range(config.sequences(split))]
+    files = {key: open(path, "wb") for key, path in spools.items()}
     try:
-        with tqdm(total=total, desc="synth", unit="seq", disable=not progress) as bar:
-            for split in e2ed.SPLITS:
-                shards = config.shards(split)
-                dealer = np.random.default_rng([config.seed, e2ed.SPLITS.index(split), 1 << 20])
-                files = {shard: open(spools[split, shard], "wb") for shard in range(shards)}
-                try:
-                    for index in range(config.sequences(split)):
-                        sequence = synthesize_sequence(config, split, index, resources)
-                        first = int(dealer.integers(shards))
-                        for k, frame in enumerate(sequence.frames):
-                            files[(first + k) % shards].write(encode_record(frame.encode()))
-                        if split == "val":
-                            clusters[sequence.sequence_id] = {"scenario_cluster": sequence.cluster}
-                        if split == "test":
-                            submission.append(sequence.frames[-1].name)
-                        summary["scenarios"][sequence.scenario] = summary["scenarios"].get(sequence.scenario, 0) + 1
-                        bar.update(1)
-                finally:
-                    for f in files.values():
-                        f.close()
-                summary["sequences"][split] = config.sequences(split)
-                summary["shards"][split] = shards
-                summary["frames"][split] = config.sequences(split) * config.frames_per_sequence
-                summary["bytes"][split] = 0
-                for shard in range(shards):
-                    payloads = [payload for _, payload in read_records(spools[split, shard])]
-                    order = dealer.permutation(len(payloads))
-                    path = shard_path(out_dir, split, shard, shards)
-                    write_records(path, (payloads[i] for i in order))
-                    discard(spools[split, shard])
-                    summary["files"].append(path.name)
-                    summary["bytes"][split] += path.stat().st_size
+        dealers = {split: np.random.default_rng([config.seed, e2ed.SPLITS.index(split), 1 << 20])
+                   for split in e2ed.SPLITS}
+        sequences = _synthesized(config, tasks, workers)
+        for (split, _), sequence in tqdm(zip(tasks, sequences), total=len(tasks), desc="synth", unit="seq",
+                                         disable=not progress):
+            shards = config.shards(split)
+            first = int(dealers[split].integers(shards))
+            for k, record in enumerate(sequence.records):
+                files[split, (first + k) % shards].write(record)
+            if split == "val":
+                clusters[sequence.sequence_id] = {"scenario_cluster": sequence.cluster}
+            if split == "test":
+                submission.append(sequence.last_frame)
+            summary["scenarios"][sequence.scenario] = summary["scenarios"].get(sequence.scenario, 0) + 1
+        for f in files.values():
+            f.close()
+        for split in e2ed.SPLITS:
+            shards = config.shards(split)
+            summary["sequences"][split] = config.sequences(split)
+            summary["shards"][split] = shards
+            summary["frames"][split] = config.sequences(split) * config.frames_per_sequence
+            summary["bytes"][split] = 0
+            for shard in range(shards):
+                payloads = [payload for _, payload in read_records(spools[split, shard])]
+                order = dealers[split].permutation(len(payloads))
+                path = shard_path(out_dir, split, shard, shards)
+                write_records(path, (payloads[i] for i in order))
+                discard(spools[split, shard])
+                summary["files"].append(path.name)
+                summary["bytes"][split] += path.stat().st_size
     finally:
+        for f in files.values():
+            f.close()
         for spool in spools.values():
             discard(spool)
     for name, content in ((e2ed.CLUSTER_FILE, clusters), (e2ed.SUBMISSION_FRAMES_FILE, submission)):

@@ -75,12 +75,12 @@ def test_round_trip_equals_the_generated_frames(small):
                     calibration.width, calibration.height)
 
 
-def test_same_seed_same_bytes_other_seed_other_data(tmp_path):
-    tiny = dataclasses.replace(SMALL, training_sequences=2, val_sequences=1, test_sequences=1, frames_per_sequence=2,
-                               training_shards=1, val_shards=1, test_shards=1)
+def test_same_seed_same_bytes_for_any_number_of_workers_other_seed_other_data(tmp_path):
+    tiny = dataclasses.replace(SMALL, training_sequences=5, val_sequences=1, test_sequences=1, frames_per_sequence=2,
+                               training_shards=2, val_shards=1, test_shards=1)
     runs = {}
-    for name, config in (("a", tiny), ("b", tiny), ("c", dataclasses.replace(tiny, seed=4))):
-        synth.generate(tmp_path / name, config, progress=False)
+    for name, config, workers in (("a", tiny, 1), ("b", tiny, 2), ("c", dataclasses.replace(tiny, seed=4), 1)):
+        synth.generate(tmp_path / name, config, progress=False, workers=workers)
         runs[name] = {p.name: p.read_bytes() for p in sorted((tmp_path / name).iterdir())}
     assert runs["a"] == runs["b"]
     assert runs["a"].keys() == runs["c"].keys()
