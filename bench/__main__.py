@@ -40,7 +40,7 @@ def table(results: dict) -> list[tuple[str, str, str, str]]:
     demo = syn["demo"]
     rows = [
         (f"synth: demo dataset ({sum(demo['frames'].values())} frames, scale {syn['config']['image_scale']})",
-         f"{demo['seconds']:.0f} s", f"{sum(demo['mb'].values()):.0f} MB", "a minute or two on one core"),
+         f"{demo['seconds']:.0f} s", f"{sum(demo['mb'].values()):.0f} MB", "about 2 minutes on 2 cores"),
         ("synth: full-size frame", f"{syn['full_size']['frame_mb']:.2f} MB, {syn['full_size']['seconds_per_frame']:.2f} s",
          "real frame 2.27 MB", "realistic size"),
         ("synth: ridge ADE@5s, states vs + thumbnail", f"{syn['vision']['ade_5s_states']:.2f} / "

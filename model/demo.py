@@ -11,11 +11,15 @@ on this data the `thumbnail` feature is the honest test that vision works end to
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
+import multiprocessing
+import os
 import time
 from pathlib import Path
 
+import torch
 from tqdm import tqdm
 
 from model import report, score, submit, train
@@ -24,10 +28,12 @@ from pipeline.errors import UsageError
 from pipeline.preprocess import PreprocessConfig, preprocess
 from pipeline.preprocess import format_summary as preprocess_report
 from pipeline.synth import SynthConfig, generate
+from pipeline.synth import format_summary as synth_summary
 
 DEMO_ENCODERS = ("vit", "clip", "dino", "thumbnail")
 TINY = {"vit": "tiny", "clip": "tiny", "dino": "tiny"}
 VISION_MARGIN = 0.20  # images must cut ADE@5s top-1 by at least this much against blank images
+MAX_PARALLEL_RUNS = 4  # runs trained at once on a CPU, one per core
 MARKER = "demo.json"  # records the demo settings an output directory was made with
 
 
@@ -72,11 +78,11 @@ class DemoSettings:
     training: dict  # TrainConfig fields
 
 
-FULL = DemoSettings(SynthConfig(), {"size": "compact", "epochs": 30})
+FULL = DemoSettings(SynthConfig(), {"size": "compact", "epochs": 20, "lr": 2e-3})
 QUICK = DemoSettings(
-    dataclasses.replace(SynthConfig(), training_sequences=48, val_sequences=12, test_sequences=6,
-                        frames_per_sequence=8, training_shards=2, val_shards=1, test_shards=1),
-    {"size": "compact", "epochs": 20})
+    dataclasses.replace(SynthConfig(), training_sequences=96, val_sequences=24, test_sequences=6,
+                        training_shards=2, val_shards=1, test_shards=1),
+    {"size": "compact", "epochs": 20, "lr": 2e-3})
 
 
 def train_config(run: DemoRun, cache: Path, runs: Path, settings: DemoSettings, device: str) -> train.TrainConfig:
@@ -99,6 +105,56 @@ def _stage(message: str) -> None:
     tqdm.write(f"== {message}")
 
 
+def _finished(run_dir: Path) -> bool:
+    """Whether the run is trained and scored, the score newer than the checkpoint it scored."""
+    metrics, best = run_dir / f"score-val/{score.METRICS_FILE}", run_dir / "checkpoints" / "best.pt"
+    return metrics.is_file() and best.is_file() and metrics.stat().st_mtime > best.stat().st_mtime
+
+
+def _init_worker(lock, slots, threads: int) -> None:
+    tqdm.set_lock(lock)
+    os.environ["TQDM_POSITION"] = str(slots.get())  # each worker's training bar on its own line
+    torch.set_num_threads(threads)
+
+
+def _train_and_score(run: DemoRun, cache: Path, runs: Path, settings: DemoSettings, device: str) -> str:
+    summary = train.train(train_config(run, cache, runs, settings, device))
+    score.score(score.ScoreConfig(cache=cache, run=runs / run.name, split="val", device=device))
+    return train.format_summary(summary)
+
+
+def _train_and_score_all(cache: Path, runs: Path, settings: DemoSettings, config: DemoConfig) -> dict:
+    """Train and score every unfinished run; returns run name -> its val metrics.
+
+    The compact networks are too small for a CPU's threads to speed up one run, so on a CPU the runs
+    go to worker processes, one per core."""
+    todo = [run for run in DEMO_RUNS if not _finished(runs / run.name)]
+    cores = os.cpu_count() or 1
+    workers = 1 if config.device != "cpu" else max(1, min(cores, MAX_PARALLEL_RUNS, len(todo)))
+    if todo:
+        _stage(f"train and score {len(todo)} runs ({workers} at a time) -> {runs}")
+    if workers == 1:
+        for run in todo:
+            tqdm.write(_train_and_score(run, cache, runs, settings, config.device))
+    elif todo:
+        context = multiprocessing.get_context("spawn")
+        lock = context.RLock()  # the bars' lock, shared with the workers (tqdm's own is fork-made)
+        tqdm.set_lock(lock)
+        slots = context.Queue()
+        for slot in range(workers):
+            slots.put(slot + 1)
+        with concurrent.futures.ProcessPoolExecutor(
+                workers, mp_context=context, initializer=_init_worker,
+                initargs=(lock, slots, max(1, cores // workers))) as pool, \
+                tqdm(total=len(todo), desc="demo runs", unit="run", position=0) as bar:
+            jobs = [pool.submit(_train_and_score, run, cache, runs, settings, config.device) for run in todo]
+            for job in concurrent.futures.as_completed(jobs):
+                tqdm.write(job.result())
+                bar.update()
+    return {run.name: json.loads((runs / run.name / f"score-val/{score.METRICS_FILE}").read_text())
+            for run in DEMO_RUNS}
+
+
 def run_demo(config: DemoConfig, settings: DemoSettings | None = None) -> dict:
     """Run (or finish) the demo in config.out; returns the results and the report's path."""
     started = time.perf_counter()
@@ -110,22 +166,12 @@ def run_demo(config: DemoConfig, settings: DemoSettings | None = None) -> dict:
 
     if not (data / e2ed.SUBMISSION_FRAMES_FILE).is_file():  # written last by the generator
         _stage(f"synthetic WOD-E2E -> {data}")
-        generate(data, synth)
+        tqdm.write(synth_summary(generate(data, synth)))
     _stage(f"preprocess -> {cache}")
     tqdm.write(preprocess_report(preprocess(PreprocessConfig(
         data=data, cache=cache, encoders=DEMO_ENCODERS, checkpoints=TINY, device=config.device))))
 
-    results = {}
-    for run in DEMO_RUNS:
-        run_dir = runs / run.name
-        metrics_path = run_dir / f"score-val/{score.METRICS_FILE}"
-        best = run_dir / "checkpoints" / "best.pt"
-        if not (metrics_path.is_file() and best.is_file() and metrics_path.stat().st_mtime > best.stat().st_mtime):
-            _stage(f"train {run.label} -> {run_dir}")
-            summary = train.train(train_config(run, cache, runs, settings, config.device))
-            tqdm.write(train.format_summary(summary))
-            score.score(score.ScoreConfig(cache=cache, run=run_dir, split="val", device=config.device))
-        results[run.name] = json.loads(metrics_path.read_text())
+    results = _train_and_score_all(cache, runs, settings, config)
 
     _stage("submission for the synthetic test split")
     submission = submit.submit(submit.SubmitConfig(
@@ -133,7 +179,7 @@ def run_demo(config: DemoConfig, settings: DemoSettings | None = None) -> dict:
         account="demo@example.com", description="MTR-VP on synthetic WOD-E2E (tiny random encoders)",
         device=config.device))
     vision = vision_checks(results)
-    path = write_demo_report(out, results, vision, submission)
+    path = write_demo_report(out, results, vision, submission, quick=settings is QUICK)
     return {"report": str(path), "results": results, "vision": vision, "submission": submission,
             "seconds": time.perf_counter() - started}
 
@@ -159,7 +205,7 @@ def paper_table(results: dict) -> tuple[list[str], dict[str, dict]]:
     return clusters, rows
 
 
-def write_demo_report(out: Path, results: dict, vision: list[dict], submission: dict) -> Path:
+def write_demo_report(out: Path, results: dict, vision: list[dict], submission: dict, quick: bool = False) -> Path:
     clusters, rows = paper_table(results)
     flat = {label: {**metrics, **{f"RFS {c}": metrics.get("rfs_by_cluster", {}).get(c, {}).get("rfs")
                                   for c in clusters}}
@@ -183,6 +229,9 @@ def write_demo_report(out: Path, results: dict, vision: list[dict], submission: 
         "python cli.py train --cache CACHE --out RUN --variant mtrvp, python cli.py score --cache CACHE "
         "--run RUN, python cli.py submit ... (see the README).",
     ]
+    if quick:
+        notes.append("This is the --quick demo: a small dataset and short training that check that "
+                     "everything runs. The images-versus-blank comparison needs the full demo's dataset.")
     sections = [
         ("Results on the synthetic val split (paper table layout)", report.metrics_table(flat, keys)),
         ("Does the model use the cameras? ADE@5s top-1 with images and with blank images",
@@ -203,6 +252,7 @@ def headline(summary: dict) -> str:
         lines.append(f"{label:44}" + "".join(f"{metrics.get(k, float('nan')):13.3f}" for k in keys))
     for check in summary["vision"]:
         lines.append(f"images vs blank, {check['run']}: ADE@5s top-1 {check['ade_5s_top1']:.3f} vs "
-                     f"{check['blank_ade_5s_top1']:.3f} m ({100 * check['gain']:.1f} % better)")
+                     f"{check['blank_ade_5s_top1']:.3f} m ({100 * abs(check['gain']):.1f} % "
+                     f"{'better' if check['gain'] >= 0 else 'worse'}; the check asks for {100 * VISION_MARGIN:.0f} %)")
     lines.append(f"report: {summary['report']} ({summary['seconds']:.0f} s)")
     return "\n".join(lines)

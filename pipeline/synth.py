@@ -78,11 +78,13 @@ class SynthConfig:
     """What to generate. The defaults make the demo's dataset."""
 
     seed: int = 0  # seeds everything: the same seed and options give byte-identical files
-    training_sequences: int = 120  # sequences in the training split
-    val_sequences: int = 24  # sequences in the val split (one rated frame each)
+    # Many short sequences rather than a few long ones: what the model learns to see comes from the
+    # number of distinct scenes, and neighbouring frames of one sequence are near-duplicates.
+    training_sequences: int = 900  # sequences in the training split
+    val_sequences: int = 100  # sequences in the val split (one rated frame each)
     test_sequences: int = 24  # sequences in the test split (futures withheld)
-    frames_per_sequence: int = 12  # frames kept per sequence
-    frame_stride: int = 5  # frame indices kept: 0, stride, 2 * stride, ... (the real data has every index)
+    frames_per_sequence: int = 3  # frames kept per sequence
+    frame_stride: int = 10  # frame indices kept: 0, stride, 2 * stride, ... (the real data has every index)
     training_shards: int = 4  # TFRecord shards of the training split
     val_shards: int = 2  # TFRecord shards of the val split
     test_shards: int = 2  # TFRecord shards of the test split
