@@ -33,7 +33,7 @@ from pipeline.synth import format_summary as synth_summary
 DEMO_ENCODERS = ("vit", "clip", "dino", "thumbnail")
 TINY = {"vit": "tiny", "clip": "tiny", "dino": "tiny"}
 VISION_MARGIN = 0.20  # images must cut ADE@5s top-1 by at least this much against blank images
-MAX_PARALLEL_RUNS = 4  # runs trained at once on a CPU, one per core
+MAX_PARALLEL_RUNS = 4  # at most this many runs at once on a CPU, one per core
 MARKER = "demo.json"  # records the demo settings an output directory was made with
 
 
