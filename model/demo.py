@@ -143,14 +143,16 @@ def _train_and_score_all(cache: Path, runs: Path, settings: DemoSettings, config
         slots = context.Queue()
         for slot in range(workers):
             slots.put(slot + 1)
-        with concurrent.futures.ProcessPoolExecutor(
-                workers, mp_context=context, initializer=_init_worker,
-                initargs=(lock, slots, max(1, cores // workers))) as pool, \
-                tqdm(total=len(todo), desc="demo runs", unit="run", position=0) as bar:
-            jobs = [pool.submit(_train_and_score, run, cache, runs, settings, config.device) for run in todo]
-            for job in concurrent.futures.as_completed(jobs):
-                tqdm.write(job.result())
-                bar.update()
+        pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
+                                                      initargs=(lock, slots, max(1, cores // workers)))
+        try:
+            with tqdm(total=len(todo), desc="demo runs", unit="run", position=0) as bar:
+                jobs = [pool.submit(_train_and_score, run, cache, runs, settings, config.device) for run in todo]
+                for job in concurrent.futures.as_completed(jobs):
+                    tqdm.write(job.result())
+                    bar.update()
+        finally:  # a failed run stops the demo without training the runs still waiting
+            pool.shutdown(cancel_futures=True)
     return {run.name: json.loads((runs / run.name / f"score-val/{score.METRICS_FILE}").read_text())
             for run in DEMO_RUNS}
 

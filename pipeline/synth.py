@@ -308,10 +308,13 @@ def _synthesized(config: SynthConfig, tasks: list[tuple[str, int]], workers: int
         yield from (_sequence_records(config, split, index) for split, index in tasks)
         return
     context = multiprocessing.get_context("spawn")  # no fork of a parent that may hold torch threads
-    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
+    pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=context)
+    try:
         # consecutive sequences share a vehicle: hand them to one worker together
         yield from pool.map(_sequence_records, itertools.repeat(config), *zip(*tasks),
                             chunksize=SEQUENCES_PER_VEHICLE)
+    finally:  # on an error or an interrupt, stop at once rather than make the remaining sequences
+        pool.shutdown(cancel_futures=True)
 
 
 def default_workers() -> int:
