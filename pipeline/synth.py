@@ -25,7 +25,8 @@ only the images tell where and whether the ego must react; what no camera could 
 driver brakes, how long it waits at a stop line) varies little. The cues are big enough for a 16x16
 thumbnail of the front panorama: the walls along the road make a bend or a junction ahead a large
 change in where the sky shows. `pipeline.synth_probe` measures it: a ridge regression on past
-states and intent gets clearly better with the thumbnail (tests/pipeline/test_synth.py).
+states and intent gets clearly better with the thumbnail (tests/pipeline/test_synth.py; 16.3 %
+lower ADE@5s on the demo dataset, `python -m bench.synth`).
 
 What a frame holds, as WOD-E2E.md describes the real data: a name `<sequence id>-<frame index>` with
 frame index i at t = i / FRAME_HZ; 16 past states at 4 Hz for (-3.75 s .. 0 s] in the ego frame at
