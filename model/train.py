@@ -140,7 +140,7 @@ def _optimizer(model: MTRVP, config: TrainConfig) -> torch.optim.Optimizer:
     no_decay = [p for p in model.parameters() if p.dim() < 2]
     groups = [{"params": decay, "weight_decay": config.weight_decay},
               {"params": no_decay, "weight_decay": 0.0}]
-    # fused: one kernel per step instead of ~10 per parameter tensor (10 % of a compact CPU step)
+    # fused: one kernel per step instead of ~10 per parameter tensor (4-10 % of a compact CPU step)
     if config.optimizer == "adam":
         return torch.optim.Adam(groups, lr=config.lr, fused=True)
     if config.optimizer == "adamw":
