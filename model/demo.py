@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from model import report, score, submit, train
 from pipeline import e2ed
+from pipeline.atomic import write_json
 from pipeline.errors import UsageError
 from pipeline.preprocess import PreprocessConfig, preprocess
 from pipeline.preprocess import format_summary as preprocess_report
@@ -97,8 +98,7 @@ def _check_marker(out: Path, settings: dict) -> None:
     path = out / MARKER
     if path.is_file() and json.loads(path.read_text()) != settings:
         raise UsageError(f"{out} holds a demo made with other settings ({path}); use another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(settings, indent=1))
+    write_json(path, settings)
 
 
 def _stage(message: str) -> None:

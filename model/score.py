@@ -9,7 +9,6 @@ alone achieve). The predictions are saved, so the scores can be recomputed witho
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +20,7 @@ from model.baselines import BASELINES
 from model.evaluate import ScoringTargets, metric_set
 from model.predict import load_run
 from model.submission import read_submission
-from pipeline.atomic import atomic_file
+from pipeline.atomic import atomic_file, write_json
 from pipeline.errors import UsageError
 
 PREDICTIONS_FILE = "predictions.npz"
@@ -53,11 +52,6 @@ def load_predictions(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarr
         return saved["frame_names"].astype(object), saved["trajectories"], saved["probabilities"]
 
 
-def _write_json(path: Path, result: dict) -> None:
-    with atomic_file(path) as tmp:
-        Path(tmp).write_text(json.dumps(result, indent=1))
-
-
 def score(config: ScoreConfig) -> dict:
     """Predict, score (model, blank images, baselines) and write the outputs; returns metrics."""
     out = Path(config.out) if config.out is not None else Path(config.run) / f"score-{config.split}"
@@ -78,7 +72,7 @@ def score(config: ScoreConfig) -> dict:
     single = np.ones((len(past), 1))
     result["baselines"] = {name: metric_set(baseline(past)[:, None], single, targets)
                            for name, baseline in BASELINES.items()}
-    _write_json(out / METRICS_FILE, result)
+    write_json(out / METRICS_FILE, result)
     if config.report:
         _write_run_report(out / REPORT_FILE, config, run, result, targets, trajectories, probabilities)
     return result
@@ -121,7 +115,7 @@ def score_submission(cache: str | Path, submission: str | Path, split: str = "va
     result.update(submission=str(submission), split=split,
                   n_split_frames_not_submitted=len(targets_all.frame_names) - len(names))
     if out is not None:
-        _write_json(Path(out) / METRICS_FILE, result)
+        write_json(Path(out) / METRICS_FILE, result)
     return result
 
 

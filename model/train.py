@@ -40,7 +40,7 @@ from features.dataset import SplitData, compute_normalization, holdout_split, lo
 from model.metrics import ade_against_log
 from model.mtrvp import MTRVP, SIZES, VARIANTS, ModelConfig, winner_takes_all_loss
 from model.predict import checkpoint_path, predict_rows
-from pipeline.atomic import atomic_file
+from pipeline.atomic import atomic_file, write_json
 from pipeline.errors import UsageError
 
 try:
@@ -191,11 +191,6 @@ def _save(obj, path: Path) -> None:
         torch.save(obj, tmp)
 
 
-def _write_json(obj, path: Path) -> None:
-    with atomic_file(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=2) + "\n")
-
-
 def train(config: TrainConfig) -> dict | None:
     """Train one run. Under torchrun every process calls it; rank 0 returns {run_dir, steps,
     best_step, best (holdout metrics), seconds, samples_per_second (training steps only, not
@@ -285,10 +280,10 @@ def train(config: TrainConfig) -> dict | None:
     writer = None
     if master:
         run_dir.mkdir(parents=True, exist_ok=True)
-        _write_json({"train": saved_config, "model": dataclasses.asdict(network),
+        write_json(run_dir / "config.json", {"train": saved_config, "model": dataclasses.asdict(network),
                      "encoders": data.encoder_metadata, "train_frames": len(train_rows),
                      "holdout_frames": len(holdout_rows), "steps": total_steps,
-                     "num_parameters": raw_model.num_parameters()}, run_dir / "config.json")
+                     "num_parameters": raw_model.num_parameters()})
         if config.resume:  # drop what the killed run logged after its last checkpoint
             kept = [line for line in metrics_path.read_text().splitlines()
                     if json.loads(line)["step"] <= start_step] if metrics_path.exists() else []

@@ -8,6 +8,7 @@ next run once its owner is gone (only owners on this host can be checked, so onl
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import re
 import shutil
@@ -59,6 +60,12 @@ def atomic_file(final: str | os.PathLike):
         commit(tmp, final)
     finally:
         discard(tmp)
+
+
+def write_json(path: str | os.PathLike, obj) -> None:
+    """`obj` as indented JSON at `path`, atomically."""
+    with atomic_file(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=1) + "\n")
 
 
 def _alive(pid: int) -> bool:

@@ -20,7 +20,7 @@ import os
 import socket
 from pathlib import Path
 
-from pipeline.atomic import atomic_file
+from pipeline.atomic import write_json
 from pipeline.errors import UsageError
 
 MANIFEST_DIR = "manifest"
@@ -63,8 +63,7 @@ def write_entry(cache: str | os.PathLike, stage: str, input_path: Path, input_id
         "seconds": round(seconds, 3),
         "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
-    with atomic_file(entry_path(cache, stage, input_identity["name"])) as tmp:
-        tmp.write_text(json.dumps(entry, indent=1))
+    write_json(entry_path(cache, stage, input_identity["name"]), entry)
     return entry
 
 

@@ -43,7 +43,6 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import itertools
-import json
 import math
 import multiprocessing
 import os
@@ -55,7 +54,7 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline import e2ed, synth_render, synth_world
-from pipeline.atomic import atomic_file, discard, temporary_path
+from pipeline.atomic import discard, temporary_path, write_json
 from pipeline.errors import UsageError
 from pipeline.frames import Calibration, encode_frame
 from pipeline.shards import split_of
@@ -385,8 +384,7 @@ def generate(out_dir: str | os.PathLike, config: SynthConfig = SynthConfig(), pr
         for spool in spools.values():
             discard(spool)
     for name, content in ((e2ed.CLUSTER_FILE, clusters), (e2ed.SUBMISSION_FRAMES_FILE, submission)):
-        with atomic_file(out_dir / name) as tmp:
-            tmp.write_text(json.dumps(content, indent=1))
+        write_json(out_dir / name, content)
         summary["files"].append(name)
     summary["seconds"] = round(time.perf_counter() - started, 2)
     return summary
