@@ -18,15 +18,20 @@ submission file), they are scored by this one function, so the numbers are compa
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import numpy as np
 import pyarrow as pa
 
+from features.kinematics import read_kinematics
 from model import metrics
 from pipeline import e2ed
 from pipeline.errors import UsageError
 
 NO_CLUSTER = "(no cluster)"
+# The kinematics columns the targets are made of (not the past states: predictions are already made).
+TARGET_COLUMNS = ["frame_name", "future_xy", "initial_speed", "intent", "scenario_cluster", "rater_trajectories",
+                  "rater_scores", "source_file", "record_offset"]
 
 
 @dataclasses.dataclass
@@ -43,6 +48,11 @@ class ScoringTargets:
     rater_scores: list[np.ndarray]  # N arrays (P,)
     source_file: np.ndarray  # [N] object: the shard each frame was read from ...
     record_offset: np.ndarray  # [N] int64: ... and where in it, to read its images back
+
+    @classmethod
+    def read(cls, cache: str | os.PathLike, split: str) -> "ScoringTargets":
+        """The targets of a split of the cache, read from its kinematics."""
+        return cls.from_kinematics(read_kinematics(cache, split, columns=TARGET_COLUMNS))
 
     @classmethod
     def from_kinematics(cls, table: pa.Table) -> "ScoringTargets":

@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 
 from features.dataset import load_split
-from features.kinematics import read_kinematics
 from model import plots, report
 from model.baselines import BASELINES
 from model.evaluate import ScoringTargets, metric_set
@@ -57,7 +56,7 @@ def score(config: ScoreConfig) -> dict:
     out = Path(config.out) if config.out is not None else Path(config.run) / f"score-{config.split}"
     run = load_run(config.run, config.checkpoint, config.device)
     data = load_split(config.cache, config.split, run.encoders)
-    targets_all = ScoringTargets.from_kinematics(read_kinematics(config.cache, config.split))
+    targets_all = ScoringTargets.read(config.cache, config.split)
     targets = targets_all.select(data.frame_names)
 
     trajectories, probabilities = run.predict(data)
@@ -109,7 +108,7 @@ def score_submission(cache: str | Path, submission: str | Path, split: str = "va
     names, trajectories, _ = read_submission(submission)
     if not names:
         raise UsageError(f"{submission} holds no predictions")
-    targets_all = ScoringTargets.from_kinematics(read_kinematics(cache, split))
+    targets_all = ScoringTargets.read(cache, split)
     targets = targets_all.select(names)
     result = metric_set(trajectories[:, None], np.ones((len(names), 1)), targets)
     result.update(submission=str(submission), split=split,
