@@ -4,7 +4,8 @@ what the past states do not (pipeline.synth_probe) on the demo's training split.
 
     python -m bench.synth [--quick] [--keep DIR]
 
-One core; other jobs on the machine slow it down, so compare figures from the same run.
+Generation uses one worker process per core (at most 8); other jobs on the machine slow it down,
+so compare figures from the same run.
 """
 
 from __future__ import annotations

@@ -21,8 +21,8 @@ from pipeline.e2ed import PANORAMA_CAMERAS, CameraName
 HORIZON_LABELS = ("3 s", "5 s")
 PREDICTION_COLOR = "tab:blue"
 LOG_COLOR = "black"
-# Rater score 0 (red) .. 10 (green), dark enough to read on white at every score.
 LOSS_KEYS = ("loss", "regression", "classification")  # as model.train logs them
+# Rater score 0 (red) .. 10 (green), dark enough to read on white at every score.
 RATER_CMAP = LinearSegmentedColormap.from_list("rater_score", ["#d62728", "#ff7f0e", "#2ca02c"])
 
 
