@@ -8,7 +8,7 @@ What a sequence contains (see `pipeline.synth_world` and `pipeline.synth_render`
 - A flat world with a road that runs straight or bends (once or in an S), single- or multi-lane,
   urban (curbs, sidewalks, a continuous row of buildings) or rural (grass, a continuous tree line),
   sometimes meeting a crossing road at a junction with a stop line, a stop sign, crosswalks and a
-  yellow signal mast arm over the lanes.
+  yellow signal gantry across the road.
 - One event that makes the ego react: a bend to follow, a stop and a turn at the junction, a
   construction zone (cones, barriers, arrow board) or debris to get around, a pedestrian or cyclist
   crossing, a queue or a lead vehicle braking, a cut-in, a stopped truck or a special vehicle.
@@ -23,8 +23,10 @@ show what comes: the bend 5-40 m ahead, the junction where the intent says turn,
 crosswalk, the stopped truck. Event distances, speeds (4-15 m/s), road widths and light vary, so
 only the images tell where and whether the ego must react; what no camera could show (how hard this
 driver brakes, how long it waits at a stop line) varies little. The cues are big enough for a 16x16
-thumbnail of the front panorama: the walls along the road make a bend or a junction ahead a large
-change in where the sky shows. `pipeline.synth_probe` measures it: a ridge regression on past
+thumbnail of the front panorama: the walls along the road make a bend ahead a large change in
+where the sky shows, and a gantry spans the sky before every junction and crosswalk (stop lines
+alone vanish at 16x16: without the gantry, the thumbnail model missed the stop at a junction it
+was going straight over from 20 m). `pipeline.synth_probe` measures it: a ridge regression on past
 states and intent gets clearly better with the thumbnail (tests/pipeline/test_synth.py; 16.3 %
 lower ADE@5s on the demo dataset, `python -m bench.synth`).
 

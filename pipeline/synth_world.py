@@ -616,17 +616,20 @@ def _sign(road: Road, s: float, albedo, height: float = 2.0) -> list[tuple]:
             (x, y, 0.0, 0.08, 0.85, 0.85, height, albedo, LIGHT_NONE)]
 
 
-def _mast_arm(road: Road, s: float, albedo, panels: int) -> list[tuple]:
-    """A pole on the right shoulder with an arm over the forward lanes carrying `panels` panels
-    (signal heads or signs) against the sky: what announces a junction or a crossing from afar."""
-    pole = road.at(s, -(road.right_edge + 1.0))
-    arm = road.at(s, -(road.right_edge + 1.0) / 2)
+def _gantry(road: Road, s: float, albedo, panels: int) -> list[tuple]:
+    """A beam across the whole road on a pole at each side, with `panels` panels (signal heads or
+    signs) hung over the forward lanes: what announces a junction or a crossing from afar. The
+    beam spans the sky between the roadside walls, so even a 16x16 view shows it from some 30 m."""
+    right, left = road.at(s, -(road.right_edge + 1.0)), road.at(s, road.left_edge + 1.0)
+    middle = road.at(s, (road.left_edge - road.right_edge) / 2)
     heading = float(road.line.headings[road.line.index(s)])
-    rows = [(*pole, 0.0, 0.25, 0.25, 5.8, 0.0, _YELLOW, LIGHT_NONE),
-            (*arm, heading + math.pi / 2, road.right_edge + 1.2, 0.25, 0.25, 5.6, _YELLOW, LIGHT_NONE)]
+    rows = [(*right, 0.0, 0.3, 0.3, 6.0, 0.0, _YELLOW, LIGHT_NONE),
+            (*left, 0.0, 0.3, 0.3, 6.0, 0.0, _YELLOW, LIGHT_NONE),
+            (*middle, heading + math.pi / 2, road.right_edge + road.left_edge + 2.3, 0.4, 0.9, 5.1,
+             _YELLOW, LIGHT_NONE)]
     for k in range(panels):
         x, y = road.at(s, road.lane_center(k % road.lanes_forward) + 0.4 * (k // road.lanes_forward))
-        rows.append((x, y, heading, 0.3, 1.0, 1.2, 4.4, albedo, LIGHT_NONE))
+        rows.append((x, y, heading, 0.3, 1.0, 1.2, 3.9, albedo, LIGHT_NONE))
     return rows
 
 
@@ -654,14 +657,14 @@ def _curve(setting: _Setting) -> World:
     segments.append((ROUTE_AHEAD_M, 0.0))
     road = _road(rng, centerline((0.0, 0.0), 0.0, segments))
     route = _lane_route(road, int(rng.integers(road.lanes_forward)))
-    # Chevron signs along the outside of the first bend.
+    # Large chevron boards along the outside of the first bend, every 8 m.
     outside = -(road.right_edge + 1.0) if segments[1][1] > 0 else road.left_edge + 1.0
     static = []
-    for s in np.arange(start, start + segments[1][0], 12.0):
+    for s in np.arange(start, start + segments[1][0], 8.0):
         x, y = road.at(s, outside)
         heading = float(road.line.headings[road.line.index(s)])
         static += [(x, y, 0.0, 0.1, 0.1, 1.0, 0.0, (0.5, 0.5, 0.5), LIGHT_NONE),
-                   (x, y, heading, 0.08, 1.0, 1.0, 1.0, _YELLOW, LIGHT_NONE)]
+                   (x, y, heading, 0.08, 1.5, 1.8, 1.0, _YELLOW, LIGHT_NONE)]
     return _world(setting, [road], route, static=static,
                   wrong_route=_tangent_route(route, start - ROAD_BEHIND_M))
 
@@ -671,7 +674,9 @@ def _intersection(setting: _Setting) -> World:
     intent says which, the images say where) or go straight."""
     rng = setting.rng
     road = _road(rng)
-    s_junction = ROAD_BEHIND_M + max(25.0, setting.reached_at(1.0, setting.frames_span_s + 5.0))
+    # Reached between 1 s after the first frame and 4 s after the last: the stop before a junction
+    # much farther away would fall inside a frame's future while its gantry is too small to see.
+    s_junction = ROAD_BEHIND_M + max(25.0, setting.reached_at(1.0, setting.frames_span_s + 4.0))
     junction = road.line.points[road.line.index(s_junction)]
     lanes = int(rng.choice([1, 2]))
     cross_line = centerline((junction[0], junction[1] - CROSS_ROAD_HALF_LENGTH_M), math.pi / 2,
@@ -715,7 +720,7 @@ def _intersection(setting: _Setting) -> World:
     stop_s = s_junction - half_cross - 5.0
     stops = [Stop(stop_s - ROAD_BEHIND_M, wait_s=float(rng.uniform(1.0, 1.3)))]
     stop_lines = [StopLine(0, stop_s), StopLine(1, CROSS_ROAD_HALF_LENGTH_M - half_road - 5.0)]
-    static = _mast_arm(road, s_junction - half_cross - 1.0, _YELLOW, road.lanes_forward)
+    static = _gantry(road, s_junction - half_cross - 1.0, _YELLOW, road.lanes_forward)
     static += _sign(road, stop_s, (0.1, 0.1, 0.85))
     agents = []
     if rng.random() < 0.6:  # a car waiting on the cross road, out of the ego's way
@@ -827,7 +832,7 @@ def _pedestrian_crossing(setting: _Setting) -> World:
     agents = [agent]
     if rng.random() < 0.4:
         agents.append(dataclasses.replace(agent, parts=_pedestrian(rng), xy=agent.xy + (0.8, 0.5)))
-    static = _mast_arm(road, s_cross - 2.0, (0.1, 0.85, 0.95), road.lanes_forward)
+    static = _gantry(road, s_cross - 2.0, (0.1, 0.85, 0.95), road.lanes_forward)
     return _world(setting, [road], _lane_route(road, lane), stops=[stop],
                   agents=agents, static=static, crosswalks=[Crosswalk(0, s_cross)])
 
