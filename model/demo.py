@@ -60,8 +60,11 @@ DEMO_RUNS = (
     DemoRun("mtrvp-thumbnail-blank", "MTR-VP, thumbnail feature, blank images", "mtrvp",
             image_encoder="thumbnail", blank_images=True),
 )
-# (with images, without): the comparisons that show whether the model uses the cameras
-VISION_PAIRS = (("mtrvp-thumbnail", "mtrvp-thumbnail-blank"), ("mtrvp", "mtrvp-blank"), ("fusion", "fusion-blank"))
+# (with images, without, judged): the comparisons that show whether the model uses the cameras.
+# Only the thumbnail pair is held to VISION_MARGIN: the demo's ViT is random, so its pairs show
+# what an encoder without pretraining gives, with nothing to pass.
+VISION_PAIRS = (("mtrvp-thumbnail", "mtrvp-thumbnail-blank", True), ("mtrvp", "mtrvp-blank", False),
+                ("fusion", "fusion-blank", False))
 
 
 @dataclasses.dataclass
@@ -187,14 +190,21 @@ def run_demo(config: DemoConfig, settings: DemoSettings | None = None) -> dict:
 
 
 def vision_checks(results: dict) -> list[dict]:
-    """For each (images, blank) pair: ADE@5s top-1 of both and the relative gain from the images."""
+    """For each (images, blank) pair: ADE@5s top-1 of both, the relative gain from the images, and
+    whether it reaches VISION_MARGIN (None for the pairs not judged)."""
     checks = []
-    for with_images, blank in VISION_PAIRS:
+    for with_images, blank, judged in VISION_PAIRS:
         seen, unseen = results[with_images]["ade_5s_top1"], results[blank]["ade_5s_top1"]
         gain = 1.0 - seen / unseen
         checks.append({"run": with_images, "blank_run": blank, "ade_5s_top1": seen, "blank_ade_5s_top1": unseen,
-                       "gain": gain, "passes": gain >= VISION_MARGIN})
+                       "gain": gain, "passes": gain >= VISION_MARGIN if judged else None})
     return checks
+
+
+def _verdict(check: dict) -> str:
+    if check["passes"] is None:
+        return "not judged (random encoder)"
+    return "yes" if check["passes"] else "NO"
 
 
 def paper_table(results: dict) -> tuple[list[str], dict[str, dict]]:
@@ -217,7 +227,7 @@ def write_demo_report(out: Path, results: dict, vision: list[dict], submission: 
             *(f"RFS {c}" for c in clusters))
     vision_rows = "".join(
         f"<tr><td>{check['run']}</td><td>{check['ade_5s_top1']:.3f}</td><td>{check['blank_ade_5s_top1']:.3f}</td>"
-        f"<td>{100 * check['gain']:.1f} %</td><td>{'yes' if check['passes'] else 'NO'}</td></tr>"
+        f"<td>{100 * check['gain']:.1f} %</td><td>{_verdict(check)}</td></tr>"
         for check in vision)
     links = "".join(f'<li><a href="runs/{run.name}/score-val/{score.REPORT_FILE}">{run.label}</a></li>'
                     for run in DEMO_RUNS)
@@ -255,6 +265,8 @@ def headline(summary: dict) -> str:
     for check in summary["vision"]:
         lines.append(f"images vs blank, {check['run']}: ADE@5s top-1 {check['ade_5s_top1']:.3f} vs "
                      f"{check['blank_ade_5s_top1']:.3f} m ({100 * abs(check['gain']):.1f} % "
-                     f"{'better' if check['gain'] >= 0 else 'worse'}; the check asks for {100 * VISION_MARGIN:.0f} %)")
+                     f"{'better' if check['gain'] >= 0 else 'worse'}; "
+                     + (_verdict(check) if check["passes"] is None else
+                        f"the check asks for {100 * VISION_MARGIN:.0f} %: {_verdict(check)}") + ")")
     lines.append(f"report: {summary['report']} ({summary['seconds']:.0f} s)")
     return "\n".join(lines)

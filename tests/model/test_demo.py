@@ -46,7 +46,8 @@ def test_vision_checks_compare_each_run_with_its_blank_twin(finished):
     assert set(checks) == {"mtrvp-thumbnail", "mtrvp", "fusion"}
     for check in checks.values():
         assert check["gain"] == pytest.approx(1 - check["ade_5s_top1"] / check["blank_ade_5s_top1"])
-        assert check["passes"] == (check["gain"] >= demo.VISION_MARGIN)
+        judged = check["run"] == "mtrvp-thumbnail"  # the demo's ViT is random: nothing to pass
+        assert check["passes"] == ((check["gain"] >= demo.VISION_MARGIN) if judged else None)
         assert check["ade_5s_top1"] == summary["results"][check["run"]]["ade_5s_top1"]
 
 
