@@ -27,7 +27,7 @@ thumbnail of the front panorama: the walls along the road make a bend ahead a la
 where the sky shows, and a gantry spans the sky before every junction and crosswalk (stop lines
 alone vanish at 16x16: without the gantry, the thumbnail model missed the stop at a junction it
 was going straight over from 20 m). `pipeline.synth_probe` measures it: a ridge regression on past
-states and intent gets clearly better with the thumbnail (tests/pipeline/test_synth.py; 16.3 %
+states and intent gets clearly better with the thumbnail (tests/pipeline/test_synth.py; 21.4 %
 lower ADE@5s on the demo dataset, `python -m bench.synth`).
 
 What a frame holds, as WOD-E2E.md describes the real data: a name `<sequence id>-<frame index>` with

@@ -260,9 +260,9 @@ def test_intent_follows_the_route():
 
 VISION = dataclasses.replace(SMALL, seed=0, training_sequences=150, val_sequences=0, test_sequences=0,
                              frames_per_sequence=8, frame_stride=7, training_shards=2, image_scale=0.05)
-# Measured with seeds 0-3 at these settings: the thumbnail cuts ridge ADE@5s by 4.8-8.3 % (seed 0:
-# 2.62 -> 2.40 m, 8.3 %); 7 % on the demo dataset's 1440 training frames. Asked for: 3 %.
-VISION_MIN_GAIN = 0.03
+# Measured with seeds 0-3 at these settings: the thumbnail cuts ridge ADE@5s by 10.9-13.3 % (seed 0:
+# 2.71 -> 2.35 m, 13.3 %); 21.4 % on the demo dataset's 2700 training frames. Asked for: 6 %.
+VISION_MIN_GAIN = 0.06
 
 
 def test_the_cameras_tell_what_the_past_states_do_not(tmp_path):
