@@ -67,7 +67,7 @@ def table(results: dict) -> list[tuple[str, str, str, str]]:
                      f"bare step {tr['bare_samples_per_second']:.0f}", f">= 0.9x: {tr['ratio']:.2f}x"))
     if "memory" in tr:
         m = tr["memory"]
-        rows.append((f"{m['frames']:,} frames in memory, 3 encoders", f"{m['peak_rss'] / 2**30:.2f} GB peak RSS",
+        rows.append((f"{m['frames']:,} frames in memory, 3 encoders", f"{m['peak_rss'] / 1e9:.2f} GB peak RSS",
                          f"{m['nbytes'] / m['frames']:.0f} B/frame", "a few GB"))
     rows.append((f"rater_feedback_score ({met['modes']} modes)",
                      f"{met['frames_per_s']['rater_feedback_score']:.0f} frames/s", "", ""))
