@@ -183,28 +183,31 @@ def run_demo(config: DemoConfig, settings: DemoSettings | None = None) -> dict:
         cache=cache, run=runs / "mtrvp", out=out / "submission.tar.gz", method_name="MTR-VP-demo",
         account="demo@example.com", description="MTR-VP on synthetic WOD-E2E (tiny random encoders)",
         device=config.device))
-    vision = vision_checks(results)
-    path = write_demo_report(out, results, vision, submission, quick=settings is QUICK)
+    quick = settings is QUICK
+    vision = vision_checks(results, quick)
+    path = write_demo_report(out, results, vision, submission, quick=quick)
     return {"report": str(path), "results": results, "vision": vision, "submission": submission,
             "seconds": time.perf_counter() - started}
 
 
-def vision_checks(results: dict) -> list[dict]:
-    """For each (images, blank) pair: ADE@5s top-1 of both, the relative gain from the images, and
-    whether it reaches VISION_MARGIN (None for the pairs not judged)."""
+def vision_checks(results: dict, quick: bool = False) -> list[dict]:
+    """For each (images, blank) pair: ADE@5s top-1 of both, the relative gain from the images,
+    whether it reaches VISION_MARGIN (None where not judged: a random encoder, or the --quick
+    demo's dataset, too small to learn from images) and that verdict in words."""
     checks = []
     for with_images, blank, judged in VISION_PAIRS:
         seen, unseen = results[with_images]["ade_5s_top1"], results[blank]["ade_5s_top1"]
         gain = 1.0 - seen / unseen
+        if not judged:
+            passes, verdict = None, "not judged (random encoder)"
+        elif quick:
+            passes, verdict = None, "not judged (--quick: too little data)"
+        else:
+            passes = gain >= VISION_MARGIN
+            verdict = "yes" if passes else "NO"
         checks.append({"run": with_images, "blank_run": blank, "ade_5s_top1": seen, "blank_ade_5s_top1": unseen,
-                       "gain": gain, "passes": gain >= VISION_MARGIN if judged else None})
+                       "gain": gain, "passes": passes, "verdict": verdict})
     return checks
-
-
-def _verdict(check: dict) -> str:
-    if check["passes"] is None:
-        return "not judged (random encoder)"
-    return "yes" if check["passes"] else "NO"
 
 
 def paper_table(results: dict) -> tuple[list[str], dict[str, dict]]:
@@ -227,7 +230,7 @@ def write_demo_report(out: Path, results: dict, vision: list[dict], submission: 
             *(f"RFS {c}" for c in clusters))
     vision_rows = "".join(
         f"<tr><td>{check['run']}</td><td>{check['ade_5s_top1']:.3f}</td><td>{check['blank_ade_5s_top1']:.3f}</td>"
-        f"<td>{100 * check['gain']:.1f} %</td><td>{_verdict(check)}</td></tr>"
+        f"<td>{100 * check['gain']:.1f} %</td><td>{check['verdict']}</td></tr>"
         for check in vision)
     links = "".join(f'<li><a href="runs/{run.name}/score-val/{score.REPORT_FILE}">{run.label}</a></li>'
                     for run in DEMO_RUNS)
@@ -266,7 +269,7 @@ def headline(summary: dict) -> str:
         lines.append(f"images vs blank, {check['run']}: ADE@5s top-1 {check['ade_5s_top1']:.3f} vs "
                      f"{check['blank_ade_5s_top1']:.3f} m ({100 * abs(check['gain']):.1f} % "
                      f"{'better' if check['gain'] >= 0 else 'worse'}; "
-                     + (_verdict(check) if check["passes"] is None else
-                        f"the check asks for {100 * VISION_MARGIN:.0f} %: {_verdict(check)}") + ")")
+                     + (check["verdict"] if check["passes"] is None else
+                        f"the check asks for {100 * VISION_MARGIN:.0f} %: {check['verdict']}") + ")")
     lines.append(f"report: {summary['report']} ({summary['seconds']:.0f} s)")
     return "\n".join(lines)

@@ -51,6 +51,18 @@ def test_vision_checks_compare_each_run_with_its_blank_twin(finished):
         assert check["ade_5s_top1"] == summary["results"][check["run"]]["ade_5s_top1"]
 
 
+@pytest.mark.parametrize("thumbnail, quick, passes, verdict", [
+    (1.5, False, True, "yes"), (1.7, False, False, "NO"), (1.5, True, None, "not judged (--quick: too little data)")])
+def test_only_the_full_demos_thumbnail_pair_is_held_to_the_margin(thumbnail, quick, passes, verdict):
+    ade = {"mtrvp-thumbnail": thumbnail, "mtrvp-thumbnail-blank": 2.0, "mtrvp": 1.0, "mtrvp-blank": 2.0,
+           "fusion": 1.0, "fusion-blank": 2.0}
+    checks = {c["run"]: c for c in demo.vision_checks({k: {"ade_5s_top1": v} for k, v in ade.items()}, quick)}
+    assert (checks["mtrvp-thumbnail"]["passes"], checks["mtrvp-thumbnail"]["verdict"]) == (passes, verdict)
+    for random_encoder in ("mtrvp", "fusion"):  # a 50 % gain, but a random ViT has nothing to prove
+        assert checks[random_encoder]["passes"] is None
+        assert checks[random_encoder]["verdict"] == "not judged (random encoder)"
+
+
 def test_a_rerun_reuses_everything(finished):
     out, summary = finished
     checkpoints = {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("*.pt")}
