@@ -19,9 +19,6 @@ from pathlib import Path
 
 from pipeline import synth, synth_probe
 from pipeline.e2ed import CAMERA_SIZES, CameraName
-from pipeline.frames import parse_frame
-from pipeline.shards import find_shards
-from pipeline.tfrecord import read_records
 
 REAL_FRAME_MB = 2.27  # a real WOD-E2E frame, eight JPEGs (WOD-E2E.md)
 REAL_CAMERA_KB = 330  # a real 972x1079 camera JPEG
@@ -56,16 +53,6 @@ def full_size_frame(seed: int) -> dict:
             "lighting": sequence.lighting}
 
 
-def vision_check(out: Path) -> dict:
-    """Ridge ADE@5s (m) on held-out training sequences, without and with the thumbnail."""
-    frames = (parse_frame(payload) for shard in find_shards(out, ("training",)) for _, payload in read_records(shard.path))
-    data = synth_probe.probe_data(frames)
-    states = synth_probe.ridge_ade(data, with_images=False)
-    images = synth_probe.ridge_ade(data, with_images=True)
-    return {"frames": len(data.future), "ade_5s_states": states, "ade_5s_with_images": images,
-            "gain": 1 - images / states}
-
-
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(prog="python -m bench.synth", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -79,7 +66,7 @@ def main(argv: list[str] | None = None) -> dict:
     with tempfile.TemporaryDirectory() as scratch:
         out = args.keep or Path(scratch) / "synth"
         results = {"config": dataclasses.asdict(config), "demo": demo_dataset(config, out)}
-        results["vision"] = vision_check(out)
+        results["vision"] = synth_probe.vision_gain(out)
     results["full_size"] = full_size_frame(config.seed)
 
     demo, full, vision = results["demo"], results["full_size"], results["vision"]

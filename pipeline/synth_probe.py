@@ -15,6 +15,7 @@ values. Both penalties were chosen once on a 200-sequence dataset and are fixed 
 from __future__ import annotations
 
 import dataclasses
+import os
 from typing import Iterable
 
 import numpy as np
@@ -22,7 +23,9 @@ import numpy as np
 from features.encoders import ThumbnailEncoder
 from features.images import front_panorama
 from pipeline.e2ed import FUTURE_STEPS, HORIZON_5S_STEPS, Intent
-from pipeline.frames import Frame
+from pipeline.frames import Frame, parse_frame
+from pipeline.shards import find_shards
+from pipeline.tfrecord import read_records
 
 STATE_PENALTY = 3.0
 IMAGE_PENALTY = 3000.0
@@ -88,3 +91,15 @@ def ridge_ade(data: ProbeData, with_images: bool, folds: int = FOLDS) -> float:
         offsets = (predicted - data.future[held]).reshape(-1, FUTURE_STEPS, 2)[:, :HORIZON_5S_STEPS]
         errors.append(np.linalg.norm(offsets, axis=2).mean(axis=1))
     return float(np.concatenate(errors).mean())
+
+
+def vision_gain(directory: str | os.PathLike, split: str = "training") -> dict:
+    """The check on a dataset directory's split: {frames, ade_5s_states, ade_5s_with_images (m),
+    gain (the relative cut from the thumbnail)}."""
+    frames = (parse_frame(payload) for shard in find_shards(directory, (split,))
+              for _, payload in read_records(shard.path))
+    data = probe_data(frames)
+    states = ridge_ade(data, with_images=False)
+    images = ridge_ade(data, with_images=True)
+    return {"frames": len(data.future), "ade_5s_states": states, "ade_5s_with_images": images,
+            "gain": 1 - images / states}

@@ -243,14 +243,14 @@ def test_intent_follows_the_route():
     for index in range(config.training_sequences):
         sequence = synth.synthesize_sequence(config, "training", index, resources)
         route = sequence.world.route
+        headings = np.unwrap(route.headings)
+        turn = headings[route.index(sequence.world.turn_end_s)] - headings[0]  # the route's turn, radians
         for frame in sequence.frames:
             assert frame.intent != e2ed.Intent.UNKNOWN
             if frame.intent == e2ed.Intent.GO_STRAIGHT:
                 continue
             sign = 1.0 if frame.intent == e2ed.Intent.GO_LEFT else -1.0
             assert sequence.world.turn == frame.intent
-            headings = np.unwrap(route.headings)
-            turn = headings[route.index(sequence.world.turn_end_s)] - headings[0]
             assert sign * turn == pytest.approx(np.pi / 2, abs=0.2)
             end_y = float(frame.future_states[-1, 1])
             assert sign * end_y > -1.0
@@ -269,12 +269,9 @@ def test_the_cameras_tell_what_the_past_states_do_not(tmp_path):
     """Ridge regression from past states + intent, and from the same plus the front-panorama
     thumbnail, to the future: on held-out sequences the images must clearly help."""
     synth.generate(tmp_path, VISION, progress=False)
-    frames = (parse_frame(payload) for shard in find_shards(tmp_path, ("training",))
-              for _, payload in read_records(shard.path))
-    data = synth_probe.probe_data(frames)
-    assert len(data.future) == VISION.training_sequences * VISION.frames_per_sequence
-    states_only = synth_probe.ridge_ade(data, with_images=False)
-    with_images = synth_probe.ridge_ade(data, with_images=True)
+    check = synth_probe.vision_gain(tmp_path)
+    assert check["frames"] == VISION.training_sequences * VISION.frames_per_sequence
+    states_only, with_images = check["ade_5s_states"], check["ade_5s_with_images"]
     assert with_images < (1 - VISION_MIN_GAIN) * states_only, (states_only, with_images)
 
 
