@@ -80,11 +80,12 @@ class Vehicle:
 
     calibrations: dict[int, Calibration]
     cameras: dict[int, "CameraGeometry"]
+    scale: float  # image size relative to the real cameras
 
 
 def make_vehicle(rng: np.random.Generator, scale: float) -> Vehicle:
     calibrations = make_calibrations(rng, scale)
-    return Vehicle(calibrations, {name: CameraGeometry(c) for name, c in calibrations.items()})
+    return Vehicle(calibrations, {name: CameraGeometry(c) for name, c in calibrations.items()}, scale)
 
 
 def make_calibrations(rng: np.random.Generator, scale: float) -> dict[int, Calibration]:
@@ -361,8 +362,7 @@ class Renderer:
     def __init__(self, world: World, vehicle: Vehicle, lighting: Lighting, frame_xy: np.ndarray,
                  rng: np.random.Generator, noise_bank: np.ndarray, jpeg_quality: int):
         self.world, self.vehicle, self.lighting = world, vehicle, lighting
-        scale = vehicle.calibrations[CameraName.FRONT].width / CAMERA_SIZES[CameraName.FRONT][0]
-        texel_m = min(TEXEL_M * max(1.0, FULL_TEXEL_SCALE / scale), MAX_TEXEL_M)
+        texel_m = min(TEXEL_M * max(1.0, FULL_TEXEL_SCALE / vehicle.scale), MAX_TEXEL_M)
         self.ground = GroundTexture(world, frame_xy, rng, texel_m)
         self.light = {name: geometry.light(lighting) for name, geometry in vehicle.cameras.items()}
         self.noise_bank, self.rng = noise_bank, rng
