@@ -80,13 +80,14 @@ class DemoSettings:
 
     synth: SynthConfig
     training: dict  # TrainConfig fields
+    quick: bool = False  # a check that everything runs: too little data to judge the vision check
 
 
 FULL = DemoSettings(SynthConfig(), {"size": "compact", "epochs": 20, "lr": 2e-3})
 QUICK = DemoSettings(
     dataclasses.replace(SynthConfig(), training_sequences=96, val_sequences=24, test_sequences=6,
                         training_shards=2, val_shards=1, test_shards=1),
-    {"size": "compact", "epochs": 20, "lr": 2e-3})
+    FULL.training, quick=True)
 
 
 def train_config(run: DemoRun, cache: Path, runs: Path, settings: DemoSettings, device: str) -> train.TrainConfig:
@@ -183,9 +184,8 @@ def run_demo(config: DemoConfig, settings: DemoSettings | None = None) -> dict:
         cache=cache, run=runs / "mtrvp", out=out / "submission.tar.gz", method_name="MTR-VP-demo",
         account="demo@example.com", description="MTR-VP on synthetic WOD-E2E (tiny random encoders)",
         device=config.device))
-    quick = settings is QUICK
-    vision = vision_checks(results, quick)
-    path = write_demo_report(out, results, vision, submission, quick=quick)
+    vision = vision_checks(results, settings.quick)
+    path = write_demo_report(out, results, vision, submission, quick=settings.quick)
     return {"report": str(path), "results": results, "vision": vision, "submission": submission,
             "seconds": time.perf_counter() - started}
 
