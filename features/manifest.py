@@ -2,7 +2,8 @@
 
     CACHE/manifest/<stage>/<input shard>.json      (stage: kinematics, images-<encoder>)
     {"stage", "output", "input": {"name", "size", "mtime_ns"}, "input_path", "config", "config_hash", "rows",
-     "skipped": [{"record", "offset", "reason", "detail"}], "seconds", "finished"}
+     "skipped": [{"record", "offset", "frame", "reason", "detail", "lost_records", "lost_bytes"}], "seconds",
+     "finished"}
 
 An entry is written (atomically) only after its output has been renamed into place, so an output
 without an entry is treated as missing and recomputed. One file per output lets array-job tasks
@@ -36,12 +37,13 @@ def read_entry(cache: str | os.PathLike, stage: str, input_name: str) -> dict | 
     return json.loads(path.read_text()) if path.is_file() else None
 
 
-def is_current(cache: str | os.PathLike, stage: str, input_identity: dict, config: dict,
-               output: Path) -> bool:
-    """True when `output` exists and was made from this very input under this config."""
+def current_entry(cache: str | os.PathLike, stage: str, input_identity: dict, config: dict,
+                  output: Path) -> dict | None:
+    """The entry of `output` if it exists and was made from this very input under this config."""
     entry = read_entry(cache, stage, input_identity["name"])
-    return (entry is not None and output.exists() and entry["input"] == input_identity
-            and entry["config_hash"] == config_hash(config))
+    current = (entry is not None and output.exists() and entry["input"] == input_identity
+               and entry["config_hash"] == config_hash(config))
+    return entry if current else None
 
 
 def write_entry(cache: str | os.PathLike, stage: str, input_path: Path, input_identity: dict,

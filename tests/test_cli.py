@@ -79,7 +79,7 @@ def test_bad_input_names_file_record_and_field_and_exits_1(synthetic_data, tmp_p
     data = tmp_path / "data"
     shutil.copytree(synthetic_data, data)
     shard = find_shards(data, ("test",))[0].path
-    offset, length = list(index_records(shard))[1]
+    _, offset, length = list(index_records(shard))[1]
     raw = bytearray(shard.read_bytes())
     raw[offset + 12 + length // 3] ^= 0x55
     shard.write_bytes(bytes(raw))

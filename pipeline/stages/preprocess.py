@@ -43,7 +43,7 @@ from pipeline.wod_e2e.errors import BadInput, UsageError
 from pipeline.wod_e2e.options import option
 from pipeline.wod_e2e.progress import progress_bar
 from pipeline.wod_e2e.shards import Shard, find_shards, load_clusters, partition
-from pipeline.wod_e2e.tfrecord import index_records
+from pipeline.wod_e2e.tfrecord import FRAMING_BYTES, empty_shard_error, index_records
 
 if TYPE_CHECKING:
     from features.encoders import EncoderBatches
@@ -100,10 +100,15 @@ class StageTally:
     outputs: int = 0
     rows: int = 0
     skipped: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+    lost_frames: int = 0  # frames of the input missing from the outputs because of the skips
+    lost_frames_known: bool = True  # False when damage hid how many records a span held (then: at least)
+    lost_bytes: int = 0  # bytes of the input that could not be read
 
 
-def _plan(shard: Shard, config: PreprocessConfig, encoders: dict, clusters_hash: str | None) -> list[_Output]:
-    """The outputs of `shard` that are missing, stale, or forced."""
+def _plan(shard: Shard, config: PreprocessConfig, encoders: dict,
+          clusters_hash: str | None) -> tuple[list[_Output], list[dict]]:
+    """The outputs of `shard` that are missing, stale, or forced; and the manifest entries of the
+    others, which are current."""
     identity = shard.identity()
     wanted = []
     if "kinematics" in config.stages:
@@ -115,8 +120,9 @@ def _plan(shard: Shard, config: PreprocessConfig, encoders: dict, clusters_hash:
             wanted.append(_Output(f"images/{name}", group_path(config.cache, name, shard.name), {
                 "stage": "images", "version": IMAGES_VERSION, "panorama_size": PANORAMA_SIZE,
                 "encoder": encoder.identity}))
-    return [o for o in wanted
-            if config.force or not manifest.is_current(config.cache, o.stage, identity, o.config, o.path)]
+    current = {o.stage: manifest.current_entry(config.cache, o.stage, identity, o.config, o.path)
+               for o in wanted if not config.force}
+    return [o for o in wanted if current.get(o.stage) is None], [e for e in current.values() if e is not None]
 
 
 @dataclasses.dataclass
@@ -129,7 +135,7 @@ class _ShardRun:
     outputs: list[_Output]
     batches: EncoderBatches | None  # the encoders that run in this process, if any output needs them
     records: int = 0
-    index_error: BadInput | None = None  # what ended the shard's index early
+    index_errors: list[BadInput] = dataclasses.field(default_factory=list)  # damage between its records
     chunks_left: int = 0
     tables: list = dataclasses.field(default_factory=list)
     names: list[str] = dataclasses.field(default_factory=list)
@@ -169,14 +175,25 @@ def _encoder_batches(outputs: list[_Output], encoders: dict, batch_size: int, de
     return EncoderBatches(in_process, batch_size, device)
 
 
-def _index(path: Path) -> tuple[list[tuple[int, int]], BadInput | None]:
-    """The shard's records, and the error that ended them early, if any."""
-    records = []
-    try:
-        records.extend(index_records(path))
-    except BadInput as error:
-        return records, error
-    return records, None
+def _index(path: Path) -> tuple[list[tuple[int, int, int]], list[BadInput]]:
+    """The shard's intact records (index, offset, length), and the damage found between them: the
+    index reads on after a damaged record, so that a skipping run loses only the damaged bytes."""
+    if path.stat().st_size == 0:
+        return [], [empty_shard_error(path)]
+    errors = []
+    return list(index_records(path, on_bad=errors.append)), errors
+
+
+def _contiguous_runs(records: list[tuple[int, int, int]]) -> list[list[tuple[int, int, int]]]:
+    """The records in runs of at most RECORDS_PER_CHUNK with no damaged bytes between them (a worker
+    reads a run by following the lengths from its first record); one empty run if there are none."""
+    runs = [[]]
+    for record in records:
+        last = runs[-1][-1] if runs[-1] else None
+        if last is not None and (len(runs[-1]) == RECORDS_PER_CHUNK or last[1] + last[2] + FRAMING_BYTES != record[1]):
+            runs.append([])
+        runs[-1].append(record)
+    return runs
 
 
 def _chunks(runs: list[_ShardRun], indexes: list[concurrent.futures.Future], config: PreprocessConfig,
@@ -185,19 +202,19 @@ def _chunks(runs: list[_ShardRun], indexes: list[concurrent.futures.Future], con
     so that it is committed in its turn like the others."""
     skip = config.on_error == "skip"
     for run, index in zip(runs, indexes):
-        records, run.index_error = index.result()
-        if run.index_error is not None and not skip:
+        records, run.index_errors = index.result()
+        if run.index_errors and not skip:
             records = []  # the shard fails when committed, after the shards before it are
         run.records = len(records)
         bar.total = (bar.total or 0) + len(records)
         bar.refresh()
         shard, images = run.shard, run.image_outputs
-        chunks = [Chunk(path=str(shard.path), split=shard.split, start_index=start,
-                        offsets=[offset for offset, _ in records[start:start + RECORDS_PER_CHUNK]],
+        chunks = [Chunk(path=str(shard.path), split=shard.split, start_index=part[0][0] if part else 0,
+                        offsets=[offset for _, offset, _ in part],
                         kinematics=run.kinematics_output is not None, panoramas=run.batches is not None,
                         thumbnail_grid=thumbnail_grid if IN_WORKERS in images else None,
                         clusters=clusters if shard.split == "val" else {}, skip=skip)
-                  for start in range(0, max(len(records), 1), RECORDS_PER_CHUNK)]
+                  for part in _contiguous_runs(records)]
         run.chunks_left = len(chunks)
         yield from chunks
 
@@ -240,11 +257,12 @@ def _commit(run: _ShardRun, config: PreprocessConfig, encoders: dict, blanks: di
             tallies: dict[str, StageTally], seconds: float) -> None:
     """Write the shard's outputs and their manifest entries (`seconds`: the stream's time since the
     previous shard's commit)."""
-    if run.index_error is not None:
+    if run.index_errors:
         if config.on_error != "skip":
-            raise run.index_error
-        run.skipped_kinematics.append(skip_entry(run.index_error))  # the rest of the shard is unreadable
-        run.skipped_images.append(skip_entry(run.index_error))
+            raise run.index_errors[0]
+        damage = [skip_entry(error) for error in run.index_errors]  # the records around it were read
+        run.skipped_kinematics = sorted(run.skipped_kinematics + damage, key=lambda s: s["offset"])
+        run.skipped_images = sorted(run.skipped_images + damage, key=lambda s: s["offset"])
     shard, output = run.shard, run.kinematics_output
     if output is not None:
         table = pa.concat_tables(run.tables) if run.tables else kinematics_table([], [], shard.split, shard.name, {})
@@ -269,6 +287,24 @@ def _count(tally: StageTally, rows: int, skipped: list[dict]) -> None:
     tally.outputs += 1
     tally.rows += rows
     tally.skipped.update(s["reason"] for s in skipped)
+    tally.lost_frames += sum(s["lost_records"] or 1 for s in skipped)
+    tally.lost_frames_known &= all(s["lost_records"] is not None for s in skipped)
+    tally.lost_bytes += sum(s["lost_bytes"] for s in skipped)
+
+
+def _refuse_accepted_skips(entries: list[dict], cache: Path) -> None:
+    """Fail when outputs that this run counts as done were made by skipping bad input: a default run
+    must not pass over them in silence. --on-error skip accepts them."""
+    skipping = sorted({e["input"]["name"] for e in entries if e["skipped"]})
+    if not skipping:
+        return
+    lost = StageTally()
+    for entry in entries:
+        _count(lost, 0, entry["skipped"])
+    raise BadInput("skipped input", f"outputs in {cache} of {len(skipping)} shards were made with --on-error skip "
+                   f"and lack {'' if lost.lost_frames_known else 'at least '}{lost.lost_frames} frames of bad "
+                   f"input: {', '.join(skipping)} (listed in {cache / manifest.MANIFEST_DIR}); rerun with "
+                   f"--on-error skip to accept them, or replace those shards")
 
 
 def preprocess(config: PreprocessConfig, progress: bool = True) -> dict:
@@ -296,8 +332,10 @@ def preprocess(config: PreprocessConfig, progress: bool = True) -> dict:
             backbones = Path(config.cache) / "backbones"
             encoders = {name: load_encoder(name, config.checkpoints().get(name), device, backbones)
                         for name in config.encoders}
-        plans = [(shard, _plan(shard, config, encoders, clusters_hash)) for shard in shards]
-        plans = [(shard, outputs) for shard, outputs in plans if outputs]
+        plans = [(shard, *_plan(shard, config, encoders, clusters_hash)) for shard in shards]
+        if config.on_error != "skip":
+            _refuse_accepted_skips([entry for _, _, entries in plans for entry in entries], Path(config.cache))
+        plans = [(shard, outputs) for shard, outputs, _ in plans if outputs]
         up_to_date = len(shards) * (("kinematics" in config.stages) + len(encoders)) - sum(len(o) for _, o in plans)
         tallies = collections.defaultdict(StageTally)
         frames_read, processing_seconds = 0, 0.0
@@ -327,5 +365,8 @@ def format_summary(summary: dict) -> str:
              f"{summary['workers']} decode workers)"]
     for stage, tally in summary["stages"].items():
         skipped = ", ".join(f"{n} {reason}" for reason, n in tally["skipped"].items()) or "none"
+        if tally["lost_frames"]:
+            skipped += (f" ({'at least ' if not tally['lost_frames_known'] else ''}{tally['lost_frames']} "
+                        f"frames lost, {tally['lost_bytes']} bytes unreadable)")
         lines.append(f"  {stage:<18} {tally['rows']:>8} frames in {tally['outputs']} outputs, skipped: {skipped}")
     return "\n".join(lines)

@@ -37,7 +37,7 @@ class Chunk:
     path: str
     split: str
     start_index: int  # the record index of offsets[0]
-    offsets: list[int]  # byte offsets of the records, from `index_records`
+    offsets: list[int]  # byte offsets of contiguous records, from `index_records`
     kinematics: bool  # make kinematics rows
     panoramas: bool  # return the front panoramas (for the encoders in the main process)
     thumbnail_grid: int | None  # compute the thumbnail feature of each panorama on this grid
@@ -56,9 +56,13 @@ class ChunkResult:
 
 
 def skip_entry(error: BadInput) -> dict:
-    """How a skipped record or frame is recorded in the manifest."""
+    """How a skipped record or frame is recorded in the manifest: `lost_records` frames are missing
+    from the output because of it (None: at least one, how many the damage does not tell), and
+    `lost_bytes` of the shard could not be read."""
     return {"record": error.record, "offset": error.offset, "frame": error.frame,
-            "reason": error.reason, "detail": str(error)}
+            "reason": error.reason, "detail": str(error),
+            "lost_records": error.lost_records if error.lost_bytes is not None else 1,
+            "lost_bytes": error.lost_bytes or 0}
 
 
 def read_chunk(chunk: Chunk) -> ChunkResult:
@@ -78,7 +82,7 @@ def read_chunk(chunk: Chunk) -> ChunkResult:
 
     record_index = {offset: chunk.start_index + k for k, offset in enumerate(chunk.offsets)}
     frames, frame_offsets, names, panoramas = [], [], [], []
-    records = (read_records(chunk.path, on_bad_data=bad, start_offset=chunk.offsets[0],
+    records = (read_records(chunk.path, on_bad=bad, start_offset=chunk.offsets[0],
                             start_index=chunk.start_index, count=len(chunk.offsets)) if chunk.offsets else ())
     for offset, payload in records:
         location = dict(file=chunk.path, record=record_index[offset], offset=offset)

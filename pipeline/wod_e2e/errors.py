@@ -20,7 +20,8 @@ class BadInput(ValueError):
     """A record, frame or image that cannot be used as it is.
 
     `reason` is a short category used to count skips (for example "corrupt record" or "bad image");
-    `detail` says exactly what is wrong.
+    `detail` says exactly what is wrong. A damaged shard also says what it costs: `lost_bytes`
+    cannot be read, and they held `lost_records` records (None: at least one, how many is unknown).
     """
 
     reason: str
@@ -30,6 +31,8 @@ class BadInput(ValueError):
     offset: int | None = None
     frame: str | None = None
     field: str | None = None
+    lost_bytes: int | None = None
+    lost_records: int | None = None
 
     def located(self, *, file=None, record=None, offset=None, frame=None) -> "BadInput":
         """The same error with the location filled in where it was not known yet."""

@@ -3,7 +3,8 @@
 Every record is read and CRC-checked and every frame parsed, so a corrupt record or a bad field
 shows up here rather than hours into preprocessing. Each problem is one line naming the file, record,
 byte offset, frame and field; the command exits 1 when there is any. What is checked:
-- the framing (both CRCs, a truncated tail) and an empty (0-byte) shard;
+- the framing (both CRCs, a truncated tail) and an empty (0-byte) shard; after a damaged record,
+  reading resumes at the next intact one, and the bytes and records lost are counted;
 - every frame's fields, as `parse_frame` validates them (names, intent, state arrays, raters);
 - the cameras: every frame has the panorama cameras and every camera the shard's first frame has
   (a front-only copy, whose frames all lack the same five cameras, is fine), and every image has a
@@ -29,12 +30,12 @@ from pipeline.wod_e2e.frames import Frame, parse_frame
 from pipeline.wod_e2e.options import option
 from pipeline.wod_e2e.progress import progress_bar
 from pipeline.wod_e2e.shards import split_of
-from pipeline.wod_e2e.tfrecord import FRAMING_BYTES, read_records
+from pipeline.wod_e2e.tfrecord import FRAMING_BYTES, empty_shard_error, read_records
 
 DECODE = ("first", "all")
 SIDE_FILE_SUFFIXES = (".json", ".txt")  # the release's side files; never TFRecord shards
 PROBLEMS_SHOWN = 20
-EMPTY_SHARD, MISSING_CAMERA, BAD_IMAGE = "empty shard", "missing camera", "bad image"
+MISSING_CAMERA, BAD_IMAGE = "missing camera", "bad image"
 _SOI, _EOI, _SOS = b"\xff\xd8", b"\xff\xd9", 0xDA
 _SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # frame headers (not DHT, JPG, DAC)
 _STANDALONE_MARKERS = frozenset(range(0xD0, 0xD8)) | {0x01}  # markers without a length
@@ -100,6 +101,8 @@ class _Tally:
         self.frames = self.with_future = self.rated = 0
         self.calibrated, self.decoded = {}, {}
         self.problems: list[str] = []
+        self.lost_bytes = self.lost_records = 0  # what damaged framing made unreadable
+        self.lost_records_known = True  # False once a damaged span held an unknown number of records
 
     def problem(self, reason: str, detail: str, **where) -> None:
         self.problems.append(str(BadInput(reason, detail, **where)))
@@ -152,33 +155,33 @@ class _Tally:
         split = split_of(path.name) or "unknown"
         size = path.stat().st_size
         if size == 0:
-            self.problem(EMPTY_SHARD, "the file is empty (0 bytes): no records", file=str(path), offset=0)
+            self.problems.append(str(empty_shard_error(path)))
             return
         done, index, expected_cameras = 0, 0, None
 
-        def bad_record(error: BadInput) -> None:
+        def bad_record(error: BadInput) -> None:  # reading resumes after the damage (see read_records)
             nonlocal index
             self.problems.append(str(error))
             index += 1
+            self.lost_bytes += error.lost_bytes
+            self.lost_records += error.lost_records or 1
+            self.lost_records_known &= error.lost_records is not None
 
-        try:
-            for offset, payload in read_records(path, on_bad_data=bad_record):
-                record, index = index, index + 1
-                end = offset + len(payload) + FRAMING_BYTES
-                bar.update(end - done)
-                done = end
-                where = {"file": str(path), "record": record, "offset": offset}
-                try:
-                    frame = parse_frame(payload)
-                except BadInput as error:
-                    self.problems.append(str(error.located(**where)))
-                    continue
-                first = expected_cameras is None
-                if first:
-                    expected_cameras = set(frame.images)
-                self.frame(frame, split, expected_cameras, first or self.decode_all, **where)
-        except BadInput as error:  # a bad length CRC or a truncated tail: nothing after it can be read
-            self.problems.append(str(error))
+        for offset, payload in read_records(path, on_bad=bad_record):
+            record, index = index, index + 1
+            end = offset + len(payload) + FRAMING_BYTES
+            bar.update(end - done)
+            done = end
+            where = {"file": str(path), "record": record, "offset": offset}
+            try:
+                frame = parse_frame(payload)
+            except BadInput as error:
+                self.problems.append(str(error.located(**where)))
+                continue
+            first = expected_cameras is None
+            if first:
+                expected_cameras = set(frame.images)
+            self.frame(frame, split, expected_cameras, first or self.decode_all, **where)
         bar.update(size - done)
 
     def summary(self, shards: list[Path], aside: list[Path], total: int) -> dict:
@@ -192,6 +195,7 @@ class _Tally:
                                           "mean_jpeg_kb": self.jpeg_bytes[c] / max(self.with_camera[c], 1) / 1024}
                         for c in cameras},
             "set_aside": [str(p) for p in aside],
+            "lost": {"bytes": self.lost_bytes, "records": self.lost_records, "records_known": self.lost_records_known},
             "problems": self.problems,
         }
 
@@ -223,6 +227,10 @@ def format_summary(summary: dict) -> str:
                      f"{camera['frames']:>8} frames  {camera['mean_jpeg_kb']:.0f} KB")
     if summary["set_aside"]:
         lines.append(f"set aside, not shards: {', '.join(Path(p).name for p in summary['set_aside'])}")
+    lost = summary["lost"]
+    if lost["bytes"]:
+        lines.append(f"unreadable: {lost['bytes']} bytes of damaged records, "
+                     f"{'' if lost['records_known'] else 'at least '}{lost['records']} records lost")
     problems = summary["problems"]
     lines.append(f"problems: {len(problems)}" + "".join(f"\n  {p}" for p in problems[:PROBLEMS_SHOWN])
                  + (f"\n  ... and {len(problems) - PROBLEMS_SHOWN} more" if len(problems) > PROBLEMS_SHOWN else ""))

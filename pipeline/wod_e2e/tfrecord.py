@@ -21,6 +21,7 @@ import warnings
 from typing import Callable, Iterable, Iterator
 
 import crc32c
+import numpy as np
 
 from pipeline.wod_e2e.atomic import atomic_file
 from pipeline.wod_e2e.errors import BadInput
@@ -29,7 +30,8 @@ _HEADER = struct.Struct("<QI")  # length, masked crc of the 8 length bytes
 _FOOTER = struct.Struct("<I")  # masked crc of the data
 FRAMING_BYTES = _HEADER.size + _FOOTER.size  # what a record holds besides its data
 _MASK_DELTA = 0xA282EAD8
-CORRUPT_RECORD = "corrupt record"
+CORRUPT_RECORD, EMPTY_SHARD = "corrupt record", "empty shard"
+_RESYNC_WINDOW = 1 << 22  # bytes searched at a time for the next intact record after a damaged header
 
 if not crc32c.hardware_based:
     warnings.warn("crc32c is running in software: reading shards will be CPU-bound on checksums")
@@ -40,8 +42,9 @@ def masked_crc(data) -> int:
     return (((crc >> 15) | (crc << 17)) + _MASK_DELTA) & 0xFFFFFFFF
 
 
-def _corrupt(path, index, offset, detail) -> BadInput:
-    return BadInput(CORRUPT_RECORD, detail, file=str(path), record=index, offset=offset)
+def _corrupt(path, index, offset, detail, lost_bytes=None, lost_records=None) -> BadInput:
+    return BadInput(CORRUPT_RECORD, detail, file=str(path), record=index, offset=offset,
+                    lost_bytes=lost_bytes, lost_records=lost_records)
 
 
 class _MappedShard:
@@ -53,31 +56,81 @@ class _MappedShard:
             empty = os.fstat(f.fileno()).st_size == 0  # mmap refuses an empty file
             self.map = None if empty else mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
         self.view = memoryview(self.map if self.map is not None else b"")
+        self.size = len(self.view)
         self.released = 0  # the pages before this offset were dropped from the process
 
-    def length(self, index, offset) -> int | None:
-        """The data length of the record at `offset` (length CRC checked), None at the end of file."""
+    def whole_length(self, offset) -> int | None:
+        """The data length of the record at `offset` if its header is whole, its length CRC holds
+        and its data and footer fit in the file; None otherwise."""
         header = self.view[offset:offset + _HEADER.size]
-        if not header:
-            return None
         if len(header) < _HEADER.size:
-            raise _corrupt(self.path, index, offset, f"truncated header ({len(header)} of {_HEADER.size} bytes)")
+            return None
         length, length_crc = _HEADER.unpack(header)
-        if masked_crc(header[:8]) != length_crc:
-            raise _corrupt(self.path, index, offset, "length CRC mismatch")
+        if masked_crc(header[:8]) != length_crc or offset + length + FRAMING_BYTES > self.size:
+            return None
         return length
 
-    def data(self, index, offset, length) -> tuple[memoryview, BadInput | None]:
-        """The record's data, and the error if its CRC does not match (truncation always raises)."""
+    def data_holds(self, offset, length) -> bool:
         start = offset + _HEADER.size
-        data = self.view[start:start + length]
         footer = self.view[start + length:start + length + _FOOTER.size]
-        if len(data) < length or len(footer) < _FOOTER.size:
-            raise _corrupt(self.path, index, offset,
-                           f"truncated data ({len(data) + len(footer)} of {length + _FOOTER.size} bytes)")
-        if masked_crc(data) != _FOOTER.unpack(footer)[0]:
-            return data, _corrupt(self.path, index, offset, "data CRC mismatch")
-        return data, None
+        return masked_crc(self.view[start:start + length]) == _FOOTER.unpack(footer)[0]
+
+    def check(self, index, offset, check_data: bool) -> tuple[int | None, BadInput | None, int | None]:
+        """(data length, None, _) if a whole record starts at `offset` (and its data CRC holds, with
+        `check_data`); else (None, the error, the offset where reading can go on or None)."""
+        length = self.whole_length(offset)
+        if length is None:
+            return None, *self.framing_error(index, offset)
+        if check_data and not self.data_holds(offset, length):
+            return None, _corrupt(self.path, index, offset, "data CRC mismatch", length + FRAMING_BYTES, 1), \
+                offset + length + FRAMING_BYTES
+        return length, None, None
+
+    def payload(self, offset, length) -> memoryview:
+        return self.view[offset + _HEADER.size:offset + _HEADER.size + length]
+
+    def framing_error(self, index, offset) -> tuple[BadInput, int | None]:
+        """Why no whole record starts at `offset`, and where reading can go on (None: nowhere, the
+        file ends in this record). Every byte up to that point is lost, and said so."""
+        header = self.view[offset:offset + _HEADER.size]
+        lost = self.size - offset
+        if len(header) < _HEADER.size:
+            return _corrupt(self.path, index, offset, f"truncated header ({len(header)} of {_HEADER.size} bytes; "
+                            f"the file ends here)", lost, 1), None
+        length, length_crc = _HEADER.unpack(header)
+        if masked_crc(header[:8]) == length_crc:  # a whole header whose record runs past the end
+            return _corrupt(self.path, index, offset, f"truncated data ({lost - _HEADER.size} of "
+                            f"{length + _FOOTER.size} bytes; the file ends here)", lost, 1), None
+        resume = self.next_record(offset)
+        # Exactly one record was lost if the bytes up to `resume` are one record whose header alone is damaged.
+        one = resume - offset >= FRAMING_BYTES and self.data_holds(offset, resume - offset - FRAMING_BYTES)
+        ends = f"byte {resume}, where the next intact record starts" if resume < self.size else "the end of the file"
+        detail = (f"length CRC mismatch: {resume - offset} bytes unreadable up to {ends}; "
+                  f"{'1 record' if one else 'at least 1 record'} lost")
+        return _corrupt(self.path, index, offset, detail, resume - offset, 1 if one else None), \
+            (resume if resume < self.size else None)
+
+    def next_record(self, offset) -> int:
+        """The first offset after `offset` where a whole record starts with both CRCs holding, or
+        the file's size if there is none.
+
+        A candidate's length must fit in the file, so its high bytes are zero: numpy finds those
+        offsets a window at a time, and only they are checked with the CRCs."""
+        zero_high = 8 - (self.size.bit_length() + 7) // 8  # bytes 8 - zero_high .. 7 of a fitting length
+        data = np.frombuffer(self.view, np.uint8)
+        start = offset + 1
+        while start + FRAMING_BYTES <= self.size:
+            stop = min(start + _RESYNC_WINDOW, self.size - FRAMING_BYTES + 1)  # candidates in [start, stop)
+            zero = data[start:stop + 7] == 0
+            fits = np.ones(stop - start, bool)
+            for byte in range(8 - zero_high, 8):
+                fits &= zero[byte:byte + stop - start]
+            for candidate in (np.flatnonzero(fits) + start).tolist():
+                length = self.whole_length(candidate)
+                if length is not None and self.data_holds(candidate, length):
+                    return candidate
+            start = stop
+        return self.size
 
     def release_before(self, offset: int) -> None:
         """Drop the whole pages before `offset` from this process (they stay in the page cache)."""
@@ -87,67 +140,74 @@ class _MappedShard:
             self.released = end
 
 
+def _walk(shard: _MappedShard, offset: int, index: int, count: int | None, check_data: bool,
+          on_bad: Callable[[BadInput], None] | None) -> Iterator[tuple[int, int, int]]:
+    """(index, offset, length) of each record from `offset`, resyncing after a damaged one.
+
+    A damaged record raises, or with `on_bad` is passed to it: a bad data CRC (checked only with
+    `check_data`) loses that record; a bad length CRC loses the bytes up to the next offset where a
+    whole record starts with both CRCs holding (one record, or more if several headers are damaged:
+    the error says which); a truncated tail loses the rest of the file. Records after a loss are
+    numbered as if it was one record."""
+    end_index = None if count is None else index + count
+    while offset < shard.size and (end_index is None or index < end_index):
+        length, error, resume = shard.check(index, offset, check_data)
+        if error is None:
+            yield index, offset, length
+            shard.release_before(offset)
+            offset, index = offset + length + FRAMING_BYTES, index + 1
+            continue
+        if on_bad is None:
+            raise error
+        on_bad(error)
+        if resume is None:
+            return
+        offset, index = resume, index + 1
+
+
 def read_records(path: str | os.PathLike,
-                 on_bad_data: Callable[[BadInput], None] | None = None, *,
+                 on_bad: Callable[[BadInput], None] | None = None, *,
                  start_offset: int = 0, start_index: int = 0,
                  count: int | None = None) -> Iterator[tuple[int, memoryview]]:
     """Yield `(byte_offset, payload)` for the records of a shard, in file order; the payload is a
     read-only memoryview into the mapped shard (`bytes(payload)` copies it).
 
     Raises `BadInput` (reason "corrupt record") naming the file, record index and byte offset on a
-    CRC mismatch or a truncated tail. With `on_bad_data`, a record whose data CRC fails is passed to
-    it instead and reading goes on: its length had a valid CRC, so the next record is still found.
-    A bad length CRC or a truncated tail always raises. `start_offset`/`start_index` (a record
-    boundary from `index_records` and its index) and `count` read a contiguous run of records, so
-    that workers can split a shard.
+    CRC mismatch or a truncated tail; with `on_bad`, passes it there instead and reads on after the
+    damage (see `_walk`). `start_offset`/`start_index` (a record boundary from `index_records` and
+    its index) and `count` read a contiguous run of records, so that workers can split a shard.
     """
     shard = _MappedShard(path)
-    offset, index = start_offset, start_index
-    while count is None or index < start_index + count:
-        length = shard.length(index, offset)
-        if length is None:
-            break
-        data, error = shard.data(index, offset, length)
-        if error is None:
-            yield offset, data
-        elif on_bad_data is None:
-            raise error
-        else:
-            on_bad_data(error)
-        shard.release_before(offset)
-        offset += length + FRAMING_BYTES
-        index += 1
+    for _, offset, length in _walk(shard, start_offset, start_index, count, True, on_bad):
+        yield offset, shard.payload(offset, length)
 
 
-def index_records(path: str | os.PathLike) -> Iterator[tuple[int, int]]:
-    """Yield `(byte_offset, length)` of every record from the headers alone.
+def index_records(path: str | os.PathLike,
+                  on_bad: Callable[[BadInput], None] | None = None) -> Iterator[tuple[int, int, int]]:
+    """Yield `(index, byte_offset, length)` of every record from the headers alone.
 
     Data CRCs are checked later, when the records are read; a bad length CRC or a truncated tail
-    raises here as in `read_records`, after the records before it have been yielded.
+    raises here as in `read_records`, after the records before it have been yielded, or with
+    `on_bad` is passed there and indexing goes on after the damage.
     """
-    shard = _MappedShard(path)
-    offset, index = 0, 0
-    while (length := shard.length(index, offset)) is not None:
-        end = offset + length + FRAMING_BYTES
-        if end > len(shard.view):
-            raise _corrupt(path, index, offset,
-                           f"truncated data ({len(shard.view) - offset - _HEADER.size} of {length + _FOOTER.size} bytes)")
-        yield offset, length
-        shard.release_before(offset)
-        offset, index = end, index + 1
+    yield from _walk(_MappedShard(path), 0, 0, None, False, on_bad)
+
+
+def empty_shard_error(path: str | os.PathLike) -> BadInput:
+    """A 0-byte shard: a valid TFRecord file of no records, but never what a WOD-E2E writer meant."""
+    return BadInput(EMPTY_SHARD, "the file is empty (0 bytes): no records", file=str(path), offset=0, lost_bytes=0)
 
 
 def read_record_at(path: str | os.PathLike, offset: int, index: int | None = None) -> memoryview:
     """The payload of the one record that starts at `offset`, both CRCs checked; only that record's
     pages are read, however large the shard."""
     shard = _MappedShard(path)
-    length = shard.length(index, offset)
-    if length is None:
+    if offset >= shard.size:
         raise _corrupt(path, index, offset, "no record at this offset (end of file)")
-    data, error = shard.data(index, offset, length)
+    length, error, _ = shard.check(index, offset, check_data=True)
     if error is not None:
         raise error
-    return data
+    return shard.payload(offset, length)
 
 
 def encode_record(payload: bytes) -> bytes:

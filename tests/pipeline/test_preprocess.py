@@ -146,7 +146,7 @@ def test_the_pool_keeps_its_window_full_across_a_shard_end(synthetic_data):
     shard_a, shard_b = (s.path for s in find_shards(synthetic_data, ("val",)))
     chunks = [Chunk(path=str(path), split="val", start_index=k, offsets=[offset], kinematics=True, panoramas=False,
                     thumbnail_grid=None, clusters={}, skip=False)
-              for path in (shard_a, shard_b) for k, (offset, _) in enumerate(list(index_records(path))[:3])]
+              for path in (shard_a, shard_b) for k, offset, _ in list(index_records(path))[:3]]
     pulled = []
 
     def stream():
@@ -163,7 +163,7 @@ def test_the_pool_keeps_its_window_full_across_a_shard_end(synthetic_data):
 
 
 def _corrupt_record(path: Path, record: int) -> int:
-    offset, length = list(index_records(path))[record]
+    _, offset, length = list(index_records(path))[record]
     data = bytearray(path.read_bytes())
     data[offset + 12 + length // 2] ^= 0xFF
     path.write_bytes(bytes(data))
@@ -226,7 +226,7 @@ def test_truncated_shard_keeps_the_records_before_the_cut(synthetic_data, tmp_pa
     data = _copy(synthetic_data, tmp_path)
     shard = find_shards(data, ("test",))[0].path
     records = list(index_records(shard))
-    shard.write_bytes(shard.read_bytes()[:records[-1][0] + 20])
+    shard.write_bytes(shard.read_bytes()[:records[-1][1] + 20])
     with pytest.raises(BadInput, match="truncated"):
         _run(data, tmp_path / "fail", splits=("test",))
     summary = _run(data, tmp_path / "cache", splits=("test",), on_error="skip")

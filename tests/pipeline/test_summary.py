@@ -158,7 +158,7 @@ def _shard_with_problems(synthetic_data, directory: Path) -> tuple[Path, int, in
                                {c: bytes(v) for c, v in frame.images.items()}, frame.calibrations)
     path = directory / "val_202504211843.tfrecord-00000-of-00001"
     write_records(path, payloads)
-    offsets = [offset for offset, _ in index_records(path)]
+    offsets = [offset for _, offset, _ in index_records(path)]
     raw = bytearray(path.read_bytes())
     raw[offsets[1] + 12 + 40] ^= 0xFF  # inside record 1's data: its data CRC no longer matches
     path.write_bytes(bytes(raw))
@@ -181,7 +181,7 @@ def test_inspect_reports_a_truncated_shard_and_counts_the_frames_before_the_cut(
     shard = find_shards(synthetic_data, ("test",))[0].path
     records = list(index_records(shard))
     cut = tmp_path / shard.name
-    cut.write_bytes(shard.read_bytes()[:records[-1][0] + 20])  # the last record loses its data
+    cut.write_bytes(shard.read_bytes()[:records[-1][1] + 20])  # the last record loses its data
     summary = summarize_shards([cut], progress=False)
     assert summary["frames"] == len(records) - 1
     assert len(summary["problems"]) == 1 and "truncated" in summary["problems"][0]

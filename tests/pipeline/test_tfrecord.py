@@ -47,10 +47,10 @@ def test_framing_is_the_tfrecord_layout(shard):
 
 def test_index_and_read_at_agree_with_a_scan(shard):
     index = list(tfrecord.index_records(shard))
-    assert index == [(o, len(p)) for o, p in zip(_offsets(PAYLOADS), PAYLOADS)]
-    for k, (offset, _) in enumerate(index):
+    assert index == [(k, o, len(p)) for k, (o, p) in enumerate(zip(_offsets(PAYLOADS), PAYLOADS))]
+    for k, offset, _ in index:
         assert tfrecord.read_record_at(shard, offset, k) == PAYLOADS[k]
-    offset = index[2][0]
+    offset = index[2][1]
     assert [p for _, p in tfrecord.read_records(shard, start_offset=offset, start_index=2, count=1)] == [PAYLOADS[2]]
 
 
@@ -75,19 +75,51 @@ def test_flipped_data_byte_names_file_record_and_offset(shard):
 def test_bad_data_crc_can_be_skipped_and_reading_goes_on(shard):
     _corrupt(shard, _offsets(PAYLOADS)[1] + 12 + 0)  # the empty payload: this hits its data CRC
     errors = []
-    payloads = [p for _, p in tfrecord.read_records(shard, on_bad_data=errors.append)]
+    payloads = [p for _, p in tfrecord.read_records(shard, on_bad=errors.append)]
     assert payloads == [PAYLOADS[0], PAYLOADS[2], PAYLOADS[3]]
     assert [e.record for e in errors] == [1]
 
 
-def test_flipped_length_byte_is_a_length_crc_error(shard):
-    offset = _offsets(PAYLOADS)[3]
-    _corrupt(shard, offset + 1)
+def test_flipped_length_byte_raises_or_is_passed_on_and_reading_resyncs(shard):
+    offsets = _offsets(PAYLOADS)
+    _corrupt(shard, offsets[2] + 1)
     with pytest.raises(BadInput, match="length CRC mismatch") as caught:
-        list(tfrecord.read_records(shard, on_bad_data=lambda e: None))
-    assert (caught.value.record, caught.value.offset) == (3, offset)
+        list(tfrecord.read_records(shard))
+    assert (caught.value.record, caught.value.offset) == (2, offsets[2])
     with pytest.raises(BadInput, match="length CRC mismatch"):
         list(tfrecord.index_records(shard))
+    # Passed on: the next record is found by both CRCs, and the loss is exactly record 2's bytes.
+    errors = []
+    assert [p for _, p in tfrecord.read_records(shard, on_bad=errors.append)] == [PAYLOADS[k] for k in (0, 1, 3)]
+    [error] = errors
+    assert (error.record, error.offset, error.lost_bytes, error.lost_records) == (2, offsets[2],
+                                                                                 offsets[3] - offsets[2], 1)
+    assert f"{offsets[3] - offsets[2]} bytes unreadable up to byte {offsets[3]}" in str(error)
+    indexed = []
+    assert [(k, o) for k, o, _ in tfrecord.index_records(shard, on_bad=indexed.append)] == [
+        (k, offsets[k]) for k in (0, 1, 3)]
+    assert [(e.offset, e.lost_bytes) for e in indexed] == [(offsets[2], offsets[3] - offsets[2])]
+
+
+def test_two_damaged_headers_in_a_row_lose_their_bytes_and_say_the_count_is_unknown(shard):
+    offsets = _offsets(PAYLOADS)
+    _corrupt(shard, offsets[1] + 9)  # record 1's length CRC
+    _corrupt(shard, offsets[2] + 0)  # record 2's length
+    errors = []
+    assert [p for _, p in tfrecord.read_records(shard, on_bad=errors.append)] == [PAYLOADS[0], PAYLOADS[3]]
+    [error] = errors
+    assert (error.offset, error.lost_bytes, error.lost_records) == (offsets[1], offsets[3] - offsets[1], None)
+    assert "at least 1 record lost" in str(error)
+
+
+def test_a_damaged_last_header_loses_the_rest_of_the_file(shard):
+    offsets = _offsets(PAYLOADS)
+    _corrupt(shard, offsets[3] + 3)
+    errors = []
+    assert [p for _, p in tfrecord.read_records(shard, on_bad=errors.append)] == PAYLOADS[:3]
+    [error] = errors
+    assert (error.lost_bytes, error.lost_records) == (shard.stat().st_size - offsets[3], 1)
+    assert "up to the end of the file" in str(error)
 
 
 @pytest.mark.parametrize("cut", [5, 12 + 3, 16 + 3])
@@ -100,6 +132,7 @@ def test_truncated_tail_is_reported_after_the_good_records(shard, cut):
             seen.append(payload)
     assert seen == PAYLOADS[:3]
     assert (caught.value.record, caught.value.offset) == (3, last)
+    assert (caught.value.lost_bytes, caught.value.lost_records) == (cut, 1)
     with pytest.raises(BadInput, match="truncated"):
         list(tfrecord.index_records(shard))
 
