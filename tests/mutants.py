@@ -121,7 +121,7 @@ MUTANTS = [
                              table.num_rows, run.skipped_kinematics, seconds)
         write_kinematics(config.cache, shard.name, table)
 """, (f"{PREPROCESS}::test_an_output_that_failed_to_write_is_not_recorded_as_done",)),
-    Mutant("is_current_without_output", "`is_current` does not check that the output exists", "features/manifest.py",
+    Mutant("is_current_without_output", "`current_entry` does not check that the output exists", "features/manifest.py",
            "entry is not None and output.exists() and", "entry is not None and",
            (f"{PREPROCESS}::test_an_output_missing_from_the_cache_is_made_again",)),
     Mutant("stale_temporaries_kept", "stale temporaries from a killed run are never removed",
