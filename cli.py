@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib
 import os
 import sys
 from pathlib import Path
@@ -78,6 +79,12 @@ def _score(config, progress: bool) -> None:
     print(score.headline(result))
 
 
+def _compare(config, progress: bool) -> None:
+    from model import compare
+
+    print(compare.format_comparison(compare.compare_runs(config)))
+
+
 def _submit(config, progress: bool) -> None:
     from model import submission
 
@@ -100,52 +107,13 @@ def _bench(config, progress: bool) -> None:
     bench.__main__.run(config)
 
 
-# The config classes of each command are imported only when that command is parsed, so that
-# `mtrvp --help` and a mistyped call answer at once instead of importing torch first.
-
-def _synth_configs():
-    from pipeline.synth import release
-    return release.SynthJob, release.SynthConfig
-
-
-def _inspect_configs():
-    from pipeline.wod_e2e import summary
-    return (summary.InspectConfig,)
-
-
-def _slim_configs():
-    from pipeline.stages import slim
-    return (slim.SlimConfig,)
-
-
-def _preprocess_configs():
-    from pipeline.stages import preprocess
-    return (preprocess.PreprocessConfig,)
-
-
-def _train_configs():
-    from model import train
-    return (train.TrainConfig,)
-
-
-def _score_configs():
-    from model import score
-    return (score.ScoreConfig,)
-
-
-def _submit_configs():
-    from model import submission
-    return (submission.SubmitConfig,)
-
-
-def _demo_configs():
-    from model import demo
-    return (demo.DemoConfig,)
-
-
-def _bench_configs():
-    import bench.__main__
-    return (bench.__main__.BenchConfig,)
+def _classes(*names: str) -> Callable[[], tuple[type, ...]]:
+    """The config classes ("module:Class") of a command, imported only when that command is parsed,
+    so that `mtrvp --help` and a mistyped call answer at once instead of importing torch first."""
+    def load() -> tuple[type, ...]:
+        return tuple(getattr(importlib.import_module(module), name)
+                     for module, name in (qualified.split(":") for qualified in names))
+    return load
 
 
 @dataclasses.dataclass(frozen=True)
@@ -159,40 +127,45 @@ class Command:
 COMMANDS = {
     "synth": Command("write a synthetic WOD-E2E dataset in the real format",
                      "Write the three splits of a synthetic WOD-E2E, shards named and framed like the real "
-                     "ones, plus the side JSON files.", _synth_configs, _synth),
+                     "ones, plus the side JSON files.", _classes("pipeline.synth.release:SynthJob", "pipeline.synth.release:SynthConfig"), _synth),
     "inspect": Command("summarise shards before a long job",
                        "Read, CRC-check and parse every record; report frames, sequences, splits, cameras, "
-                       "intents, rated frames and problems.", _inspect_configs, _inspect),
+                       "intents, rated frames and problems.", _classes("pipeline.wod_e2e.summary:InspectConfig"), _inspect),
     "slim": Command("copy a WOD-E2E directory keeping only some cameras (default: the three front ones)",
                     "Write every shard and side file of DATA into OUT under the same names, with only the "
                     "chosen cameras' images; each copy is checked against its input before it counts as done. "
                     "Incremental and safe to kill: a rerun copies only what is missing or stale.",
-                    _slim_configs, _slim),
+                    _classes("pipeline.stages.slim:SlimConfig"), _slim),
     "preprocess": Command("shards -> cached kinematics (Parquet) and embeddings (Zarr)",
                           "Stage 2 writes CACHE/kinematics (Parquet), stage 1 CACHE/features (Zarr) with the "
                           "frozen encoders. Only missing or stale outputs are computed; safe to kill and rerun. "
                           "Under torchrun each rank takes its share of the shards and its own GPU.",
-                          _preprocess_configs, _preprocess),
+                          _classes("pipeline.stages.preprocess:PreprocessConfig"), _preprocess),
     "train": Command("train an MTR-VP variant from the cache",
                      "Train from cached kinematics and embeddings (never a JPEG). For DDP run it under "
-                     "torchrun: torchrun --nproc_per_node=G cli.py train ...", _train_configs, _train),
+                     "torchrun: torchrun --nproc_per_node=G cli.py train ...", _classes("model.train:TrainConfig"), _train),
     "score": Command("score a run (or a submission file) on a split",
                      "Predict the split; score the model, the model with blank images and the kinematic "
                      "baselines with the official RFS and ADE; write metrics.json, predictions.npz and "
-                     "report.html.", _score_configs, _score),
+                     "report.html.", _classes("model.score:ScoreConfig"), _score),
+    "compare": Command("two scored runs: each headline figure's difference and its interval",
+                       "Compare two runs scored on the same split (or one run's predictions with and without "
+                       "images) with the bootstrap over sequences: a difference only when its interval excludes "
+                       "zero, \"no measurable difference\" otherwise.", _classes("model.compare:CompareConfig"),
+                       _compare),
     "submit": Command("write a challenge submission for the test split",
                       "The top-1 trajectory of each listed test frame as E2EDChallengeSubmission shards in "
-                      "one tar.gz.", _submit_configs, _submit),
+                      "one tar.gz.", _classes("model.submission:SubmitConfig"), _submit),
     "demo": Command("the whole paper on synthetic WOD-E2E, end to end",
                     "Generate the synthetic dataset, preprocess it with tiny ViT/CLIP/DINOv2 and the "
                     "thumbnail feature, train MTR-VP, Vision Fusion, CLIP & DINOv2 and the ablations, score "
                     "them on val, write the test submission and DIR/report.html. A rerun reuses everything "
-                    "finished.", _demo_configs, _demo),
+                    "finished.", _classes("model.demo:DemoConfig"), _demo),
     "bench": Command("run every benchmark and print one table",
                      "I/O, panorama, stage 2, stage 1 per encoder, peak memory, training data path and metric "
                      "speed, each beside its reference and target; --gpu: the GPU check (stage 1 fed from "
                      "realistic frames, autocast against float32, training with and without torchrun, score "
-                     "and submit on the GPU against the CPU).", _bench_configs, _bench),
+                     "and submit on the GPU against the CPU).", _classes("bench.__main__:BenchConfig"), _bench),
 }
 
 

@@ -25,8 +25,8 @@ from tqdm import tqdm
 from features.device import default_device
 from features.encoder_names import ENCODERS, TINY_CHECKPOINTS
 from model import score, submission, train
+from model.compare import compare_scored
 from model.evaluation.bootstrap import Interval, describe
-from model.evaluation.metric_set import ScoringTargets, bootstrap_for, compare
 from model.predict import SEED_DIR, checkpoint_path
 from model.report import html
 from pipeline.stages.preprocess import PreprocessConfig, preprocess
@@ -221,22 +221,13 @@ DEMO_TABLE_KEYS = ("ade_3s_top1", "ade_5s_top1", "ade_3s_top5", "ade_5s_top5", "
 
 
 def compare_pairs(cache: Path, runs: Path) -> dict[str, dict]:
-    """{run with images: {protocol: model.evaluation.metric_set.compare(with images, blank)}} for each
-    pair of VISION_PAIRS, under both blank protocols, on the val frames both were scored on."""
-    targets_all = ScoringTargets.read(cache, "val")
-    comparisons = {}
-    for with_images, blank, _ in VISION_PAIRS:
-        names, seen = score.load_frame_metrics(runs / with_images / "score-val" / score.FRAME_METRICS_FILE)
-        blank_names, unseen = score.load_frame_metrics(runs / blank / "score-val" / score.FRAME_METRICS_FILE)
-        if list(names) != list(blank_names):
-            raise UsageError(f"{with_images} and {blank} were scored on different val frames: rescore both")
-        targets = targets_all.select(names)
-        bootstrap = bootstrap_for(targets)
-        comparisons[with_images] = {
-            score.TRAINED_BLANK: compare(seen["model"], unseen["model"], targets, bootstrap),
-            score.EVALUATED_BLANK: compare(seen["model"], seen["evaluated_blank"], targets, bootstrap,
-                                           paired_seeds=True)}
-    return comparisons
+    """{run with images: {protocol: model.compare.compare_scored(with images, blank)}} for each pair
+    of VISION_PAIRS, under both blank protocols, on the val frames both were scored on."""
+    return {with_images: {
+        score.TRAINED_BLANK: compare_scored(cache, "val", (runs / with_images, "model"), (runs / blank, "model")),
+        score.EVALUATED_BLANK: compare_scored(cache, "val", (runs / with_images, "model"),
+                                              (runs / with_images, "evaluated_blank"), paired_seeds=True)}
+        for with_images, blank, _ in VISION_PAIRS}
 
 
 def vision_checks(results: dict, comparisons: dict, quick: bool = False) -> list[dict]:

@@ -1,0 +1,98 @@
+"""`cli.py compare`: two scored runs on the same frames, each headline figure's difference with its
+95 % interval (the bootstrap over sequences, as `score` draws it), in words: a difference only when
+its interval excludes zero, "no measurable difference" otherwise.
+
+It reads what `score` saved (RUN/score-SPLIT/frame_metrics.npz), so it needs no model and no
+prediction: comparing two configurations is seconds once both are scored. A run trained with
+`--seeds` compares as one row, its seeds resampled with the sequences.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from model import score
+from model.evaluation.bootstrap import Interval, describe
+from model.evaluation.metric_set import COMPARED_KEYS, ScoringTargets, bootstrap_for, compare
+from pipeline.wod_e2e.atomic import write_json
+from pipeline.wod_e2e.errors import UsageError
+from pipeline.wod_e2e.options import option
+from pipeline.wod_e2e.schema import SPLITS
+
+PREDICTION_SETS = ("model", "evaluated_blank")  # as `score` saves them: the run as trained, and blind
+
+
+@dataclasses.dataclass
+class CompareConfig:
+    cache: Path = option(help="the preprocessed cache both runs were scored on", must_exist=True)
+    a: Path = option(help="run A (RUN of `cli.py train --out RUN`, scored), or its score directory",
+                     positional=True, must_exist=True, metavar="RUN_A")
+    b: Path = option(help="run B, the same", positional=True, must_exist=True, metavar="RUN_B")
+    split: str = option("val", "split both runs were scored on", choices=SPLITS)
+    a_predictions: str = option("model", "which of A's scored predictions: the model, or the same "
+                                          "checkpoint evaluated with blank images", choices=PREDICTION_SETS)
+    b_predictions: str = option("model", "which of B's scored predictions", choices=PREDICTION_SETS)
+    out: Path | None = option(None, "also write the comparison as JSON to this file")
+
+
+def frame_metrics_path(run: Path, split: str) -> Path:
+    """Where `score` put a run's per-frame values: RUN/score-SPLIT/, or the directory given."""
+    for candidate in (Path(run) / score.FRAME_METRICS_FILE, Path(run) / f"score-{split}" / score.FRAME_METRICS_FILE):
+        if candidate.is_file():
+            return candidate
+    raise UsageError(f"{run} has no scores on {split}: run `mtrvp score --cache CACHE --run {run} --split {split}` "
+                     "first")
+
+
+def compare_scored(cache: str | Path, split: str, a: tuple[Path, str], b: tuple[Path, str],
+                   paired_seeds: bool = False) -> dict[str, dict]:
+    """model.evaluation.metric_set.compare of the scored predictions a = (run, set) and b, on the frames
+    both were scored on: {key: {"difference", "relative"}} (A minus B, A / B - 1), with "a" and "b" the
+    figures themselves. Seeds are resampled independently unless paired_seeds (one checkpoint's two sets)."""
+    sides = []
+    for run, which in (a, b):
+        names, sets = score.load_frame_metrics(frame_metrics_path(run, split))
+        if which not in sets:
+            raise UsageError(f"{run}: scores hold no '{which}' predictions (they hold {', '.join(sets)})")
+        sides.append((list(names), sets[which]))
+    (names, values_a), (names_b, values_b) = sides
+    if names != names_b:
+        raise UsageError(f"{a[0]} and {b[0]} were scored on different {split} frames "
+                         f"({len(names)} and {len(names_b)}): score both on the same cache")
+    targets = ScoringTargets.read(cache, split).select(names)
+    bootstrap = bootstrap_for(targets)
+    result = compare(values_a, values_b, targets, bootstrap, paired_seeds=paired_seeds)
+    for key, comparison in result.items():
+        clusters = targets.cluster if key == "rfs" else None
+        comparison["a"] = bootstrap.interval(values_a[key], clusters).as_dict()
+        comparison["b"] = bootstrap.interval(values_b[key], clusters).as_dict()
+    return result
+
+
+def compare_runs(config: CompareConfig) -> dict:
+    same_checkpoint = Path(config.a).resolve() == Path(config.b).resolve()
+    if same_checkpoint and config.a_predictions == config.b_predictions:
+        raise UsageError(f"A and B are the same predictions of {config.a}: nothing to compare")
+    comparison = compare_scored(config.cache, config.split, (config.a, config.a_predictions),
+                                (config.b, config.b_predictions), paired_seeds=same_checkpoint)
+    result = {"a": f"{config.a} ({config.a_predictions})", "b": f"{config.b} ({config.b_predictions})",
+              "split": config.split, "comparison": comparison}
+    if config.out is not None:
+        write_json(config.out, result)
+    return result
+
+
+def format_comparison(result: dict) -> str:
+    """One line per figure: A and B, then A's difference from B in words with its interval."""
+    lines = [f"A = {result['a']}", f"B = {result['b']}"]
+    for key in COMPARED_KEYS:
+        if key not in result["comparison"]:
+            continue
+        comparison, unit = result["comparison"][key], (" m" if key.startswith("ade") else "")
+        relative = describe(Interval(**comparison["relative"]), percent=True)
+        lines.append(f"{key}: A {comparison['a']['value']:.3f} vs B {comparison['b']['value']:.3f}{unit}; "
+                     f"A - B {describe(Interval(**comparison['difference']), unit)}; A / B - 1 {relative}")
+    lines.append(f"(95 % intervals: a bootstrap over {result['split']} sequences; "
+                 "RFS is the mean over clusters, as the leaderboard's)")
+    return "\n".join(lines)
