@@ -6,6 +6,13 @@
     dino       Dinov2Model                    CLS after the final layernorm    facebook/dinov2-base
     thumbnail  (no weights)                   16x16 area thumbnail, per-frame standardised (768)
 
+Besides its embedding, each encoder offers image tokens [B, T, D_tokens] (`encode_tokens`, and
+`EncoderBatches` from the very forward pass that gives the embedding): a Hugging Face model's patch
+tokens (`last_hidden_state` without its CLS) average-pooled to a camera-aligned grid
+(features/token_grid.py), the thumbnail its 16x16 cells, 3 values each. ViT and CLIP see the whole
+panorama, so their grid cells are the panorama's; DINOv2's centre crop (224 of 256) leaves out 6 %
+on each side, so its outer columns are a little narrower in the panorama.
+
 A SPEC names the weights: a Hub name (read from the local Hugging Face cache, offline when
 HF_HUB_OFFLINE / TRANSFORMERS_OFFLINE say so), a checkpoint directory, or `tiny`, a small randomly
 initialised model of the same architecture built from a fixed seed and saved under `backbones_dir`,
@@ -30,6 +37,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -49,6 +57,7 @@ from features.device import autocast_dtype
 from features.encoder_names import DEFAULT_CHECKPOINTS, ENCODERS, THUMBNAIL_GRID, TINY
 from features.panorama import PANORAMA_SIZE
 from features.thumbnail import thumbnail_embeddings
+from features.token_grid import TokenGrid, cell_layout
 from pipeline.wod_e2e.errors import UsageError
 
 TINY_SEED = 0
@@ -147,7 +156,23 @@ class ImageEncoder(abc.ABC):
 
     def blank_embedding(self) -> np.ndarray:
         """[dim] float32: the embedding of an all-black panorama, for the blank-image ablation."""
-        return self.encode(np.zeros((1, PANORAMA_SIZE, PANORAMA_SIZE, 3), dtype=np.uint8))[0]
+        return self.encode(_black_panorama())[0]
+
+    @abc.abstractmethod
+    def token_layout(self, grid: TokenGrid) -> dict:
+        """{"grid", "dimension", "camera", "row", "column"} of the tokens `encode_tokens` gives."""
+
+    @abc.abstractmethod
+    def encode_tokens(self, panoramas: np.ndarray, grid: TokenGrid) -> np.ndarray:
+        """[B, S, S, 3] uint8 RGB -> [B, T, D_tokens] float32, in `token_layout` order."""
+
+    def blank_tokens(self, grid: TokenGrid) -> np.ndarray:
+        """[T, D_tokens] float32: the tokens of an all-black panorama."""
+        return self.encode_tokens(_black_panorama(), grid)[0]
+
+
+def _black_panorama() -> np.ndarray:
+    return np.zeros((1, PANORAMA_SIZE, PANORAMA_SIZE, 3), dtype=np.uint8)
 
 
 def _identity(name: str, fields: dict) -> str:
@@ -175,6 +200,17 @@ class ThumbnailEncoder(ImageEncoder):
     def encode(self, panoramas: np.ndarray) -> np.ndarray:
         _check_panoramas(panoramas)
         return thumbnail_embeddings(panoramas, self.grid)
+
+    def token_layout(self, grid: TokenGrid) -> dict:
+        """Its own grid's cells, whatever grid the HF encoders pool to: each cell is already a token."""
+        return {"grid": f"{self.grid}x{self.grid}", "dimension": 3, **cell_layout(self.grid, self.grid)}
+
+    def encode_tokens(self, panoramas: np.ndarray, grid: TokenGrid) -> np.ndarray:
+        return self.cells(self.encode(panoramas))
+
+    def cells(self, embeddings: np.ndarray) -> np.ndarray:
+        """[B, grid * grid * 3] thumbnail embeddings -> their cells as tokens [B, grid * grid, 3]."""
+        return embeddings.reshape(len(embeddings), self.grid * self.grid, 3)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -294,31 +330,58 @@ class PretrainedEncoder(ImageEncoder):
 
     def encode(self, panoramas: np.ndarray) -> np.ndarray:
         _check_panoramas(panoramas)
-        return self.embed(upload(panoramas, self.device)).cpu().numpy()
+        return self.embed(upload(panoramas, self.device))[0].cpu().numpy()
 
-    def embed(self, panoramas: torch.Tensor) -> torch.Tensor:
-        """uint8 RGB [B, S, S, 3] on the device -> float32 [B, dim] on the device, queued there:
+    def encode_tokens(self, panoramas: np.ndarray, grid: TokenGrid) -> np.ndarray:
+        _check_panoramas(panoramas)
+        return self.embed(upload(panoramas, self.device), grid)[1].cpu().numpy()
+
+    def token_layout(self, grid: TokenGrid) -> dict:
+        return {"grid": grid.spec, "dimension": self.model.config.hidden_size, **grid.layout()}
+
+    def embed(self, panoramas: torch.Tensor, grid: TokenGrid | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """uint8 RGB [B, S, S, 3] on the device -> (float32 embeddings [B, dim], and with a grid its
+        float32 tokens [B, T, hidden], else None) on the device, from one forward pass, queued there:
         nothing waits for the result until it is copied out."""
         with torch.inference_mode():
             pixels = self.preprocessing(panoramas)  # [B, 3, H, W]
             with torch.autocast(self.device.type, dtype=self.autocast_dtype,
                                 enabled=self.autocast_dtype is not None):
-                embeddings = self._embedding(self.model(pixel_values=pixels))  # [B, D]
-        return embeddings.float()
+                output = self.model(pixel_values=pixels)
+                embeddings = self._embedding(output)  # [B, D]
+            tokens = None if grid is None else _pool_patches(output.last_hidden_state.float(), grid)
+        return embeddings.float(), tokens
+
+
+def _pool_patches(hidden: torch.Tensor, grid: TokenGrid) -> torch.Tensor:
+    """[B, 1 + h * w, C] (CLS first, then the square patch grid row-major) -> [B, rows * columns, C],
+    each token the mean of the patches in its grid cell (adaptive pooling: cells share a patch
+    where h is not a multiple of the grid)."""
+    patches = hidden[:, 1:]  # [B, h * w, C]
+    side = math.isqrt(patches.shape[1])
+    if side * side != patches.shape[1]:
+        raise UsageError(f"{patches.shape[1]} patch tokens are not a square grid")
+    image = patches.transpose(1, 2).reshape(len(hidden), -1, side, side)  # [B, C, h, w]
+    pooled = F.adaptive_avg_pool2d(image, (grid.rows, grid.columns))  # [B, C, rows, columns]
+    return pooled.flatten(2).transpose(1, 2)  # [B, rows * columns, C]
 
 
 class EncoderBatches:
-    """Panoramas in, in any number at a time; embeddings out, per encoder, from full batches.
+    """Panoramas in, in any number at a time; embeddings out, per encoder, from full batches, and the
+    tokens of the encoders given a grid, from the same forward pass.
 
     Each batch goes to the device once, for every encoder, and the embeddings stay there until
     `finish`, the one place that waits for the device: the host goes on collecting the next batch
-    while the device computes this one.
+    while the device computes this one. Tokens are kept there as float16, the cache's type.
     """
 
-    def __init__(self, encoders: dict[str, PretrainedEncoder], batch_size: int, device: torch.device):
+    def __init__(self, encoders: dict[str, PretrainedEncoder], batch_size: int, device: torch.device,
+                 grids: dict[str, TokenGrid] | None = None):
         self.encoders, self.batch_size, self.device = encoders, batch_size, device
+        self.grids = grids or {}  # encoder -> the grid of its tokens, for those whose tokens are wanted
         self.pending: list[np.ndarray] = []  # [S, S, 3] uint8 each
         self.embeddings: dict[str, list[torch.Tensor]] = {name: [] for name in encoders}  # [B, D] each
+        self.tokens: dict[str, list[torch.Tensor]] = {name: [] for name in self.grids}  # [B, T, C] each
 
     def add(self, panoramas: np.ndarray) -> None:
         """[n, S, S, 3] uint8 RGB."""
@@ -327,19 +390,29 @@ class EncoderBatches:
             self._run(self.pending[:self.batch_size])
             self.pending = self.pending[self.batch_size:]
 
-    def finish(self) -> dict[str, np.ndarray]:
-        """encoder -> [N, D] float32 embeddings of every panorama added, in order."""
+    def finish(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """(encoder -> [N, D] float32 embeddings, encoder -> [N, T, C] float16 tokens for those given
+        a grid) of every panorama added, in order."""
         if self.pending:
             self._run(self.pending)
             self.pending = []
-        return {name: (torch.cat(batches).cpu().numpy() if batches
-                       else np.zeros((0, self.encoders[name].dim), np.float32))
-                for name, batches in self.embeddings.items()}
+        embeddings = {name: (torch.cat(batches).cpu().numpy() if batches
+                             else np.zeros((0, self.encoders[name].dim), np.float32))
+                      for name, batches in self.embeddings.items()}
+        tokens = {}
+        for name, batches in self.tokens.items():
+            layout = self.encoders[name].token_layout(self.grids[name])
+            tokens[name] = (torch.cat(batches).cpu().numpy() if batches else
+                            np.zeros((0, len(layout["camera"]), layout["dimension"]), np.float16))
+        return embeddings, tokens
 
     def _run(self, panoramas: list[np.ndarray]) -> None:
         batch = upload(panoramas, self.device)  # [B, S, S, 3] uint8
         for name, encoder in self.encoders.items():
-            self.embeddings[name].append(encoder.embed(batch))  # [B, D] float32
+            embeddings, tokens = encoder.embed(batch, self.grids.get(name))
+            self.embeddings[name].append(embeddings)  # [B, D] float32
+            if tokens is not None:
+                self.tokens[name].append(tokens.half())  # [B, T, C] float16
 
 
 def _architecture_config(config) -> dict:

@@ -4,10 +4,19 @@
         embeddings       [N, D] float16   one row per frame, in shard order
         frame_names      [N]    string    the frames' context names
         blank_embedding  [D]    float16   the encoder's embedding of an all-black panorama
+        grid_tokens/                      a Zarr group, optional: the image tokens (features/encoders.py)
+            tokens       [N, T, C] float16  the same frames' tokens, in the same order
+            blank        [T, C]    float16  an all-black panorama's
+          attributes: grid, dimension, and per token its camera, row and column (lists of T ints)
 
 A group is written under `CACHE/tmp/` and renamed into place when complete, so a group that exists
 is whole. Its attributes hold the encoder metadata (checkpoint, revision, dimension, pretrained,
-preprocessing, identity), the split and the source shard.
+preprocessing, identity), the split and the source shard. `grid_tokens` is renamed into its shard's
+group the same way, so a cache made before tokens existed gains them without rewriting the rest.
+
+Tokens are read a batch of frames at a time, for training sets too big for memory: `tokens` keeps
+each frame in its own chunk, gathered into shards (files) of ROWS_PER_CHUNK frames by Zarr's
+sharding codec, uncompressed, so that reading frame i reads its T x C x 2 bytes at a known offset.
 """
 
 from __future__ import annotations
@@ -25,6 +34,7 @@ FEATURES_DIR = "features"
 TMP_DIR = "tmp"
 ROWS_PER_CHUNK = 4096
 EMBEDDING_DTYPE = np.float16
+TOKENS_GROUP = "grid_tokens"
 
 
 def group_path(cache: str | os.PathLike, encoder: str, source_file: str) -> Path:
@@ -63,6 +73,66 @@ def _write_group(path: Path, split: str, source_file: str, frame_names: list[str
         names[:] = np.asarray(frame_names, dtype=str)
     blank = group.create_array("blank_embedding", shape=(dim,), dtype=EMBEDDING_DTYPE)
     blank[:] = np.asarray(blank_embedding, dtype=EMBEDDING_DTYPE)
+
+
+def tokens_path(cache: str | os.PathLike, encoder: str, source_file: str) -> Path:
+    return group_path(cache, encoder, source_file) / TOKENS_GROUP
+
+
+def write_tokens(cache: str | os.PathLike, encoder: str, source_file: str, frame_names: list[str],
+                 tokens: np.ndarray, blank_tokens: np.ndarray, layout: dict) -> Path:
+    """Write one shard's tokens [N, T, C] into its (existing) embeddings group, atomically; the
+    frames must be the group's, in its order. Returns the tokens group's path."""
+    parent = group_path(cache, encoder, source_file)
+    if not (parent / "zarr.json").is_file():
+        raise UsageError(f"{parent} does not exist: the tokens go beside its embeddings, written first")
+    stored = zarr.open_group(parent, mode="r")["frame_names"][:]
+    if list(stored) != list(frame_names):
+        raise UsageError(f"{parent}: its {len(stored)} frames are not the {len(frame_names)} frames read now "
+                         f"(another --on-error?): rerun preprocess with --force")
+    tokens = np.asarray(tokens, dtype=EMBEDDING_DTYPE)
+    count, dim = len(layout["camera"]), layout["dimension"]
+    if tokens.shape != (len(frame_names), count, dim):
+        raise ValueError(f"tokens {tokens.shape} do not fit {len(frame_names)} frames of {count} x {dim}")
+    final = parent / TOKENS_GROUP
+    tmp = temporary_path(final, Path(cache) / TMP_DIR)
+    tmp.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        group = zarr.open_group(tmp, mode="w")
+        group.attrs.update({**layout, "rows": len(frame_names)})
+        array = group.create_array("tokens", shape=tokens.shape, dtype=EMBEDDING_DTYPE, chunks=(1, count, dim),
+                                   shards=(ROWS_PER_CHUNK, count, dim), compressors=None)
+        if len(tokens):
+            array[:] = tokens
+        blank = group.create_array("blank", shape=(count, dim), dtype=EMBEDDING_DTYPE)
+        blank[:] = np.asarray(blank_tokens, dtype=EMBEDDING_DTYPE)
+        commit(tmp, final)
+    finally:
+        discard(tmp)
+    return final
+
+
+def token_groups(cache: str | os.PathLike, encoder: str, split: str) -> list[zarr.Group]:
+    """The split's tokens groups, one per shard group of `shard_groups` and in its order; refuses a
+    split whose shards lack them or hold different grids."""
+    groups = shard_groups(cache, encoder, split)
+    lacking = [group for group in groups if TOKENS_GROUP not in group]
+    if not groups or lacking:
+        raise UsageError(
+            f"no '{encoder}' image tokens for split '{split}'"
+            f"{f' in {lacking[0].store_path}' if lacking else ''}: run `cli.py preprocess --cache {cache} "
+            f"--splits {split} --stages images --encoders {encoder}` (it adds only the tokens)")
+    tokens = [group[TOKENS_GROUP] for group in groups]
+    layouts = {_layout_key(t.attrs) for t in tokens}
+    if len(layouts) > 1:
+        raise UsageError(f"{Path(cache) / FEATURES_DIR / encoder} mixes token grids ({len(layouts)}); rerun "
+                         "preprocess with one --token-grid and --force")
+    return tokens
+
+
+def _layout_key(attributes) -> str:
+    """A token group's layout as one comparable string (grid, dimension, camera, row, column)."""
+    return repr({key: attributes[key] for key in ("grid", "dimension", "camera", "row", "column")})
 
 
 def shard_groups(cache: str | os.PathLike, encoder: str, split: str | None = None) -> list[zarr.Group]:

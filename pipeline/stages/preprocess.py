@@ -8,6 +8,11 @@ For each input shard, one pass computes whatever of its outputs is missing or st
                                                           --main process, batched--> encoders
     -> CACHE/kinematics/<shard>.parquet, CACHE/features/<encoder>/<shard>/, CACHE/manifest/...
 
+Stage 1 also stores each encoder's image tokens (`--token-grid`), from the forward pass that gives
+the embedding, as their own output `tokens/<encoder>` inside the embeddings' group with its own
+manifest entry: a cache made without them gains them by running the encoders again and writing
+the tokens only.
+
 A few threads index the shards ahead (one small read per record: slow on network storage), and
 every shard's chunks reach the workers as one stream, so the workers do not wait at a shard's end;
 at most a bounded window of chunks is in flight (memory does not grow with the shard), and at least
@@ -35,7 +40,8 @@ from features.device import cores_per_rank, processes, rank_device
 from features.encoder_names import CHECKPOINT_SPEC, DEFAULT_CHECKPOINTS, ENCODERS, THUMBNAIL_GRID
 from features.kinematics import kinematics_table, table_path, write_kinematics
 from features.panorama import PANORAMA_SIZE
-from features.store import group_path, write_embeddings
+from features.store import group_path, tokens_path, write_embeddings, write_tokens
+from features.token_grid import DEFAULT_TOKEN_GRID, NO_TOKENS, TokenGrid
 from pipeline.stages.lock import cache_lock
 from pipeline.stages.workers import RECORDS_PER_CHUNK, Chunk, ChunkResult, WorkerPool, skip_entry
 from pipeline.wod_e2e import atomic, schema
@@ -52,6 +58,7 @@ STAGES = ("kinematics", "images")
 ON_ERROR = ("fail", "skip")
 KINEMATICS_VERSION = 1  # bump when the table's content or schema changes
 IMAGES_VERSION = 2  # bump when the panorama or the stored arrays change
+TOKENS_VERSION = 1  # bump when the stored tokens change
 INDEXING_THREADS = 8  # shards indexed ahead at once: a small read per record, bound by storage latency
 FRAMES_IN_FLIGHT_BATCHES = 2  # records in the workers: at least this many encoder batches
 IN_WORKERS = "thumbnail"  # the encoder that the decode workers compute, beside the panorama
@@ -68,6 +75,10 @@ class PreprocessConfig:
     clip: str | None = option(None, f"clip checkpoint: {CHECKPOINT_SPEC} (default: {DEFAULT_CHECKPOINTS['clip']})")
     dino: str | None = option(None, f"dino checkpoint: {CHECKPOINT_SPEC} (default: {DEFAULT_CHECKPOINTS['dino']})")
     thumbnail: str | None = option(None, f"thumbnail grid cells per side (default: {THUMBNAIL_GRID})")
+    token_grid: str = option(DEFAULT_TOKEN_GRID, "image tokens stored beside each embedding: the patch tokens "
+                                                 "average-pooled to COLUMNSxROWS over the panorama (columns a "
+                                                 "multiple of the 3 cameras; the thumbnail stores its cells); "
+                                                 f"'{NO_TOKENS}': no tokens")
     device: str | None = option(None, "where encoders run: cpu, cuda (each local rank its GPU) or cuda:N (local "
                                       "rank r on GPU N + r); default: cuda when available")
     batch_size: int = option(64, "panoramas per encoder batch")
@@ -79,6 +90,10 @@ class PreprocessConfig:
                                    "and go on (skip)", choices=ON_ERROR)
     force: bool = option(False, "recompute the selected outputs even if they are current")
 
+    @property
+    def grid(self) -> TokenGrid | None:
+        return None if self.token_grid == NO_TOKENS else TokenGrid.parse(self.token_grid)
+
     def checkpoints(self) -> dict[str, str]:
         """encoder -> the checkpoint asked for, for the encoders given one."""
         return {name: getattr(self, name) for name in ENCODERS if getattr(self, name) is not None}
@@ -88,7 +103,7 @@ class PreprocessConfig:
 class _Output:
     """One output of one shard that this run must (re)compute."""
 
-    stage: str  # "kinematics" or "images/<encoder>"
+    stage: str  # "kinematics", "images/<encoder>" or "tokens/<encoder>"
     path: Path
     config: dict
 
@@ -120,8 +135,17 @@ def _plan(shard: Shard, config: PreprocessConfig, encoders: dict,
             wanted.append(_Output(f"images/{name}", group_path(config.cache, name, shard.name), {
                 "stage": "images", "version": IMAGES_VERSION, "panorama_size": PANORAMA_SIZE,
                 "encoder": encoder.identity}))
+            if config.grid is not None:
+                wanted.append(_Output(f"tokens/{name}", tokens_path(config.cache, name, shard.name), {
+                    "stage": "tokens", "version": TOKENS_VERSION, "panorama_size": PANORAMA_SIZE,
+                    "encoder": encoder.identity, "layout": encoder.token_layout(config.grid)}))
     current = {o.stage: manifest.current_entry(config.cache, o.stage, identity, o.config, o.path)
                for o in wanted if not config.force}
+    # Rewriting an embeddings group removes the tokens inside it: they are rewritten too.
+    rewritten = {o.stage.split("/", 1)[1] for o in wanted if o.stage.startswith("images/") and current.get(o.stage) is None}
+    for o in wanted:
+        if o.stage.startswith("tokens/") and o.stage.split("/", 1)[1] in rewritten:
+            current[o.stage] = None
     return [o for o in wanted if current.get(o.stage) is None], [e for e in current.values() if e is not None]
 
 
@@ -151,6 +175,15 @@ class _ShardRun:
     def image_outputs(self) -> dict[str, _Output]:
         return {o.stage.split("/", 1)[1]: o for o in self.outputs if o.stage.startswith("images/")}
 
+    @property
+    def token_outputs(self) -> dict[str, _Output]:
+        return {o.stage.split("/", 1)[1]: o for o in self.outputs if o.stage.startswith("tokens/")}
+
+    @property
+    def encoders_needed(self) -> set[str]:
+        """The encoders whose embeddings or tokens this shard writes."""
+        return set(self.image_outputs) | set(self.token_outputs)
+
     def add(self, result: ChunkResult) -> None:
         if result.kinematics is not None:
             self.tables.append(result.kinematics)
@@ -163,16 +196,18 @@ class _ShardRun:
         self.skipped_images.extend(result.skipped_images)
 
 
-def _encoder_batches(outputs: list[_Output], encoders: dict, batch_size: int, device) -> EncoderBatches | None:
+def _encoder_batches(outputs: list[_Output], encoders: dict, batch_size: int, device,
+                     grid: TokenGrid | None) -> EncoderBatches | None:
     """The batches of the encoders that run in this process (all but IN_WORKERS), for the shard's
-    outputs that need them."""
-    names = [o.stage.split("/", 1)[1] for o in outputs if o.stage.startswith("images/")]
-    in_process = {name: encoders[name] for name in names if name != IN_WORKERS}
+    outputs that need them; with the grid for those whose tokens it writes."""
+    names = {o.stage.split("/", 1)[1] for o in outputs if o.stage.startswith(("images/", "tokens/"))}
+    in_process = {name: encoders[name] for name in sorted(names) if name != IN_WORKERS}
     if not in_process:
         return None
     from features.encoders import EncoderBatches  # loaded with the encoders already
 
-    return EncoderBatches(in_process, batch_size, device)
+    tokens = {o.stage.split("/", 1)[1] for o in outputs if o.stage.startswith("tokens/")}
+    return EncoderBatches(in_process, batch_size, device, {name: grid for name in tokens if name in in_process})
 
 
 def _index(path: Path) -> tuple[list[tuple[int, int, int]], list[BadInput]]:
@@ -208,7 +243,7 @@ def _chunks(runs: list[_ShardRun], indexes: list[concurrent.futures.Future], con
         run.records = len(records)
         bar.total = (bar.total or 0) + len(records)
         bar.refresh()
-        shard, images = run.shard, run.image_outputs
+        shard, images = run.shard, run.encoders_needed
         chunks = [Chunk(path=str(shard.path), split=shard.split, start_index=part[0][0] if part else 0,
                         offsets=[offset for _, offset, _ in part],
                         kinematics=run.kinematics_output is not None, panoramas=run.batches is not None,
@@ -229,7 +264,7 @@ def _process_shards(plans: list[tuple[Shard, list[_Output]]], config: Preprocess
     records are in flight."""
     thumbnail = encoders.get(IN_WORKERS)
     runs = [_ShardRun(shard=shard, identity=shard.identity(), outputs=outputs,
-                      batches=_encoder_batches(outputs, encoders, config.batch_size, device))
+                      batches=_encoder_batches(outputs, encoders, config.batch_size, device, config.grid))
             for shard, outputs in plans]
     by_path = {str(run.shard.path): run for run in runs}
     frames = 0
@@ -270,14 +305,20 @@ def _commit(run: _ShardRun, config: PreprocessConfig, encoders: dict, blanks: di
         manifest.write_entry(config.cache, "kinematics", shard.path, run.identity, output.config, output.path,
                              table.num_rows, run.skipped_kinematics, seconds)
         _count(tallies["kinematics"], table.num_rows, run.skipped_kinematics)
-    embeddings = run.batches.finish() if run.batches is not None else {}  # waits for the device
+    embeddings, tokens = run.batches.finish() if run.batches is not None else ({}, {})  # waits for the device
+    if IN_WORKERS in run.encoders_needed:
+        embeddings[IN_WORKERS] = (np.concatenate(run.thumbnails) if run.thumbnails
+                                  else np.zeros((0, encoders[IN_WORKERS].dim), np.float32))
+        tokens[IN_WORKERS] = encoders[IN_WORKERS].cells(embeddings[IN_WORKERS])
     for name, output in run.image_outputs.items():
-        values = embeddings.get(name)
-        if name == IN_WORKERS:
-            values = (np.concatenate(run.thumbnails) if run.thumbnails
-                      else np.zeros((0, encoders[name].dim), np.float32))
-        write_embeddings(config.cache, name, shard.name, shard.split, run.names, values, blanks[name],
+        write_embeddings(config.cache, name, shard.name, shard.split, run.names, embeddings[name], blanks[name][0],
                          encoders[name].metadata | {"identity": encoders[name].identity})
+        manifest.write_entry(config.cache, output.stage, shard.path, run.identity, output.config, output.path,
+                             len(run.names), run.skipped_images, seconds)
+        _count(tallies[output.stage], len(run.names), run.skipped_images)
+    for name, output in run.token_outputs.items():
+        write_tokens(config.cache, name, shard.name, run.names, tokens[name], blanks[name][1],
+                     output.config["layout"])
         manifest.write_entry(config.cache, output.stage, shard.path, run.identity, output.config, output.path,
                              len(run.names), run.skipped_images, seconds)
         _count(tallies[output.stage], len(run.names), run.skipped_images)
@@ -336,12 +377,16 @@ def preprocess(config: PreprocessConfig, progress: bool = True) -> dict:
         if config.on_error != "skip":
             _refuse_accepted_skips([entry for _, _, entries in plans for entry in entries], Path(config.cache))
         plans = [(shard, outputs) for shard, outputs, _ in plans if outputs]
-        up_to_date = len(shards) * (("kinematics" in config.stages) + len(encoders)) - sum(len(o) for _, o in plans)
+        per_encoder = 1 + (config.grid is not None)  # embeddings, and tokens
+        up_to_date = (len(shards) * (("kinematics" in config.stages) + per_encoder * len(encoders))
+                      - sum(len(o) for _, o in plans))
         tallies = collections.defaultdict(StageTally)
         frames_read, processing_seconds = 0, 0.0
         workers = config.workers if config.workers is not None else cores_per_rank(place)
         if plans:
-            blanks = {name: encoder.blank_embedding() for name, encoder in encoders.items()}
+            # encoder -> (the blank panorama's embedding, and its tokens when tokens are stored)
+            blanks = {name: (encoder.blank_embedding(), None if config.grid is None else encoder.blank_tokens(config.grid))
+                      for name, encoder in encoders.items()}
             processing = time.perf_counter()
             with (WorkerPool(workers) as pool,
                   progress_bar(total=0, unit="frame", desc="preprocess", disable=not progress) as bar):

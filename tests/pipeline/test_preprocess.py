@@ -10,13 +10,15 @@ from pathlib import Path
 import numpy as np
 import pyarrow.dataset as ds
 import pytest
+import torch
 
 from features import manifest
 from features.encoder_names import ENCODERS, TINY_CHECKPOINTS
 from features.encoders import load_encoder
 from features.kinematics import KINEMATICS_DIR, KINEMATICS_SCHEMA, read_kinematics, table_path
 from features.panorama import front_panorama
-from features.store import group_path, read_blank_embedding, read_embeddings, shard_groups
+from features.store import TOKENS_GROUP, group_path, read_blank_embedding, read_embeddings, shard_groups
+from features.token_grid import DEFAULT_TOKEN_GRID, TokenGrid
 from pipeline.stages import preprocess as preprocess_module
 from pipeline.stages.lock import cache_lock
 from pipeline.stages.preprocess import PreprocessConfig, preprocess
@@ -96,34 +98,80 @@ def test_embeddings_are_the_encoders_outputs_and_blank_is_stored(synthetic_data,
         assert group.attrs["encoder"] == encoder and group.attrs["pretrained"] is False
 
 
+def test_tokens_are_the_pooled_patch_tokens_with_their_cameras(synthetic_data, synthetic_cache, tmp_path):
+    shard = find_shards(synthetic_data, ("val",))[0]
+    frames = [parse_frame(payload) for _, payload in read_records(shard.path)][:3]
+    panoramas = np.stack([front_panorama(frame.images) for frame in frames])
+    grid = TokenGrid.parse(DEFAULT_TOKEN_GRID)
+    for name in ("vit", "thumbnail"):
+        encoder = load_encoder(name, TINY_CHECKPOINTS.get(name), backbones_dir=Path(synthetic_cache) / "backbones")
+        group = shard_groups(synthetic_cache, name, "val")[0]
+        tokens = group[TOKENS_GROUP]
+        rows = [list(group["frame_names"][:]).index(frame.name) for frame in frames]
+        np.testing.assert_allclose(tokens["tokens"][rows].astype(np.float32), encoder.encode_tokens(panoramas, grid),
+                                   rtol=2e-3, atol=2e-3)
+        np.testing.assert_allclose(tokens["blank"][:].astype(np.float32), encoder.blank_tokens(grid), rtol=2e-3, atol=2e-3)
+    vit = shard_groups(synthetic_cache, "vit", "val")[0][TOKENS_GROUP]
+    assert vit["tokens"].shape[1:] == (12, 32) and vit.attrs["grid"] == "6x2"
+    # row-major over 6 columns x 2 rows: each camera owns two adjacent columns
+    assert vit.attrs["camera"] == [0, 0, 1, 1, 2, 2] * 2 and vit.attrs["row"] == [0] * 6 + [1] * 6
+    assert vit.attrs["column"] == list(range(6)) * 2
+    # A token is the mean of the patches in its cell: the top-left one of a 24 x 24 patch grid's 4 x 12.
+    vit_encoder = load_encoder("vit", "tiny", backbones_dir=Path(synthetic_cache) / "backbones")
+    with torch.no_grad():
+        hidden = vit_encoder.model(pixel_values=vit_encoder.preprocessing(torch.from_numpy(panoramas[:1])))
+    patches = hidden.last_hidden_state[0, 1:].reshape(24, 24, -1).numpy()
+    np.testing.assert_allclose(vit_encoder.encode_tokens(panoramas[:1], grid)[0, 0],
+                               patches[:12, :4].mean(axis=(0, 1)), rtol=1e-4, atol=1e-5)
+
+
+def test_a_cache_without_tokens_gains_them_alone(synthetic_data, tmp_path):
+    cache = tmp_path / "cache"
+    _run(synthetic_data, cache, encoders=("thumbnail", "vit"), vit="tiny", token_grid="none", splits=("val",))
+    before = _outputs(cache)
+    assert not any(TOKENS_GROUP in path for path in before)
+    added = _run(synthetic_data, cache, encoders=("thumbnail", "vit"), vit="tiny", splits=("val",))
+    assert set(added["stages"]) == {"tokens/thumbnail", "tokens/vit"}
+    assert added["outputs_written"] == 2 * len(find_shards(synthetic_data, ("val",)))
+    after = _outputs(cache)
+    assert all(after[path] == mtime for path, mtime in before.items())  # embeddings and kinematics untouched
+    assert _run(synthetic_data, cache, encoders=("thumbnail", "vit"), vit="tiny", splits=("val",))["outputs_written"] == 0
+    # another grid is another output: the tokens only are rewritten
+    regrid = _run(synthetic_data, cache, encoders=("vit",), vit="tiny", splits=("val",), token_grid="3x1")
+    assert set(regrid["stages"]) == {"tokens/vit"}
+    assert shard_groups(cache, "vit", "val")[0][TOKENS_GROUP]["tokens"].shape[1] == 3
+    with pytest.raises(UsageError, match="multiple of the 3 cameras"):
+        _run(synthetic_data, cache, encoders=("vit",), vit="tiny", splits=("val",), token_grid="4x2")
+
+
 def test_rerun_does_nothing_and_new_inputs_only_add_work(synthetic_data, tmp_path):
     data = _copy(synthetic_data, tmp_path)
     cache = tmp_path / "cache"
     first = _run(data, cache)
-    assert first["outputs_written"] == 2 * len(find_shards(data))
+    assert first["outputs_written"] == 3 * len(find_shards(data))  # kinematics, thumbnail embeddings and tokens
     before = _outputs(cache)
     again = _run(data, cache)
     assert again["outputs_written"] == 0 and _outputs(cache) == before
 
-    # A new input shard: only its two outputs are made.
+    # A new input shard: only its three outputs are made.
     val = find_shards(data, ("val",))[0].path
     extra = val.with_name(val.name.replace("-00000-of-", "-00099-of-"))
     shutil.copy(val, extra)
     added = _run(data, cache, splits=("val",))
-    assert added["outputs_written"] == 2
+    assert added["outputs_written"] == 3
     after = _outputs(cache)
     assert all(after[k] == v for k, v in before.items())
 
     # A changed input shard (new mtime): recomputed, nothing else.
     os.utime(extra, ns=(time.time_ns(), time.time_ns()))
-    assert _run(data, cache, splits=("val",))["outputs_written"] == 2
+    assert _run(data, cache, splits=("val",))["outputs_written"] == 3
 
     # A new encoder adds its arrays only; a changed encoder config recomputes only that encoder.
     with_vit = _run(data, cache, encoders=("thumbnail", "vit"), vit="tiny")
-    assert with_vit["outputs_written"] == len(find_shards(data))
-    assert set(with_vit["stages"]) == {"images/vit"}
+    assert with_vit["outputs_written"] == 2 * len(find_shards(data))
+    assert set(with_vit["stages"]) == {"images/vit", "tokens/vit"}
     regrid = _run(data, cache, encoders=("thumbnail", "vit"), vit="tiny", thumbnail="8")
-    assert set(regrid["stages"]) == {"images/thumbnail"}
+    assert set(regrid["stages"]) == {"images/thumbnail", "tokens/thumbnail"}
     assert read_embeddings(cache, "thumbnail", "training")[1].shape[1] == 8 * 8 * 3
 
     forced = _run(data, cache, stages=("kinematics",), splits=("test",), force=True)

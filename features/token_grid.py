@@ -1,0 +1,60 @@
+"""Where an image token sits: the grid that patch tokens are pooled to, and each token's camera, row
+and column.
+
+The panorama is FRONT_LEFT | FRONT | FRONT_RIGHT side by side, each camera a third of its columns
+(features/panorama.py), so a grid whose column count is a multiple of the three cameras gives every
+camera its own columns: a token never mixes two cameras. The grid is written COLUMNSxROWS over the
+whole panorama ("6x2": each camera 2 columns by 2 rows); tokens are in row-major order.
+
+Without imports, so that parsing options stays quick; features.encoders pools the tokens.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from pipeline.wod_e2e.errors import UsageError
+
+CAMERAS = 3  # the panorama's cameras, left to right
+# Chosen by `python -m bench.vision_probe --grids` (README, "Image tokens"): the best ridge gain
+# per byte among the camera-aligned grids.
+DEFAULT_TOKEN_GRID = "6x2"
+NO_TOKENS = "none"
+
+
+@dataclasses.dataclass(frozen=True)
+class TokenGrid:
+    columns: int  # over the whole panorama
+    rows: int
+
+    @classmethod
+    def parse(cls, spec: str) -> TokenGrid:
+        """'COLUMNSxROWS' -> TokenGrid; refuses a grid that splits a camera's columns."""
+        parts = str(spec).lower().split("x")
+        if len(parts) != 2 or not all(part.isdigit() and int(part) > 0 for part in parts):
+            raise UsageError(f"a token grid is COLUMNSxROWS, e.g. {DEFAULT_TOKEN_GRID}; got {spec!r}")
+        grid = cls(int(parts[0]), int(parts[1]))
+        if grid.columns % CAMERAS:
+            raise UsageError(f"token grid {spec}: its {grid.columns} columns must be a multiple of the "
+                             f"{CAMERAS} cameras, so that no token mixes two cameras")
+        return grid
+
+    @property
+    def spec(self) -> str:
+        return f"{self.columns}x{self.rows}"
+
+    @property
+    def tokens(self) -> int:
+        return self.columns * self.rows
+
+    def layout(self) -> dict[str, list[int]]:
+        """{"camera", "row", "column"}: each a list of `tokens` ints, row-major."""
+        return cell_layout(self.columns, self.rows)
+
+
+def cell_layout(columns: int, rows: int) -> dict[str, list[int]]:
+    """Camera, row and column of each cell of a columns x rows grid over the panorama, row-major;
+    a cell's camera is the one its centre falls in (for a grid not aligned with the cameras)."""
+    cells = [(row, column) for row in range(rows) for column in range(columns)]
+    return {"camera": [int((column + 0.5) * CAMERAS / columns) for _, column in cells],
+            "row": [row for row, _ in cells], "column": [column for _, column in cells]}
