@@ -1,4 +1,4 @@
-"""The in-memory training dataset: one split's kinematics and cached embeddings, joined by frame name.
+"""The training dataset: one split's kinematics, cached embeddings and image tokens, joined by frame name.
 
 Training reads nothing else: the Parquet kinematics and the Zarr embeddings of the encoders a model
 needs are loaded once into torch tensors whose row i is the same frame everywhere, and a batch is a
@@ -9,6 +9,12 @@ Memory per frame (`SplitData.nbytes` measures it): past 384 B + future 160 B + i
 and sequence code 21 B + its name (~75 B as a Python str) + 2 D B per encoder of dimension D. With
 ViT-B/16 (768), CLIP ViT-B/32 (512) and DINOv2-B (768) that is 4.7 KB: 400 k frames take 1.9 GB
 (`python -m bench.train` measures the peak while loading).
+
+Image tokens (`load_split(..., tokens=...)`) are larger, [T, C] float16 per frame (12 x 768 = 18 KB
+for ViT-B on the 6x2 grid, 55 KB for the three encoders): a split's may not fit a host's memory.
+They are `ImageTokens`: read from the cache's Zarr arrays a batch of frames at a time (each frame
+its own chunk: a read of T x C x 2 bytes), or, where they fit the device (`SplitData.to`), copied to
+it shard by shard, never whole in host memory.
 
 Also here: the holdout split by sequence (`holdout_split`), which decides the training part.
 """
@@ -25,13 +31,17 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import torch
+import zarr
 
 from features.kinematics import KINEMATICS_DIR, read_kinematics
-from features.store import encoder_metadata, read_blank_embedding, read_embeddings
+from features.store import encoder_metadata, read_blank_embedding, read_embeddings, token_groups
 from pipeline.wod_e2e.errors import BadInput, UsageError
 from pipeline.wod_e2e.schema import FUTURE_STEPS, PAST_COLUMNS, PAST_STEPS
 
 CHUNK_ROWS = 65536  # whole-split scans (statistics, finite checks) go this many rows at a time
+TOKEN_CHUNK_ROWS = 4096  # the same for image tokens, [T, C] each
+TOKEN_PLACEMENTS = ("auto", "device", "stream")
+RESIDENT_FRACTION = 0.5  # auto: tokens go to the device when they take at most this much of its free memory
 DUPLICATE_FRAME = "duplicate frame"
 NON_FINITE = "non-finite value"
 
@@ -50,11 +60,93 @@ class Batch:
     intent: torch.Tensor  # [B] int64, pipeline.wod_e2e.schema.Intent values
     future: torch.Tensor  # [B, 20, 2] float32 logged waypoints (zeros where there is none)
     embeddings: dict[str, torch.Tensor]  # encoder -> [B, D] float16
+    tokens: dict[str, torch.Tensor] = dataclasses.field(default_factory=dict)  # encoder -> [B, T, C] float16
 
     def to(self, device: torch.device | str) -> Batch:
         return Batch(self.past.to(device, non_blocking=True), self.intent.to(device, non_blocking=True),
                      self.future.to(device, non_blocking=True),
-                     {name: e.to(device, non_blocking=True) for name, e in self.embeddings.items()})
+                     {name: e.to(device, non_blocking=True) for name, e in self.embeddings.items()},
+                     {name: t.to(device, non_blocking=True) for name, t in self.tokens.items()})
+
+
+def _available_bytes(device: torch.device) -> int:
+    """Free memory of a CUDA device, or the host's available memory (MemAvailable) for the CPU."""
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0]
+    with open("/proc/meminfo") as meminfo:
+        fields = dict(line.split(":", 1) for line in meminfo)
+    return int(fields["MemAvailable"].split()[0]) * 1024
+
+
+@dataclasses.dataclass
+class ImageTokens:
+    """One encoder's image tokens for a split's N frames, row i = frame i: `values` [N, T, C] float16
+    where they are held (on some device, or a blank expanded view), else read from the cache's
+    arrays per batch (`shard` and `local`: where frame i is)."""
+
+    layout: dict  # the store's: grid, dimension, and per token camera, row, column
+    blank: torch.Tensor  # [T, C] float16, an all-black panorama's
+    values: torch.Tensor | None = None  # [N, T, C] float16, where resident
+    arrays: list[zarr.Array] = dataclasses.field(default_factory=list)  # each shard's [n, T, C]
+    shard: np.ndarray | None = None  # [N] int64 index into arrays
+    local: np.ndarray | None = None  # [N] int64 row in it
+
+    def __len__(self) -> int:
+        return len(self.values) if self.values is not None else len(self.shard)
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (len(self), *self.blank.shape)
+
+    @property
+    def nbytes(self) -> int:
+        """What holding all of them takes."""
+        return len(self) * self.blank.numel() * self.blank.element_size()
+
+    @property
+    def resident(self) -> bool:
+        return self.values is not None
+
+    def gather(self, index: torch.Tensor) -> torch.Tensor:
+        """[B, T, C] float16 of the frames at `index` [B] int64, on the device of `index`."""
+        if self.values is not None:
+            return self.values.index_select(0, index.to(self.values.device)).to(index.device)
+        rows = index.cpu().numpy()
+        out = np.empty((len(rows), *self.blank.shape), dtype=np.float16)
+        shards = self.shard[rows]
+        for shard in np.unique(shards):
+            where = np.flatnonzero(shards == shard)
+            local, inverse = np.unique(self.local[rows[where]], return_inverse=True)  # sorted reads
+            out[where] = self.arrays[shard].get_orthogonal_selection((local, slice(None), slice(None)))[inverse]
+        return torch.from_numpy(out).to(index.device, non_blocking=True)
+
+    def to(self, device: torch.device | str, placement: str = "auto") -> ImageTokens:
+        """Resident on `device` (placement "device", or "auto" where they take at most
+        RESIDENT_FRACTION of its free memory), filled shard by shard; else read per batch."""
+        if placement not in TOKEN_PLACEMENTS:
+            raise UsageError(f"token placement must be one of {', '.join(TOKEN_PLACEMENTS)}, got {placement!r}")
+        device = torch.device(device)
+        if self.values is not None:
+            return dataclasses.replace(self, values=self.values.to(device), blank=self.blank.to(device))
+        fits = self.nbytes <= RESIDENT_FRACTION * _available_bytes(device)
+        if placement == "stream" or (placement == "auto" and not fits):
+            return dataclasses.replace(self, blank=self.blank.to(device))
+        values = torch.empty(self.shape, dtype=torch.float16, device=device)
+        for start in range(0, len(self), TOKEN_CHUNK_ROWS):
+            rows = torch.arange(start, min(start + TOKEN_CHUNK_ROWS, len(self)))
+            values[start:start + len(rows)] = self.gather(rows).to(device)
+        return dataclasses.replace(self, values=values, blank=self.blank.to(device), arrays=[], shard=None,
+                                   local=None)
+
+    def blanked(self) -> ImageTokens:
+        """Every frame's tokens the blank panorama's: an expanded view, no memory per frame."""
+        return ImageTokens(self.layout, self.blank, values=self.blank.expand(len(self), -1, -1))
+
+    def select(self, kept: np.ndarray) -> ImageTokens:
+        """The tokens of the frames at `kept` [M] only."""
+        if self.values is not None:
+            return dataclasses.replace(self, values=self.values[torch.from_numpy(kept).to(self.values.device)])
+        return dataclasses.replace(self, shard=self.shard[kept], local=self.local[kept])
 
 
 @dataclasses.dataclass
@@ -80,37 +172,45 @@ class SplitData:
     encoder_metadata: dict[str, dict]  # encoder -> the store's metadata (checkpoint, pretrained, ...)
     rater_trajectories: pa.ChunkedArray  # [N] list<list<float32>> flattened [x0, y0, x1, y1, ...]
     rater_scores: pa.ChunkedArray  # [N] list<float32>, in the same order
+    tokens: dict[str, ImageTokens] = dataclasses.field(default_factory=dict)  # encoder -> [N, T, C]
 
     def __len__(self) -> int:
         return len(self.frame_names)
 
-    def batch(self, index: torch.Tensor, encoders: Sequence[str] | None = None) -> Batch:
-        """The frames at `index` [B] int64 (on the tensors' device), with the given embeddings."""
+    def batch(self, index: torch.Tensor, encoders: Sequence[str] | None = None,
+              tokens: Sequence[str] = ()) -> Batch:
+        """The frames at `index` [B] int64 (on the tensors' device), with the given embeddings (all
+        without a list) and the given encoders' tokens."""
         names = self.embeddings if encoders is None else encoders
         return Batch(self.past.index_select(0, index), self.intent.index_select(0, index),
                      self.future.index_select(0, index),
-                     {name: self.embeddings[name].index_select(0, index) for name in names})
+                     {name: self.embeddings[name].index_select(0, index) for name in names},
+                     {name: self.tokens[name].gather(index) for name in tokens})
 
     def with_blank_images(self) -> SplitData:
-        """The same frames, every embedding replaced by its encoder's blank-panorama embedding.
+        """The same frames, every embedding and token replaced by its encoder's blank-panorama one.
 
-        The [N, D] tensors are expanded views of the [D] blank rows: no memory per frame.
+        The [N, ...] tensors are expanded views of the blank rows: no memory per frame.
         """
         blank = {name: self.blank_embeddings[name].expand(len(self), -1) for name in self.embeddings}
-        return dataclasses.replace(self, embeddings=blank)
+        return dataclasses.replace(self, embeddings=blank,
+                                   tokens={name: tokens.blanked() for name, tokens in self.tokens.items()})
 
-    def to(self, device: torch.device | str) -> SplitData:
-        """A copy whose tensors live on `device` (a GPU holds a whole split easily)."""
+    def to(self, device: torch.device | str, token_placement: str = "auto") -> SplitData:
+        """A copy whose tensors live on `device` (a GPU holds a whole split easily); image tokens
+        there too where `token_placement` (ImageTokens.to) says, else read per batch."""
         tensors = {field.name: getattr(self, field.name).to(device) for field in dataclasses.fields(self)
                    if isinstance(getattr(self, field.name), torch.Tensor)}
         return dataclasses.replace(
             self, **tensors, embeddings={k: v.to(device) for k, v in self.embeddings.items()},
-            blank_embeddings={k: v.to(device) for k, v in self.blank_embeddings.items()})
+            blank_embeddings={k: v.to(device) for k, v in self.blank_embeddings.items()},
+            tokens={k: v.to(device, token_placement) for k, v in self.tokens.items()})
 
     def nbytes(self) -> int:
         """Bytes held: tensors (an expanded view counts once), Arrow columns and the Python strs."""
         tensors = [self.sequence_codes, self.past, self.intent, self.future, self.has_future,
-                   self.initial_speed, *self.embeddings.values(), *self.blank_embeddings.values()]
+                   self.initial_speed, *self.embeddings.values(), *self.blank_embeddings.values(),
+                   *(t.values for t in self.tokens.values() if t.values is not None)]
         storages = {t.untyped_storage().data_ptr(): t.untyped_storage().nbytes() for t in tensors}
         strings = sum(map(sys.getsizeof, self.frame_names)) + self.frame_names.nbytes
         return (sum(storages.values()) + strings + self.scenario_cluster.nbytes
@@ -148,8 +248,10 @@ def _check_finite(values: np.ndarray | torch.Tensor, table: pa.Table, field: str
                        frame=table["frame_name"][row].as_py(), field=field)
 
 
-def load_split(cache: str | os.PathLike, split: str, encoders: Sequence[str] = ()) -> SplitData:
-    """Load a split's kinematics and the given encoders' embeddings, joined by frame name.
+def load_split(cache: str | os.PathLike, split: str, encoders: Sequence[str] = (),
+               tokens: Sequence[str] = ()) -> SplitData:
+    """Load a split's kinematics and the given encoders' embeddings, joined by frame name, and the
+    image tokens of `tokens` (among `encoders`), to be read from the cache (see `SplitData.to`).
 
     Frames missing from an encoder's embeddings (their images were skipped in preprocessing) are
     dropped with a warning saying how many. Raises UsageError naming the preprocess command when the
@@ -191,6 +293,11 @@ def load_split(cache: str | os.PathLike, split: str, encoders: Sequence[str] = (
         identity = len(selected) == len(values) and (selected == np.arange(len(values))).all()
         embeddings[encoder] = torch.from_numpy(values if identity else values[selected])  # [N, D] f16
         _check_finite(embeddings[encoder], table, f"features/{encoder}/embeddings")
+    image_tokens = {}
+    for encoder in dict.fromkeys(tokens):
+        if encoder not in rows:
+            raise UsageError(f"tokens of '{encoder}' asked for without its embeddings")
+        image_tokens[encoder] = _image_tokens(cache, encoder, split, rows[encoder][0][kept])
 
     # Sequence ids as integer codes into their sorted list, so grouping never depends on file order.
     encoded = pc.dictionary_encode(table["sequence_id"].combine_chunks())
@@ -215,7 +322,20 @@ def load_split(cache: str | os.PathLike, split: str, encoders: Sequence[str] = (
         blank_embeddings={e: torch.from_numpy(read_blank_embedding(cache, e, split)) for e in rows},
         encoder_metadata=metadata,
         rater_trajectories=table["rater_trajectories"],
-        rater_scores=table["rater_scores"])
+        rater_scores=table["rater_scores"],
+        tokens=image_tokens)
+
+
+def _image_tokens(cache, encoder: str, split: str, positions: np.ndarray) -> ImageTokens:
+    """The tokens of the encoder's frames at `positions` [N] (rows of its shards' groups, concatenated
+    in `read_embeddings` order), to be read from the cache."""
+    groups = token_groups(cache, encoder, split)
+    arrays = [group["tokens"] for group in groups]
+    starts = np.cumsum([0] + [array.shape[0] for array in arrays])
+    shard = np.searchsorted(starts, positions, side="right") - 1
+    layout = {key: value for key, value in groups[0].attrs.items() if key != "rows"}
+    return ImageTokens(layout, torch.from_numpy(groups[0]["blank"][:]), arrays=arrays, shard=shard.astype(np.int64),
+                       local=(positions - starts[shard]).astype(np.int64))
 
 
 def holdout_split(data: SplitData, fraction: float, seed: int) -> tuple[torch.Tensor, torch.Tensor]:

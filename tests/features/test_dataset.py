@@ -57,6 +57,24 @@ def test_batch_gathers_rows_by_index(toy):
     torch.testing.assert_close(batch.embeddings["vit"], data.embeddings["vit"][index])
 
 
+def test_tokens_are_read_per_batch_or_held_on_the_device_alike(tmp_path, toy):
+    with_tokens = write_toy_cache(tmp_path, sequences=6, frames_per_sequence=5, encoders={"vit": 4}, token_grid="3x2")
+    data = load_split(tmp_path, "training", ["vit"], tokens=["vit"])
+    streamed = data.tokens["vit"]
+    assert not streamed.resident and streamed.shape == (30, 6, 4) and streamed.nbytes == 30 * 6 * 4 * 2
+    assert streamed.layout["camera"] == [0, 1, 2] * 2 and streamed.layout["grid"] == "3x2"
+    index = torch.tensor([5, 0, 5, 29, 17])
+    expected = np.stack([with_tokens.tokens["vit"][data.frame_names[i]] for i in index])  # rows follow frame names
+    np.testing.assert_array_equal(data.batch(index, ["vit"], ["vit"]).tokens["vit"].numpy(), expected)
+    resident = data.to("cpu", token_placement="device")
+    assert resident.tokens["vit"].resident and not data.to("cpu", token_placement="stream").tokens["vit"].resident
+    np.testing.assert_array_equal(resident.batch(index, ["vit"], ["vit"]).tokens["vit"].numpy(), expected)
+    blank = resident.with_blank_images().batch(index, ["vit"], ["vit"]).tokens["vit"]
+    np.testing.assert_array_equal(blank.numpy(), np.broadcast_to(with_tokens.blank_tokens["vit"], (5, 6, 4)))
+    with pytest.raises(UsageError, match="no 'vit' image tokens for split 'training'.*preprocess"):
+        load_split(toy.path, "training", ["vit"], tokens=["vit"])  # the module's toy cache has none
+
+
 def test_blank_images_replace_every_embedding(toy):
     data = load_split(toy.path, "training", ["vit", "clip"]).with_blank_images()
     batch = data.batch(torch.arange(len(data)))

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from features.kinematics import kinematics_table, write_kinematics
-from features.store import write_embeddings
+from features.store import write_embeddings, write_tokens
+from features.token_grid import TokenGrid
 from pipeline.wod_e2e.frames import Frame
 from pipeline.wod_e2e.schema import FUTURE_STEPS, PAST_STEPS, STATE_HZ, Intent
 
@@ -30,6 +31,8 @@ class ToyCache:
     frames: list[Frame]  # every frame written to the kinematics, in no particular order
     embeddings: dict[str, dict[str, np.ndarray]]  # encoder -> frame name -> [D] float16 as written
     blank: dict[str, np.ndarray]  # encoder -> [D] float16
+    tokens: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)  # encoder -> name -> [T, D]
+    blank_tokens: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # encoder -> [T, D] float16
 
 
 def toy_frame(sequence: str, index: int, speed: float, curvature: float, with_future: bool) -> Frame:
@@ -52,8 +55,9 @@ def toy_frame(sequence: str, index: int, speed: float, curvature: float, with_fu
 
 def write_toy_cache(path: str | Path, sequences: int = 12, frames_per_sequence: int = 10,
                     encoders: dict[str, int] | None = None, split: str = "training",
-                    shards: int = 2, seed: int = 0) -> ToyCache:
-    """Write kinematics and embeddings (encoder -> dimension, default {'vit': 16}) for one split."""
+                    shards: int = 2, seed: int = 0, token_grid: str | None = None) -> ToyCache:
+    """Write kinematics and embeddings (encoder -> dimension, default {'vit': 16}) for one split, and
+    with a token grid each encoder's tokens: its embedding scaled differently per token, plus noise."""
     path = Path(path)
     encoders = {"vit": 16} if encoders is None else encoders
     rng = np.random.default_rng(seed)
@@ -73,6 +77,12 @@ def write_toy_cache(path: str | Path, sequences: int = 12, frames_per_sequence: 
         values = (latents @ projection + EMBEDDING_NOISE * rng.normal(size=(len(frames), dim))).astype(np.float16)
         cache.embeddings[name] = {f.name: values[k] for k, f in enumerate(frames)}
         cache.blank[name] = rng.normal(size=dim).astype(np.float16)
+        if token_grid is not None:
+            count = TokenGrid.parse(token_grid).tokens
+            scale = np.linspace(0.5, 1.5, count)[None, :, None]  # [1, T, 1]
+            tokens = (values[:, None] * scale + EMBEDDING_NOISE * rng.normal(size=(len(frames), count, dim)))
+            cache.tokens[name] = {f.name: tokens[k].astype(np.float16) for k, f in enumerate(frames)}
+            cache.blank_tokens[name] = rng.normal(size=(count, dim)).astype(np.float16)
     for shard, rows in enumerate(np.array_split(shuffled, shards)):
         source = f"{split}_toy.tfrecord-{shard:05d}-of-{shards:05d}"
         shard_frames = [frames[k] for k in rows]
@@ -83,4 +93,9 @@ def write_toy_cache(path: str | Path, sequences: int = 12, frames_per_sequence: 
                              np.stack([cache.embeddings[name][f.name] for f in shard_frames]),
                              cache.blank[name], {"identity": f"toy-{name}", "dimension": dim,
                                                  "pretrained": False, "checkpoint": "toy"})
+            if token_grid is not None:
+                grid = TokenGrid.parse(token_grid)
+                write_tokens(path, name, source, [f.name for f in shard_frames],
+                             np.stack([cache.tokens[name][f.name] for f in shard_frames]), cache.blank_tokens[name],
+                             {"grid": grid.spec, "dimension": dim, **grid.layout()})
     return cache
