@@ -2,7 +2,8 @@
 
 Thin by design: it parses arguments and calls the packages. Mistakes in the call (a missing path, an
 option that does not fit) print one line and exit with status 2; bad input data prints one line
-naming file, record and field and exits with status 1.
+naming file, record and field and exits with status 1, and so does a disk that is full or read-only
+(the path and the system's reason).
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ def _preprocess(config, progress: bool) -> None:
 def _train(config, progress: bool) -> None:
     from model import train
 
-    for summary in train.train_seeds(config):
+    for summary in train.train_seeds(config, progress):
         if summary is not None:  # None on the ranks of a DDP job other than rank 0
             print(train.format_summary(summary))
 
@@ -182,6 +183,13 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def os_error_line(error: OSError) -> str:
+    """'PATH: no space left on device': the path and the system's reason, without the errno."""
+    reason = error.strerror or str(error)
+    reason = reason[:1].lower() + reason[1:]
+    return f"{error.filename}: {reason}" if error.filename is not None else reason
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     command = next((a for a in argv if not a.startswith("-")), None)
@@ -198,6 +206,9 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # the reader went away (`mtrvp inspect ... | head`): not an error of ours
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except OSError as error:  # the disk, not the data: full, read-only, a file where a folder belongs
+        print(f"mtrvp {args.command}: error: {os_error_line(error)}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"mtrvp {args.command}: interrupted; finished outputs are kept, rerun to continue", file=sys.stderr)
         return 130

@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import inspect
+import io
 import json
 import math
 import time
@@ -46,7 +47,7 @@ from features.encoder_names import ENCODERS
 from model.evaluation.metrics import ade_against_log
 from model.mtrvp import INTENT_ENCODINGS, MTRVP, SIZES, VARIANTS, ModelConfig, Normalization, winner_takes_all_loss
 from model.predict import SEED_DIR, checkpoint_path, predict_rows
-from pipeline.wod_e2e.atomic import atomic_file, write_json
+from pipeline.wod_e2e.atomic import atomic_file, naming, remove_stale, temporary_path, write_json
 from pipeline.wod_e2e.errors import UsageError
 from pipeline.wod_e2e.options import option
 from pipeline.wod_e2e.progress import progress_bar
@@ -62,9 +63,12 @@ MIN_STD = 1e-6  # a feature constant over the training part (a blank image) is c
 OPTIMIZERS = ("adam", "adamw")
 BEST_METRIC = "holdout_ade_5s_top1"  # the best checkpoint is the one lowest in this
 DEFAULT_EVAL_BUDGET = 0.05  # evaluation and checkpoints: at most this fraction of the wall time
-RESUME_FREE_FIELDS = ("resume", "device", "compile")  # may change between a run and its resumption
-MODEL_SIZE_FIELDS = ("d_model", "n_heads", "n_layers", "d_feedforward", "d_intent", "d_decoder",
-                     "decoder_heads", "dropout")
+# May change between a run and its resumption: the paths are where the cache and the run are now
+# (the data is compared by its fingerprint instead).
+RESUME_FREE_FIELDS = ("resume", "device", "compile", "cache", "out")
+DATA_FINGERPRINT = "data"  # the saved train config's key for `_data_fingerprint`
+MODEL_WIDTH_FIELDS = ("d_model", "n_heads", "n_layers", "d_feedforward", "d_intent", "d_decoder", "decoder_heads")
+MODEL_SIZE_FIELDS = (*MODEL_WIDTH_FIELDS, "dropout")
 
 
 @dataclasses.dataclass
@@ -113,8 +117,46 @@ class TrainConfig:
                                         "`score --run RUN` makes them one row with an interval over seeds")
     device: str | None = option(None, "cpu, cuda (each local rank its GPU) or cuda:N (local rank r on GPU N + r); "
                                       "default: cuda when available")
-    resume: bool = option(False, "continue RUN from checkpoints/last.pt (same options required)")
+    resume: bool = option(False, "continue RUN from checkpoints/last.pt (same options and training data "
+                                 "required; the cache and RUN may have moved)")
     compile: bool = option(False, "torch.compile the model")
+
+    def validate(self) -> None:
+        """Refuse, with one UsageError, any option that cannot make a run (before anything loads)."""
+        if not self.cache or not self.out:
+            raise UsageError("train needs --cache and --out")
+        if self.epochs is not None and self.steps is not None:
+            raise UsageError("give --epochs or --steps, not both")
+        for name in ("modes", "epochs", "steps", "batch_size", "eval_every", "log_every", *MODEL_WIDTH_FIELDS):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                raise UsageError(f"{_flag(name)} must be at least 1, got {getattr(self, name)}")
+        if self.warmup_steps < 0:
+            raise UsageError(f"--warmup-steps must be 0 or more, got {self.warmup_steps}")
+        # Written as `not (...)` so that NaN, which fails every comparison, is refused too.
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise UsageError(f"--lr must be a finite number above 0, got {self.lr}")
+        for name in ("weight_decay", "grad_clip"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise UsageError(f"{_flag(name)} must be a finite number, 0 or more; got {getattr(self, name)}")
+        if not 0 <= self.min_lr_ratio <= 1:
+            raise UsageError(f"--min-lr-ratio is a fraction of --lr, between 0 and 1; got {self.min_lr_ratio}")
+        if self.dropout is not None and not 0 <= self.dropout < 1:
+            raise UsageError(f"--dropout is a probability in [0, 1), got {self.dropout}")
+        if not 0 <= self.holdout < 1:
+            raise UsageError(f"--holdout is a fraction in [0, 1), got {self.holdout}")
+        if not 0 < self.eval_budget < 1:
+            raise UsageError(f"--eval-budget is a fraction of the wall time, between 0 and 1; got {self.eval_budget}")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise UsageError(f"--seeds repeats a seed: {self.seeds}")
+        network = model_config(self)
+        for width, heads in (("d_model", "n_heads"), ("d_decoder", "decoder_heads")):
+            if getattr(network, width) % getattr(network, heads):
+                raise UsageError(f"{_flag(width)} {getattr(network, width)} must be a multiple of {_flag(heads)} "
+                                 f"{getattr(network, heads)} (each head takes an equal share)")
+
+
+def _flag(name: str) -> str:
+    return f"--{name.replace('_', '-')}"
 
 
 def model_config(config: TrainConfig, data: SplitData | None = None) -> ModelConfig:
@@ -206,10 +248,15 @@ def _rng_states(world_size: int) -> list[dict]:
     return states
 
 
-def _weight_spread(model: MTRVP, world_size: int) -> float:
-    """Largest difference between ranks of a float64 fingerprint of the weights (0 when in sync)."""
-    fingerprint = torch.stack([sum(p.detach().double().sum() for p in model.parameters()),
-                               sum(p.detach().double().square().sum() for p in model.parameters())])
+def _weights_fingerprint(model: MTRVP) -> torch.Tensor:
+    """[2] float64 sum and sum of squares of every weight: equal on ranks in sync, NaN or inf where
+    a weight is."""
+    return torch.stack([sum(p.detach().double().sum() for p in model.parameters()),
+                        sum(p.detach().double().square().sum() for p in model.parameters())])
+
+
+def _weight_spread(fingerprint: torch.Tensor, world_size: int) -> float:
+    """Largest difference between ranks of the weights' fingerprint (0 when in sync)."""
     if world_size == 1:
         return 0.0
     low, high = fingerprint.clone(), fingerprint.clone()
@@ -218,44 +265,71 @@ def _weight_spread(model: MTRVP, world_size: int) -> float:
     return float((high - low).abs().max())
 
 
-def _frames_fingerprint(data: SplitData, rows: torch.Tensor) -> str:
-    """sha256 of the training frames' names: a resumed run must train on the same frames."""
-    names = data.frame_names[rows.cpu().numpy()]
-    return hashlib.sha256("\0".join(names).encode()).hexdigest()[:16]
+def _data_fingerprint(data: SplitData, encoders: tuple[str, ...], *parts: torch.Tensor) -> str:
+    """sha256 of what the run learns from and selects by: the names and the contents (past, intent,
+    future, embeddings) of the frames of each part (training rows, holdout rows), in order. Where
+    the cache lives or how its path was typed does not enter: a run resumes from anywhere, on the
+    same data only."""
+    digest = hashlib.sha256()
+    for rows in parts:
+        digest.update("\0".join(data.frame_names[rows.cpu().numpy()]).encode() + b"\1")
+        for chunk in rows.split(CHUNK_ROWS):
+            batch = data.batch(chunk.to(data.past.device), encoders)
+            for values in (batch.past, batch.intent, batch.future, *batch.embeddings.values()):
+                digest.update(values.cpu().numpy().tobytes())
+    return digest.hexdigest()[:16]
 
 
 def _check_resumable(saved: dict, current: dict, path: Path) -> None:
     saved, current = json.loads(json.dumps(saved)), json.loads(json.dumps(current))  # a tuple saved is a list
+    if saved.get(DATA_FINGERPRINT) != current[DATA_FINGERPRINT]:
+        raise UsageError(f"{path} was trained on other data than --cache {current['cache']} holds (training "
+                         f"and holdout frames fingerprint {saved.get(DATA_FINGERPRINT)} -> "
+                         f"{current[DATA_FINGERPRINT]}): resume with the cache it was trained on, or train "
+                         "into a new --out")
     changed = [f"{key} {saved.get(key)!r} -> {current[key]!r}" for key in current
-               if key not in RESUME_FREE_FIELDS and saved.get(key) != current[key]]
+               if key not in (*RESUME_FREE_FIELDS, DATA_FINGERPRINT) and saved.get(key) != current[key]]
     if changed:
         raise UsageError(f"{path} was trained with other options ({'; '.join(changed)}): resume with "
                          "the original options, or train into a new --out")
 
 
 def _save(obj, path: Path) -> None:
+    """torch.save into memory, then the bytes to `path` atomically: a full or read-only disk fails
+    as an OSError naming `path` (torch's zip writer would fail mid-file with a RuntimeError about
+    stream positions), and the checkpoint that was there stays."""
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
     with atomic_file(path) as tmp:
-        torch.save(obj, tmp)
+        tmp.write_bytes(buffer.getbuffer())
 
 
 def _check_options(config: TrainConfig) -> None:
     """Refuse options that cannot make a run, and a run directory that does not fit --resume."""
-    if not config.cache or not config.out:
-        raise UsageError("train needs --cache and --out")
-    if config.epochs is not None and config.steps is not None:
-        raise UsageError("give --epochs or --steps, not both")
-    for name in ("modes", "epochs", "steps", "batch_size", "eval_every", "log_every"):
-        if getattr(config, name) is not None and getattr(config, name) < 1:
-            raise UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(config, name)}")
-    if not 0 < config.eval_budget < 1:
-        raise UsageError(f"--eval-budget is a fraction of the wall time, between 0 and 1; got {config.eval_budget}")
+    config.validate()
     run_dir = Path(config.out)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise UsageError(f"--out {run_dir} is a file; a run is a directory")
     last_path = checkpoint_path(run_dir, "last")
     if config.resume and not last_path.is_file():
         raise UsageError(f"nothing to resume: {last_path} does not exist")
     if not config.resume and last_path.is_file():
         raise UsageError(f"{run_dir} already holds a run: pass --resume to continue it, or choose "
                          "another --out")
+    _check_writable(run_dir)
+
+
+def _check_writable(run_dir: Path) -> None:
+    """Write and remove a file in RUN/checkpoints now: a read-only or full disk fails here, as an
+    OSError naming the directory, not at the first checkpoint."""
+    folder = checkpoint_path(run_dir, "last").parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = temporary_path(folder / "probe")
+        probe.write_bytes(b"\0")
+        probe.unlink()
+    except OSError as error:
+        raise OSError(error.errno, f"cannot write the run directory: {error.strerror.lower()}", str(folder)) from error
 
 
 @dataclasses.dataclass(frozen=True)
@@ -359,26 +433,38 @@ def evaluation_due(seconds_since: float, last_cost: float, budget: float) -> boo
     return seconds_since * budget >= last_cost * (1.0 - budget)
 
 
+def _logged_step(line: str) -> float:
+    """The step of a metrics.jsonl line; inf for the partial line a kill mid-append leaves (always
+    the last, and after the checkpoint that the run resumes from)."""
+    try:
+        return json.loads(line)["step"]
+    except json.JSONDecodeError:
+        return math.inf
+
+
 class _RunDirectory:
     """Rank 0's outputs in RUN/: config.json, metrics.jsonl (and TensorBoard events) and the
-    checkpoints. On resumption, what the killed run logged after `resumed_step` is dropped."""
+    checkpoints. On resumption, what the killed run logged after `resumed_step` is dropped, and the
+    temporaries it left behind."""
 
     def __init__(self, run_dir: Path, run_config: dict, resumed_step: int | None):
         self.last, self.best = checkpoint_path(run_dir, "last"), checkpoint_path(run_dir, "best")
+        self.saved_step = resumed_step  # the step last.pt holds
         self.metrics = run_dir / "metrics.jsonl"
         run_dir.mkdir(parents=True, exist_ok=True)
         write_json(run_dir / "config.json", run_config)
-        if resumed_step is None:
-            self.metrics.write_text("")
-        else:
+        kept = []
+        if resumed_step is not None:
+            remove_stale(run_dir)
             kept = [line for line in self.metrics.read_text().splitlines()
-                    if json.loads(line)["step"] <= resumed_step] if self.metrics.exists() else []
-            self.metrics.write_text("".join(line + "\n" for line in kept))
+                    if _logged_step(line) <= resumed_step] if self.metrics.exists() else []
+        with atomic_file(self.metrics) as tmp:  # on a full disk the old log stays whole
+            tmp.write_text("".join(line + "\n" for line in kept))
         self.writer = SummaryWriter(run_dir / "tensorboard") if SummaryWriter is not None else None
 
     def log(self, record: dict) -> None:
         """One line of metrics.jsonl, and each value but the step as a TensorBoard scalar."""
-        with self.metrics.open("a") as f:
+        with naming(self.metrics), self.metrics.open("a") as f:
             f.write(json.dumps(record) + "\n")
         if self.writer is not None:
             for key, value in record.items():
@@ -388,12 +474,26 @@ class _RunDirectory:
     def save(self, checkpoint: dict, best: bool) -> None:
         """last.pt, and best.pt too where `best`."""
         _save(checkpoint, self.last)
+        self.saved_step = checkpoint["step"]
         if best:
             _save(checkpoint, self.best)
 
     def close(self) -> None:
         if self.writer is not None:
             self.writer.close()
+
+
+def _diverged(what: str, outputs: _RunDirectory | None, progress) -> UsageError:
+    """The error that stops a run whose loss or weights are no longer finite, saying which
+    checkpoint is the last good one (nothing non-finite is ever saved)."""
+    progress.close()  # so that the error is a line of its own, not the end of the bar's
+    kept = "no checkpoint had been written"
+    if outputs is not None:
+        outputs.close()
+        if outputs.saved_step is not None:
+            kept = f"{outputs.last} keeps step {outputs.saved_step}, the last good one"
+    return UsageError(f"training diverged: {what}; {kept}. Train again into a new --out with a lower --lr "
+                      "(or a --grad-clip)")
 
 
 def _epoch_order(train_rows: torch.Tensor, seed: int, epoch: int) -> torch.Tensor:
@@ -415,11 +515,15 @@ def _mean_losses(log_sums: torch.Tensor, steps: int, processes: _Processes) -> t
 def _evaluate_and_checkpoint(step: int, model: MTRVP, optimizer: torch.optim.Optimizer,
                              scaler: torch.amp.GradScaler, best: dict, processes: _Processes, data: SplitData,
                              holdout_rows: torch.Tensor, outputs: _RunDirectory | None,
-                             run_state: dict) -> tuple[dict, dict]:
+                             run_state: dict, progress) -> tuple[dict, dict]:
     """Every rank joins the collectives (weights in sync, RNG states); rank 0 evaluates on the
     holdout, logs the record and writes last.pt, and best.pt where this step is the best so far (or
-    always, without a holdout). Returns (this step's record, the best record so far)."""
-    spread = _weight_spread(model, processes.world_size)
+    always, without a holdout). Returns (this step's record, the best record so far). Weights that
+    are no longer finite stop the run before anything is written (`_diverged`)."""
+    fingerprint = _weights_fingerprint(model)
+    if not torch.isfinite(fingerprint).all():  # the same on every rank: the weights are in sync
+        raise _diverged(f"the weights are not finite after step {step}", outputs, progress)
+    spread = _weight_spread(fingerprint, processes.world_size)
     rng = _rng_states(processes.world_size)
     if not processes.master:
         return {}, best
@@ -437,8 +541,8 @@ def _evaluate_and_checkpoint(step: int, model: MTRVP, optimizer: torch.optim.Opt
     return record, best
 
 
-def train(config: TrainConfig) -> dict | None:
-    """Train one run. Under torchrun every process calls it; rank 0 returns {run_dir, steps,
+def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
+    """Train one run (with a progress bar on rank 0 where `show_progress`). Under torchrun every process calls it; rank 0 returns {run_dir, steps,
     best_step, best (holdout metrics), seconds, samples_per_second (training steps only, not
     evaluation), evaluation_seconds (evaluations and checkpoints), num_parameters}, the other ranks
     None."""
@@ -452,7 +556,7 @@ def train(config: TrainConfig) -> dict | None:
     rank_batch = config.batch_size // world_size
 
     saved_config = {**dataclasses.asdict(config), "world_size": world_size,
-                    "frames": _frames_fingerprint(data, train_rows)}
+                    DATA_FINGERPRINT: _data_fingerprint(data, network.encoders, train_rows, holdout_rows)}
     precision = autocast_dtype(device)  # None: float32
     autocast = torch.autocast(device.type, dtype=precision, enabled=precision is not None)
     # fp16 (GPUs before compute capability 8.0) needs its loss scaled; bf16 and float32 do not.
@@ -470,7 +574,7 @@ def train(config: TrainConfig) -> dict | None:
             "num_parameters": raw_model.num_parameters()}, start_step if config.resume else None)
 
     progress = progress_bar(total=total_steps, initial=start_step, desc=f"train {config.variant}",
-                            disable=not processes.master, dynamic_ncols=True)
+                            disable=not (processes.master and show_progress), dynamic_ncols=True)
     # loss, regression, classification since the last log, and rank 0's say on evaluating now
     log_sums = torch.zeros(4, device=device)
     logged_steps, epoch, order, postfix = 0, -1, None, {}
@@ -506,6 +610,9 @@ def train(config: TrainConfig) -> dict | None:
             log_sums[3] = float(processes.master and config.eval_every is None and evaluation_due(
                 time.perf_counter() - tick, last_evaluation, config.eval_budget))
             means, budget_allows = _mean_losses(log_sums, logged_steps, processes)
+            if not all(map(math.isfinite, means)):  # all-reduced: every rank stops here together
+                raise _diverged(f"the mean loss of steps {done - logged_steps + 1}-{done} (epoch "
+                                f"{done / steps_per_epoch:.2f}) is {means[0]}", outputs, progress)
             evaluate_now = evaluate_now or budget_allows
             if processes.master:
                 outputs.log({"step": done, "epoch": done / steps_per_epoch, "lr": lr, "loss": means[0],
@@ -518,7 +625,7 @@ def train(config: TrainConfig) -> dict | None:
             train_seconds += time.perf_counter() - tick
             tick = time.perf_counter()
             record, best = _evaluate_and_checkpoint(done, raw_model, optimizer, scaler, best, processes, data,
-                                                    holdout_rows, outputs, run_state)
+                                                    holdout_rows, outputs, run_state, progress)
             if BEST_METRIC in record:
                 postfix["ade5"] = f"{record[BEST_METRIC]:.2f}"
                 progress.set_postfix(postfix)
@@ -542,19 +649,19 @@ def train(config: TrainConfig) -> dict | None:
             "num_parameters": raw_model.num_parameters()}
 
 
-def train_seeds(config: TrainConfig) -> list[dict | None]:
+def train_seeds(config: TrainConfig, progress: bool = True) -> list[dict | None]:
     """`cli.py train`: the run, or with --seeds one run per seed in RUN/seed-N/, one after the other
     (each under torchrun as a whole). --resume continues the seeds that have a checkpoint and starts
     the others. Returns each run's `train` summary."""
+    config.validate()
     if not config.seeds:
-        return [train(config)]
-    if len(set(config.seeds)) != len(config.seeds):
-        raise UsageError(f"--seeds repeats a seed: {config.seeds}")
+        return [train(config, progress)]
     summaries = []
     for seed in config.seeds:
         out = Path(config.out) / SEED_DIR.format(seed)
         resume = config.resume and checkpoint_path(out, "last").is_file()
-        summaries.append(train(dataclasses.replace(config, seed=seed, seeds=(), out=str(out), resume=resume)))
+        summaries.append(train(dataclasses.replace(config, seed=seed, seeds=(), out=str(out), resume=resume),
+                               progress))
     return summaries
 
 

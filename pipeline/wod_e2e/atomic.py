@@ -50,14 +50,28 @@ def discard(tmp: Path) -> None:
 
 
 @contextlib.contextmanager
+def naming(path: str | os.PathLike, *aliases: str | os.PathLike):
+    """Re-raise an OSError of the block as one naming `path`, where it names no file (a failed
+    write on an open file object) or one of `aliases` (a temporary): a full disk says which file."""
+    try:
+        yield
+    except OSError as error:
+        if error.errno is None or (error.filename is not None and error.filename not in map(str, aliases)):
+            raise
+        raise OSError(error.errno, error.strerror, str(path)) from error
+
+
+@contextlib.contextmanager
 def atomic_file(final: str | os.PathLike):
-    """Yield a temporary path to write; on success it replaces `final`, on failure it is removed."""
+    """Yield a temporary path to write; on success it replaces `final`, on failure it is removed
+    (an OSError writing it names `final`, not the temporary)."""
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = temporary_path(final)
     try:
-        yield tmp
-        commit(tmp, final)
+        with naming(final, tmp):
+            yield tmp
+            commit(tmp, final)
     finally:
         discard(tmp)
 

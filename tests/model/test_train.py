@@ -5,6 +5,7 @@ import dataclasses
 import json
 import math
 import os
+import random
 import subprocess
 import sys
 from pathlib import Path
@@ -199,17 +200,32 @@ def test_an_existing_run_needs_resume_and_the_same_options(cache, tmp_path):
         train(config(cache, tmp_path / "fresh", resume=True))
 
 
-KILL_AFTER_FIRST_CHECKPOINT = """
-import dataclasses, json, os, signal, sys
+KILL_9 = """
+import contextlib, json, os, signal, sys
+from torch.optim.optimizer import register_optimizer_step_pre_hook
 import model.train as training
 
-save = training._save
-def save_then_die(state, path):
-    save(state, path)
-    if path.name == "last.pt":
-        os.kill(os.getpid(), signal.SIGKILL)  # no cleanup, no flush: as a preempted job dies
-training._save = save_then_die
-training.train(training.TrainConfig(**json.loads(sys.argv[1])))
+config, kill_at = json.loads(sys.argv[1]), sys.argv[2]
+def die():
+    os.kill(os.getpid(), signal.SIGKILL)  # no cleanup, no flush: as a preempted job dies
+if kill_at == "mid-checkpoint":  # the second last.pt: all its bytes written, not yet renamed into place
+    atomic_file, saves = training.atomic_file, []
+    @contextlib.contextmanager
+    def dying(path):
+        with atomic_file(path) as tmp:
+            yield tmp
+            saves.append(path.name)
+            if saves.count("last.pt") == 2:
+                die()
+    training.atomic_file = dying
+else:  # before optimiser step number `kill_at`
+    steps = []
+    def count(optimizer, args, kwargs):
+        steps.append(None)
+        if len(steps) == int(kill_at):
+            die()
+    register_optimizer_step_pre_hook(count)
+training.train(training.TrainConfig(**config))
 """
 
 TRAIN = """
@@ -234,17 +250,30 @@ def one_thread():
         torch.set_num_threads(threads)
 
 
-def test_a_killed_and_resumed_run_ends_bit_exact_like_an_uninterrupted_one(cache, tmp_path):
-    # Dropout on, so that the RNG state must be restored too. Only the killed run needs a process
-    # of its own.
-    uninterrupted = config(cache, tmp_path / "whole", dropout=0.1)
+@pytest.fixture(scope="module")
+def uninterrupted(cache, tmp_path_factory) -> TrainConfig:
+    """A run trained without interruption, dropout on (so that resuming must restore the RNG state too)."""
+    whole = config(cache, tmp_path_factory.mktemp("whole") / "run", dropout=0.1)
     with one_thread():
-        train(uninterrupted)
+        train(whole)
+    return whole
 
+
+@pytest.mark.parametrize("kill_at", ["a random step", "mid-checkpoint"])
+def test_a_run_killed_at_a_random_point_and_resumed_ends_bit_exact_like_an_uninterrupted_one(
+        uninterrupted, tmp_path, kill_at):
+    # A random step after the first checkpoint (before it there is nothing to resume), or while the
+    # second last.pt is written. Only the killed run needs a process of its own.
     interrupted = dataclasses.replace(uninterrupted, out=str(tmp_path / "killed"))
-    killed = run_python(KILL_AFTER_FIRST_CHECKPOINT, json.dumps(dataclasses.asdict(interrupted)))
-    assert killed.returncode == -9, killed.stderr
-    assert torch.load(checkpoint_path(interrupted.out, "last"), weights_only=True)["step"] == 20
+    if kill_at == "mid-checkpoint":
+        argument, resumed_from = kill_at, interrupted.eval_every
+    else:
+        step = random.randint(interrupted.eval_every + 2, interrupted.steps)
+        argument, resumed_from = str(step), (step - 1) // interrupted.eval_every * interrupted.eval_every
+        kill_at = f"before step {step}"
+    killed = run_python(KILL_9, json.dumps(dataclasses.asdict(interrupted)), argument)
+    assert killed.returncode == -9, (kill_at, killed.stderr)
+    assert torch.load(checkpoint_path(interrupted.out, "last"), weights_only=True)["step"] == resumed_from, kill_at
     with one_thread():
         train(dataclasses.replace(interrupted, resume=True))
 
@@ -252,9 +281,10 @@ def test_a_killed_and_resumed_run_ends_bit_exact_like_an_uninterrupted_one(cache
     actual = torch.load(checkpoint_path(interrupted.out, "last"), weights_only=True)
     assert actual["step"] == expected["step"] == 60
     for name, tensor in expected["model"].items():
-        assert torch.equal(actual["model"][name], tensor), name
-    assert metrics(Path(interrupted.out)) == metrics(Path(uninterrupted.out))
-    assert actual["best"] == expected["best"]
+        assert torch.equal(actual["model"][name], tensor), (kill_at, name)
+    assert metrics(Path(interrupted.out)) == metrics(Path(uninterrupted.out)), kill_at
+    assert actual["best"] == expected["best"], kill_at
+    assert not [path for path in Path(interrupted.out).rglob("*") if ".tmp-" in path.name], kill_at
 
 
 def test_ddp_on_two_cpu_processes_matches_one_process(cache, tmp_path):

@@ -1,0 +1,198 @@
+"""Fault injection on the model side: train, score and submit under bad options, a diverging run, a
+full or read-only disk, a moved run, and files that are not what they should be.
+
+Each test is one row of the README's table "What it promises under faults". Every command runs
+through `cli.main` in this process, so that anything but the promised one line would surface here as
+a traceback; the networks are tiny and the data is the session's synthetic cache.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+
+import cli
+import model.train as training
+from model.predict import checkpoint_path
+from tests.features.toy_cache import write_toy_cache
+
+TINY = ("--size", "compact", "--d-model", "32", "--n-heads", "2", "--n-layers", "1", "--d-feedforward", "64",
+        "--d-intent", "16", "--d-decoder", "32", "--decoder-heads", "2")
+STEPS, EVAL_EVERY = 40, 20
+
+
+def _main(capsys, *args) -> tuple[int, list[str]]:
+    """(exit status, stderr lines) of the command line, in this process."""
+    try:
+        status = cli.main([str(a) for a in args])
+    except SystemExit as exit_:
+        status = exit_.code
+    return status, capsys.readouterr().err.splitlines()
+
+
+def _train_args(cache, out, *extra) -> list[str]:
+    return [str(a) for a in ("train", "--cache", cache, "--out", out, "--device", "cpu", *TINY, "--batch-size", "8",
+            "--steps", str(STEPS), "--eval-every", str(EVAL_EVERY), "--log-every", "10", "--dropout", "0",
+            "--quiet", *extra)]
+
+
+def _saved_step(run: Path) -> int:
+    return torch.load(checkpoint_path(run, "last"), weights_only=True)["step"]
+
+
+def _temporaries(run: Path) -> list[Path]:
+    return [path for path in run.rglob("*") if ".tmp-" in path.name]
+
+
+class _Stop(Exception):
+    """Raised by a patched checkpoint writer: the run ends there, as a killed one would."""
+
+
+def _stop_after_first_checkpoint(monkeypatch) -> None:
+    save = training._RunDirectory.save
+
+    def save_then_stop(self, checkpoint, best):
+        save(self, checkpoint, best)
+        raise _Stop
+
+    monkeypatch.setattr(training._RunDirectory, "save", save_then_stop)
+
+
+def test_resume_after_the_cache_and_the_run_moved_with_paths_typed_otherwise(synthetic_cache, tmp_path,
+                                                                            monkeypatch, capsys):
+    first_home = tmp_path / "first"
+    shutil.copytree(synthetic_cache, first_home / "cache")
+    with monkeypatch.context() as patch:
+        _stop_after_first_checkpoint(patch)
+        with pytest.raises(_Stop):
+            cli.main(_train_args(first_home / "cache", first_home / "runs" / "a"))
+    assert _saved_step(first_home / "runs" / "a") == EVAL_EVERY
+
+    moved = tmp_path / "elsewhere" / "moved"
+    moved.parent.mkdir()
+    os.rename(first_home, moved)
+    monkeypatch.chdir(moved / "runs")  # relative paths, from another directory, with ./ and ..
+    status, errors = _main(capsys, *_train_args("../cache/", "./a", "--resume"))
+    assert (status, errors) == (0, [])
+    assert _saved_step(moved / "runs" / "a") == STEPS
+    logged = [json.loads(line)["step"] for line in (moved / "runs" / "a" / "metrics.jsonl").read_text().splitlines()]
+    assert logged == sorted(logged) and logged[-1] == STEPS
+
+
+def test_resume_on_other_data_is_refused_in_one_line(synthetic_cache, tmp_path, monkeypatch, capsys):
+    run = tmp_path / "run"
+    with monkeypatch.context() as patch:
+        _stop_after_first_checkpoint(patch)
+        with pytest.raises(_Stop):
+            cli.main(_train_args(synthetic_cache, run))
+    other = write_toy_cache(tmp_path / "other", sequences=10, frames_per_sequence=6).path
+    status, errors = _main(capsys, *_train_args(other, run, "--resume"))
+    assert status == 2 and len(errors) == 1
+    assert "last.pt was trained on other data than --cache" in errors[0] and str(other) in errors[0]
+    assert _saved_step(run) == EVAL_EVERY
+
+
+@pytest.mark.parametrize("option, value, complaint", [
+    ("--lr", "inf", "--lr must be a finite number above 0, got inf"),
+    ("--lr", "nan", "--lr must be a finite number above 0, got nan"),
+    ("--lr", "-1", "--lr must be a finite number above 0, got -1.0"),
+    ("--weight-decay", "nan", "--weight-decay must be a finite number, 0 or more; got nan"),
+    ("--grad-clip", "-1", "--grad-clip must be a finite number, 0 or more; got -1.0"),
+    ("--dropout", "2", "--dropout is a probability in [0, 1), got 2.0"),
+    ("--n-heads", "7", "--d-model 32 must be a multiple of --n-heads 7"),
+    ("--decoder-heads", "3", "--d-decoder 32 must be a multiple of --decoder-heads 3"),
+    ("--batch-size", "0", "--batch-size must be at least 1, got 0"),
+    ("--steps", "0", "--steps must be at least 1, got 0"),
+    ("--d-model", "0", "--d-model must be at least 1, got 0"),
+    ("--min-lr-ratio", "nan", "--min-lr-ratio is a fraction of --lr, between 0 and 1; got nan"),
+])
+def test_an_option_that_cannot_make_a_run_fails_before_anything_is_written(synthetic_cache, tmp_path, capsys,
+                                                                          option, value, complaint):
+    status, errors = _main(capsys, *_train_args(synthetic_cache, tmp_path / "run", option, value))
+    assert status == 2
+    assert len(errors) == 1 and errors[0].startswith("mtrvp train: error: ") and complaint in errors[0]
+    assert not (tmp_path / "run").exists()
+
+
+def test_epochs_zero_fails_before_anything_is_written(synthetic_cache, tmp_path, capsys):
+    args = [a for a in _train_args(synthetic_cache, tmp_path / "run") if a not in ("--steps", str(STEPS))]
+    status, errors = _main(capsys, *args, "--epochs", "0")
+    assert (status, errors) == (2, ["mtrvp train: error: --epochs must be at least 1, got 0"])
+
+
+@pytest.mark.parametrize("steps, log_every, caught_by", [
+    (40, 10, "the mean loss of steps 31-40 (epoch 6.67) is nan"),
+    (50, 25, "the weights are not finite after step 40"),
+])
+def test_a_loss_turning_non_finite_stops_the_run_and_keeps_the_last_good_checkpoint(
+        synthetic_cache, tmp_path, monkeypatch, capsys, steps, log_every, caught_by):
+    # From the 31st step on the loss is NaN: the loss log of step 40 sees it, or with a log every
+    # 25 steps the checkpoint of step 40 (before the log of step 50) finds the weights it ruined.
+    loss, calls = training.winner_takes_all_loss, []
+
+    def poisoned(*args):
+        calls.append(None)
+        value, parts = loss(*args)
+        return (value * float("nan"), parts) if len(calls) > 30 else (value, parts)
+
+    monkeypatch.setattr(training, "winner_takes_all_loss", poisoned)
+    run = tmp_path / "run"
+    args = _train_args(synthetic_cache, run)
+    args[args.index("--log-every") + 1], args[args.index("--steps") + 1] = str(log_every), str(steps)
+    status, errors = _main(capsys, *args)
+    assert status == 2 and len(errors) == 1
+    assert caught_by in errors[0]
+    assert f"{checkpoint_path(run, 'last')} keeps step {EVAL_EVERY}, the last good one" in errors[0]
+    saved = torch.load(checkpoint_path(run, "last"), weights_only=True)
+    assert saved["step"] == EVAL_EVERY
+    assert all(torch.isfinite(tensor).all() for tensor in saved["model"].values())
+
+
+def test_an_absurd_learning_rate_that_overflows_stops_the_run_in_one_line(synthetic_cache, tmp_path, capsys):
+    status, errors = _main(capsys, *_train_args(synthetic_cache, tmp_path / "run", "--lr", "1e30",
+                                                "--warmup-steps", "0"))
+    assert status == 2 and len(errors) == 1
+    assert errors[0].startswith("mtrvp train: error: training diverged: the mean loss of steps 1-10 (epoch ")
+    assert "no checkpoint had been written" in errors[0]
+
+
+def _fill(directory: Path) -> None:
+    """Take every free byte of the filesystem `directory` is on."""
+    (directory / "filler").write_bytes(b"\0" * shutil.disk_usage(directory).free)
+
+
+def test_a_full_disk_while_checkpointing_names_the_file_and_keeps_the_previous_checkpoint(
+        synthetic_cache, tmp_path, small_filesystem, monkeypatch, capsys):
+    # A run stopped at its first checkpoint, moved onto the small disk (last.pt is all a resumption
+    # needs); the disk fills up just before the next checkpoint is written.
+    with monkeypatch.context() as patch:
+        _stop_after_first_checkpoint(patch)
+        with pytest.raises(_Stop):
+            cli.main(_train_args(synthetic_cache, tmp_path / "run"))
+    run = small_filesystem / "run"
+    shutil.copytree(tmp_path / "run", run, ignore=shutil.ignore_patterns("best.pt"))
+    save = training._save
+
+    def fill_then_save(checkpoint, path):
+        if checkpoint["step"] == STEPS:
+            _fill(small_filesystem)
+        save(checkpoint, path)
+
+    monkeypatch.setattr(training, "_save", fill_then_save)
+    status, errors = _main(capsys, *_train_args(synthetic_cache, run, "--resume"))
+    assert (status, errors) == (1, [f"mtrvp train: error: {checkpoint_path(run, 'last')}: no space left on device"])
+    assert _saved_step(run) == EVAL_EVERY
+    assert _temporaries(run) == []
+
+
+def test_a_read_only_run_directory_fails_before_training(synthetic_cache, tmp_path, read_only, capsys):
+    (tmp_path / "run").mkdir()
+    run = read_only(tmp_path / "run")
+    status, errors = _main(capsys, *_train_args(synthetic_cache, run))
+    assert (status, errors) == (1, [f"mtrvp train: error: {run / 'checkpoints'}: cannot write the run "
+                                    "directory: read-only file system"])
