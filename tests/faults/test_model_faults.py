@@ -194,5 +194,5 @@ def test_a_read_only_run_directory_fails_before_training(synthetic_cache, tmp_pa
     (tmp_path / "run").mkdir()
     run = read_only(tmp_path / "run")
     status, errors = _main(capsys, *_train_args(synthetic_cache, run))
-    assert (status, errors) == (1, [f"mtrvp train: error: {run / 'checkpoints'}: cannot write the run "
-                                    "directory: read-only file system"])
+    expected = f"mtrvp train: error: {run / 'checkpoints'}: cannot write the run directory: read-only file system"
+    assert (status, errors) == (1, [expected])
