@@ -1,6 +1,7 @@
 """What the synthetic WOD-E2E costs and holds: the demo dataset's generation time and bytes per
 split, a full-size (scale 1.0) frame's bytes and time, and the ridge check that its images carry
-what the past states do not (bench.vision_probe) on the demo's training split.
+what the past states do not (bench.vision_probe) on the demo's training split, and what rendering
+only the three front cameras (`synth --cameras`, as the demo does) saves: a paired ratio on one core.
 
     python -m bench.synth [--quick] [--keep DIR]
 
@@ -18,12 +19,14 @@ import time
 from pathlib import Path
 
 from bench import vision_probe as synth_probe
+from bench.timing import interleaved, one_core, paired_ratio
 from pipeline.synth import release
-from pipeline.wod_e2e.schema import CAMERA_SIZES, CameraName
+from pipeline.wod_e2e.schema import CAMERA_SIZES, PANORAMA_CAMERAS, CameraName
 
 REAL_FRAME_MB = 2.27  # a real WOD-E2E frame, eight JPEGs (WOD-E2E.md)
 REAL_CAMERA_KB = 330  # a real 972x1079 camera JPEG
 FULL_SIZE_FRAMES = 4  # frames of the scale-1.0 sequence (after one to warm the vehicle up)
+CAMERA_RATIO_SEQUENCES = 8  # demo sequences per round of the camera ratio: two vehicles' worth
 
 
 def demo_dataset(config: release.SynthConfig, out: Path) -> dict:
@@ -54,6 +57,23 @@ def full_size_frame(seed: int) -> dict:
             "lighting": sequence.lighting}
 
 
+def front_cameras_ratio(config: release.SynthConfig, repeats: int) -> dict:
+    """CPU seconds per demo sequence rendering all eight cameras and only the panorama's three,
+    interleaved on one pinned core, and the median of their paired ratios."""
+    front = dataclasses.replace(config, cameras=tuple(CameraName(c).name for c in PANORAMA_CAMERAS))
+
+    def sequences(settings: release.SynthConfig):
+        resources = release.Resources(settings)
+        return lambda: [release.synthesize_sequence(settings, "training", index, resources)
+                        for index in range(CAMERA_RATIO_SEQUENCES)]
+
+    with one_core():
+        seconds = interleaved({"eight": sequences(config), "front": sequences(front)}, repeats)
+    return {"eight_s_per_sequence": statistics.median(seconds["eight"]) / CAMERA_RATIO_SEQUENCES,
+            "front_s_per_sequence": statistics.median(seconds["front"]) / CAMERA_RATIO_SEQUENCES,
+            "speedup": paired_ratio(seconds["eight"], seconds["front"])}
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(prog="python -m bench.synth", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -69,6 +89,7 @@ def main(argv: list[str] | None = None) -> dict:
         results = {"config": dataclasses.asdict(config), "demo": demo_dataset(config, out)}
         results["vision"] = synth_probe.vision_gain(out)
     results["full_size"] = full_size_frame(config.seed)
+    results["front_cameras"] = front_cameras_ratio(release.SynthConfig(), repeats=3 if args.quick else 7)
 
     demo, full, vision = results["demo"], results["full_size"], results["vision"]
     print(f"demo dataset: {sum(demo['sequences'].values())} sequences, {sum(demo['frames'].values())} frames "
@@ -80,6 +101,9 @@ def main(argv: list[str] | None = None) -> dict:
           f"{full['seconds_per_frame']:.2f} s/frame, first sequence of a vehicle {full['first_sequence_s']:.1f} s")
     print("  camera KB: " + ", ".join(f"{name} {kb:.0f}" for name, kb in full["camera_kb"].items())
           + f" (real 972x1079: ~{REAL_CAMERA_KB})")
+    cameras = results["front_cameras"]
+    print(f"front cameras only (--cameras, 1 core, median of paired ratios): {cameras['speedup']:.2f}x faster, "
+          f"{cameras['front_s_per_sequence']:.3f} vs {cameras['eight_s_per_sequence']:.3f} CPU s/sequence")
     print(f"vision check on {vision['frames']} training frames: ridge ADE@5s {vision['ade_5s_states']:.3f} m "
           f"from states, {vision['ade_5s_with_images']:.3f} m with the thumbnail ({100 * vision['gain']:.1f} % lower)")
     return results

@@ -98,9 +98,12 @@ class DemoSettings:
 # Evaluate at fixed steps rather than by the time they take (train's default), so that the demo's
 # numbers are the same on every machine.
 EVAL_EVERY = 200
-FULL = DemoSettings(SynthConfig(), {"size": "compact", "epochs": 20, "lr": 2e-3})
+# Only the cameras the planner reads are rendered: the shards are byte for byte what `mtrvp slim`
+# makes of the eight-camera release (tests/pipeline/test_slim.py), at a fraction of the time.
+DEMO_SYNTH = SynthConfig(cameras=tuple(schema.CameraName(c).name for c in schema.PANORAMA_CAMERAS))
+FULL = DemoSettings(DEMO_SYNTH, {"size": "compact", "epochs": 20, "lr": 2e-3})
 QUICK = DemoSettings(
-    dataclasses.replace(SynthConfig(), training_sequences=96, val_sequences=24, test_sequences=6,
+    dataclasses.replace(DEMO_SYNTH, training_sequences=96, val_sequences=24, test_sequences=6,
                         training_shards=2, val_shards=1, test_shards=1),
     FULL.training, quick=True)
 
@@ -117,6 +120,7 @@ def train_config(run: DemoRun, cache: Path, runs: Path, settings: DemoSettings, 
 def _check_marker(out: Path, settings: dict) -> None:
     """One output directory holds one demo: refuse to mix a quick and a full one."""
     path = out / MARKER
+    settings = json.loads(json.dumps(settings))  # as the file holds them: a tuple comes back a list
     if path.is_file() and json.loads(path.read_text()) != settings:
         raise UsageError(f"{out} holds a demo made with other settings ({path}); use another --out")
     write_json(path, settings)
@@ -296,7 +300,8 @@ def write_demo_report(out: Path, results: dict, comparisons: dict, vision: list[
                     for run in DEMO_RUNS)
     notes = [
         "The data is synthetic: a procedural world rendered through realistic camera calibrations, written "
-        "in the exact WOD-E2E format (python cli.py synth). The numbers say whether the pipeline works, not "
+        "in the exact WOD-E2E format (python cli.py synth), with the three front cameras' images only, as `mtrvp "
+        "slim` leaves a copy of the release. The numbers say whether the pipeline works, not "
         "how MTR-VP does on real roads.",
         "The ViT, CLIP and DINOv2 encoders are tiny, randomly initialised models of the real architectures "
         "(--vit tiny ...), not pretrained; the thumbnail feature is a weight-free 16x16 image.",

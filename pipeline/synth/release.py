@@ -112,6 +112,10 @@ class SynthConfig:
     test_shards: int = option(2, "TFRecord shards of the test split")
     image_scale: float = option(0.25, "camera image size relative to the real one (1.0 = 972x1079 front cameras)")
     jpeg_quality: int = option(95, "JPEG quality of the camera images (1-100)")
+    cameras: tuple[str, ...] = option(tuple(c.name for c in schema.CameraName),
+                                      "cameras whose images are rendered; every frame keeps all eight calibrations, "
+                                      "as `mtrvp slim` leaves them, and a camera's image is the same whichever others "
+                                      "are rendered", choices=tuple(c.name for c in schema.CameraName))
 
     def sequences(self, split: str) -> int:
         return {"training": self.training_sequences, "val": self.val_sequences,
@@ -138,6 +142,8 @@ class SynthConfig:
             raise UsageError(f"image scale must be in [0.05, 1], got {self.image_scale}")
         if not 1 <= self.jpeg_quality <= 100:
             raise UsageError(f"JPEG quality must be in [1, 100], got {self.jpeg_quality}")
+        if not self.cameras:
+            raise UsageError("--cameras needs at least one camera")
 
 
 @dataclasses.dataclass
@@ -265,7 +271,8 @@ class Resources:
         key = (split, index // SEQUENCES_PER_VEHICLE)
         if key != self._vehicle_key:
             rng = np.random.default_rng([self.config.seed, schema.SPLITS.index(split), len(schema.SPLITS), key[1]])
-            self._vehicle_key, self._vehicle = key, render.make_vehicle(rng, self.config.image_scale)
+            rendered = tuple(int(schema.CameraName[name]) for name in self.config.cameras)
+            self._vehicle_key, self._vehicle = key, render.make_vehicle(rng, self.config.image_scale, rendered)
         return self._vehicle
 
 

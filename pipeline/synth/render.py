@@ -85,16 +85,20 @@ def _rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
 
 @dataclasses.dataclass
 class Vehicle:
-    """One car of the fleet: its eight calibrations and their precomputed pixel rays."""
+    """One car of the fleet: its eight calibrations, and the precomputed pixel rays of the cameras
+    that are rendered."""
 
     calibrations: dict[int, Calibration]
-    cameras: dict[int, "CameraGeometry"]
+    cameras: dict[int, "CameraGeometry"]  # the rendered cameras only
     scale: float  # image size relative to the real cameras
 
 
-def make_vehicle(rng: np.random.Generator, scale: float) -> Vehicle:
+def make_vehicle(rng: np.random.Generator, scale: float, rendered: tuple[int, ...] = tuple(_MOUNTS)) -> Vehicle:
+    """A vehicle whose cameras `rendered` are cast (all eight calibrations are drawn either way, so a
+    camera's calibration does not depend on which others are rendered)."""
     calibrations = make_calibrations(rng, scale)
-    return Vehicle(calibrations, {name: CameraGeometry(c) for name, c in calibrations.items()}, scale)
+    return Vehicle(calibrations, {name: CameraGeometry(c) for name, c in calibrations.items() if name in rendered},
+                   scale)
 
 
 def make_calibrations(rng: np.random.Generator, scale: float) -> dict[int, Calibration]:
@@ -377,7 +381,7 @@ class Renderer:
         self.jpeg = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
 
     def render(self, step: int, pose: tuple[float, float, float]) -> dict[int, np.ndarray]:
-        """BGR images (H, W, 3) uint8 of every camera with the ego at `pose` at simulation `step`."""
+        """BGR images (H, W, 3) uint8 of every rendered camera with the ego at `pose` at simulation `step`."""
         boxes, braking = self.world.boxes_at(step)
         faces = _box_faces(boxes, braking, pose)
         colours = self._face_colours(faces, pose, self.world.clock[step])
@@ -386,6 +390,9 @@ class Renderer:
         origin = np.array([[(x - self.ground.x0) * texel], [(y - self.ground.y0) * texel]])
         to_texture = np.hstack([rotation(yaw) * texel, origin]).astype(np.float32)
         images = {}
+        # Each camera's noise offset is drawn whether it is rendered or not, so that a camera's image
+        # does not depend on which others are rendered.
+        noise_offsets = {name: self.rng.integers(0, NOISE_MARGIN_PX, 2) for name in self.vehicle.calibrations}
         for name, view in self.vehicle.cameras.items():
             maps = cv2.transform(view.hits, to_texture)
             ground = cv2.remap(self.ground.image, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
@@ -393,7 +400,7 @@ class Renderer:
             gain, bias = self.light[name]
             image = cv2.convertScaleAbs(ground.astype(np.float32) * gain + bias)
             self._paint(image, view, faces, colours)
-            images[name] = self._noisy(image)
+            images[name] = self._noisy(image, *noise_offsets[name])
         return images
 
     def encode(self, images: dict[int, np.ndarray]) -> dict[int, bytes]:
@@ -455,9 +462,8 @@ class Renderer:
             cv2.fillConvexPoly(image, polygon, tuple(float(v) for v in colours[f]), cv2.LINE_AA,
                                GroundTexture.SHIFT)
 
-    def _noisy(self, image: np.ndarray) -> np.ndarray:
+    def _noisy(self, image: np.ndarray, dy: int, dx: int) -> np.ndarray:
         h, w = image.shape[:2]
-        dy, dx = self.rng.integers(0, NOISE_MARGIN_PX, 2)
         noise = self.noise_bank[dy:dy + h, dx:dx + w]
         return cv2.scaleAdd(noise, self.noise_gain, image.astype(np.float32)).clip(0, 255).astype(np.uint8)
 

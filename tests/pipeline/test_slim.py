@@ -1,3 +1,4 @@
+import dataclasses
 import shutil
 
 import numpy as np
@@ -7,6 +8,7 @@ from features.kinematics import read_kinematics
 from features.store import read_embeddings
 from pipeline.stages import slim
 from pipeline.stages.preprocess import PreprocessConfig, preprocess
+from pipeline.synth.release import generate
 from pipeline.wod_e2e import schema
 from pipeline.wod_e2e.errors import BadInput
 from pipeline.wod_e2e.frames import parse_frame
@@ -51,6 +53,18 @@ def test_the_copy_is_the_release_layout_with_the_front_cameras_only(synthetic_da
     assert summary["saved_bytes"] == sizes_in - sizes_out > 0
     assert summarize_shards([out], progress=False)["problems"] == []
     assert "GB saved" in slim.format_summary(summary)
+
+
+def test_synth_rendering_only_the_front_cameras_writes_the_slim_copy_byte_for_byte(front_only, tmp_path):
+    """What `synth --cameras` skips is only the work: the shards are those `slim` makes of a full synth."""
+    from tests.conftest import SMALL_SYNTH
+
+    out, _ = front_only
+    generate(tmp_path, dataclasses.replace(SMALL_SYNTH, cameras=slim.FRONT_CAMERAS), progress=False, workers=1)
+    shards = find_shards(tmp_path)
+    assert [s.name for s in shards] == [s.name for s in find_shards(out)]
+    for shard in shards:
+        assert shard.path.read_bytes() == (out / shard.name).read_bytes(), shard.name
 
 
 def test_every_stage_reads_the_copy_as_it_reads_the_original(synthetic_data, front_only, tmp_path):
