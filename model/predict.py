@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,7 @@ import torch
 
 from features.dataset import SplitData
 from model.mtrvp import MTRVP, ModelConfig, Normalization
-from pipeline.wod_e2e.errors import UsageError
+from pipeline.wod_e2e.errors import BadInput, UsageError
 
 CHECKPOINTS_DIR = "checkpoints"
 SEED_DIR = "seed-{}"  # `train --seeds` writes one run per seed, RUN/seed-N/
@@ -114,12 +115,17 @@ def load_run(run_dir: str | os.PathLike, checkpoint: str | os.PathLike = "best",
         if seeds and checkpoint in CHECKPOINT_NAMES:
             raise UsageError(f"{run_dir} holds one run per seed ({', '.join(p.name for p in seeds.values())}): "
                              f"give one of them, e.g. {next(iter(seeds.values()))}")
-        raise UsageError(f"no checkpoint {path}: train with `cli.py train --out {run_dir}` first")
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    model_config = ModelConfig(**state["model_config"])
-    normalization = Normalization.from_state_dict(state["normalization"])
-    model = MTRVP(model_config, normalization)
-    model.load_state_dict(state["model"])
+        raise UsageError(f"no checkpoint {path}: `cli.py train --cache CACHE --out {run_dir}` makes one")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        model_config = ModelConfig(**state["model_config"])
+        normalization = Normalization.from_state_dict(state["normalization"])
+        model = MTRVP(model_config, normalization)
+        model.load_state_dict(state["model"])
+    except (pickle.UnpicklingError, RuntimeError, EOFError, KeyError, TypeError) as error:
+        # a file that is not torch.save's, one cut short, or a checkpoint of something else
+        raise BadInput("not a checkpoint of `cli.py train`", f"{type(error).__name__}: {error}".splitlines()[0],
+                       file=str(path)) from None
     model.to(device).eval()
     return TrainedRun(model=model, model_config=model_config, train_config=state["train_config"],
                       normalization=normalization, encoder_metadata=state["encoder_metadata"],

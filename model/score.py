@@ -18,11 +18,12 @@ from features.device import default_device
 from model.evaluation.baselines import BASELINES
 from model.evaluation.bootstrap import Interval, describe
 from model.evaluation.metric_set import ScoringTargets, bootstrap_for, compare, frame_metrics, metric_set, summarize
+from model.evaluation.metrics import rated_frames
 from model.predict import SEED_DIR, load_run, seed_runs
 from model.report import html, plots
-from model.submission import read_submission
+from model.submission import check_predictions, read_submission
 from pipeline.wod_e2e.atomic import atomic_file, write_json
-from pipeline.wod_e2e.errors import UsageError
+from pipeline.wod_e2e.errors import BadInput, UsageError
 from pipeline.wod_e2e.options import option
 from pipeline.wod_e2e.schema import SPLITS
 
@@ -35,6 +36,8 @@ FRAME_METRICS_FILE = "frame_metrics.npz"  # per-frame values, to compare runs on
 WITH_IMAGES = "trained and evaluated with images"
 EVALUATED_BLANK = "trained with images, evaluated blank"
 TRAINED_BLANK = "trained and evaluated blank"
+# What makes the figures differ from the leaderboard's: the terminal shows each as a WARNING line.
+WARNINGS = ("partial_coverage", "rfs_clusters_missing")
 HEADLINE_KEYS = ("ade_3s_top1", "ade_5s_top1", "ade_5s_top5", "ade_5s_rater", "rfs", "trust_region_rate")
 
 
@@ -45,8 +48,8 @@ class ScoreConfig:
     submission: Path | None = option(None, "score this challenge tar.gz instead of a run", must_exist=True)
     split: str = option("val", "split to score", choices=SPLITS)
     checkpoint: str = option("best", "best, last, or a checkpoint file")
-    out: Path | None = option(None, "output directory (default: RUN/score-SPLIT; a submission's scores are "
-                                    "written only when it is given)")
+    out: Path | None = option(None, "output directory (default: RUN/score-SPLIT, or FILE-score-SPLIT beside "
+                                    "a --submission FILE.tar.gz)")
     device: str | None = option(None, "where the model predicts: cpu, cuda, cuda:N (default: cuda when available)")
     report: bool = option(True, "write report.html with plots")
     report_frames: int = option(html.SAMPLE_FRAMES, "frames report.html draws from above and through the cameras")
@@ -162,8 +165,7 @@ def _write_run_report(path: Path, config: ScoreConfig, run, run_dir: Path, resul
         notes.append(f"{len(result['seeds'])} training seeds ({', '.join(map(str, result['seeds']))}): each figure "
                      "is their mean, its interval over seeds and sequences. The frames below are seed "
                      f"{result['seeds'][0]}'s.")
-    if "rfs_unavailable" in result:
-        notes.append(result["rfs_unavailable"])
+    notes.extend(result[reason] for reason in ("rfs_unavailable", *WARNINGS) if reason in result)
     sections = html.results_sections(rows)
     if "images_vs_blank" in result:
         sections.append(("Does the model use the cameras?", html.comparisons_table(
@@ -178,19 +180,37 @@ def _write_run_report(path: Path, config: ScoreConfig, run, run_dir: Path, resul
     html.write_report(path, title, notes, sections)
 
 
+def submission_scores_dir(submission: str | Path, split: str) -> Path:
+    """Where `score --submission FILE` writes without --out: FILE-score-SPLIT/ beside the file."""
+    submission = Path(submission)
+    return submission.with_name(f"{submission.name.removesuffix('.tar.gz').removesuffix('.tgz')}-score-{split}")
+
+
 def score_submission(cache: str | Path, submission: str | Path, split: str = "val",
                      out: str | Path | None = None) -> dict:
-    """Score a challenge-format tar.gz against a split's labels with the same metric code."""
+    """Score a challenge-format tar.gz against a split's labels with the same metric code, into
+    OUT/metrics.json (default `submission_scores_dir`). Refuses (BadInput naming the file and a frame)
+    non-finite trajectories, duplicate frames and frames not in the split; a submission covering
+    only some of the split's frames is scored on those, with `partial_coverage` saying so."""
     names, trajectories, _ = read_submission(submission)
     if not names:
         raise UsageError(f"{submission} holds no predictions")
     targets_all = ScoringTargets.read(cache, split)
-    targets = targets_all.select(names)
+    try:
+        check_predictions(names, trajectories, expected=None)
+        targets = targets_all.select(names)
+    except UsageError as error:
+        raise BadInput("bad submission", str(error), file=str(submission)) from None
     result = metric_set(trajectories[:, None], np.ones((len(names), 1)), targets)
-    result.update(submission=str(submission), split=split,
-                  n_split_frames_not_submitted=len(targets_all.frame_names) - len(names))
-    if out is not None:
-        write_json(Path(out) / METRICS_FILE, result)
+    missing = len(targets_all.frame_names) - len(names)
+    result.update(submission=str(submission), split=split, n_split_frames_not_submitted=missing)
+    if missing:
+        rated = "" if "rfs" not in result else (
+            f", {result['n_rated_frames']} of {int(rated_frames(targets_all.rater_scores).sum())} rated frames")
+        result["partial_coverage"] = (f"{len(names)} of {len(targets_all.frame_names)} {split} frames submitted"
+                                      f"{rated}: these figures are over the submitted frames only, not the "
+                                      "leaderboard's")
+    write_json(Path(out if out is not None else submission_scores_dir(submission, split)) / METRICS_FILE, result)
     return result
 
 
@@ -220,4 +240,7 @@ def headline(result: dict) -> str:
     for reason in ("ade_unavailable", "rfs_unavailable"):
         if reason in result:
             lines.append(f"note: {result[reason]}")
+    for reason in WARNINGS:
+        if reason in result:
+            lines.append(f"WARNING: {result[reason]}")
     return "\n".join(lines)

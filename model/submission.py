@@ -17,6 +17,7 @@ import dataclasses
 import io
 import math
 import tarfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +31,7 @@ from model.evaluation.metrics import most_probable
 from model.predict import load_run
 from pipeline.wod_e2e import schema
 from pipeline.wod_e2e.atomic import atomic_file
-from pipeline.wod_e2e.errors import UsageError
+from pipeline.wod_e2e.errors import BadInput, UsageError
 from pipeline.wod_e2e.frames import frame_key, frame_name
 from pipeline.wod_e2e.options import option
 from pipeline.wod_e2e.shards import load_submission_frames
@@ -144,12 +145,12 @@ def read_submission(path: str | Path) -> tuple[list[str], np.ndarray, list]:
                 for prediction in message.predictions:
                     x, y = prediction.trajectory.pos_x, prediction.trajectory.pos_y
                     if len(x) != schema.FUTURE_STEPS or len(y) != schema.FUTURE_STEPS:
-                        raise UsageError(f"{path}: {member.name}: frame {prediction.frame_name} has "
-                                         f"{len(x)} x and {len(y)} y waypoints, expected {schema.FUTURE_STEPS}")
+                        raise BadInput("bad submission", f"{member.name} has {len(x)} x and {len(y)} y waypoints, "
+                                       f"expected {schema.FUTURE_STEPS}", file=str(path), frame=prediction.frame_name)
                     names.append(prediction.frame_name)
                     trajectories.append(np.stack([x, y], axis=1))
-    except (tarfile.TarError, OSError, DecodeError) as error:
-        raise UsageError(f"{path}: not a readable submission tar.gz: {error}") from None
+    except (tarfile.TarError, OSError, EOFError, zlib.error, DecodeError) as error:  # EOFError: a cut gzip stream
+        raise BadInput("not a readable submission tar.gz", str(error) or type(error).__name__, file=str(path)) from None
     stacked = np.asarray(trajectories, dtype=np.float32).reshape(-1, schema.FUTURE_STEPS, 2)
     return names, stacked, messages
 
@@ -179,6 +180,9 @@ def _data_dir(cache: Path, frame_source_file: str) -> Path:
 
 
 def submit(config: SubmitConfig) -> dict:
+    if Path(config.out).is_dir():  # before the predictions, not after
+        raise UsageError(f"--out {config.out} is a directory; give the file to write, e.g. "
+                         f"{Path(config.out) / config.method_name}.tar.gz")
     run = load_run(config.run, config.checkpoint, config.device or default_device())
     data = load_split(config.cache, TEST_SPLIT, run.encoders)
     trajectories, probabilities = run.predict(data)

@@ -11,6 +11,7 @@ submission file), they are scored by this one function, so the numbers are compa
     rfs_frame_mean                  the same scores averaged over frames
     rfs_all_modes                   probability-weighted over all modes, leaderboard-averaged
     rfs_by_cluster                  {cluster: {"rfs", "n", "low", "high"}} (top-1)
+    rfs_clusters_missing            present when rated frames lack a scenario cluster: how many
     trust_region_rate               share of rated frames whose top-1 is inside a trust region
     by_intent                       {intent: {"n", ade keys}} against the log
     intervals                       {key: [low, high]}: the 95 % interval of each figure above
@@ -185,6 +186,12 @@ def summarize(values: dict[str, np.ndarray], targets: ScoringTargets, bootstrap:
         result["rfs_by_cluster"] = {
             cluster: {"rfs": interval.value, "n": count, "low": interval.low, "high": interval.high}
             for cluster, (interval, count) in bootstrap.per_cluster(values["rfs"], targets.cluster).items()}
+        unclustered = int((rated & (targets.cluster == NO_CLUSTER)).sum())
+        if unclustered:
+            result["rfs_clusters_missing"] = (
+                f"{unclustered} of {result['n_rated_frames']} rated frames have no scenario cluster (the cache was "
+                f"made without {schema.CLUSTER_FILE} beside the val shards): rfs counts them as one cluster "
+                f"'{NO_CLUSTER}', so it is not the leaderboard's mean over clusters")
     result["intervals"] = intervals
     return result
 

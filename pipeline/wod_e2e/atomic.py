@@ -45,8 +45,8 @@ def commit(tmp: Path, final: Path) -> None:
 def discard(tmp: Path) -> None:
     if tmp.is_dir():
         shutil.rmtree(tmp, ignore_errors=True)
-    else:
-        tmp.unlink(missing_ok=True)
+    elif tmp.exists():  # not unlink(missing_ok): on a read-only disk that fails, hiding why tmp is missing
+        tmp.unlink()
 
 
 @contextlib.contextmanager

@@ -8,17 +8,23 @@ a traceback; the networks are tiny and the data is the session's synthetic cache
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
+import tarfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 import cli
 import model.train as training
+from model import score, submission
+from model.evaluation.metric_set import ScoringTargets
 from model.predict import checkpoint_path
+from pipeline.stages.preprocess import PreprocessConfig, preprocess
 from tests.features.toy_cache import write_toy_cache
 
 TINY = ("--size", "compact", "--d-model", "32", "--n-heads", "2", "--n-layers", "1", "--d-feedforward", "64",
@@ -26,13 +32,20 @@ TINY = ("--size", "compact", "--d-model", "32", "--n-heads", "2", "--n-layers", 
 STEPS, EVAL_EVERY = 40, 20
 
 
-def _main(capsys, *args) -> tuple[int, list[str]]:
-    """(exit status, stderr lines) of the command line, in this process."""
+def _run(capsys, *args) -> tuple[int, str, list[str]]:
+    """(exit status, stdout, stderr lines) of the command line, in this process."""
     try:
         status = cli.main([str(a) for a in args])
     except SystemExit as exit_:
         status = exit_.code
-    return status, capsys.readouterr().err.splitlines()
+    printed = capsys.readouterr()
+    return status, printed.out, printed.err.splitlines()
+
+
+def _main(capsys, *args) -> tuple[int, list[str]]:
+    """(exit status, stderr lines) of the command line, in this process."""
+    status, _, errors = _run(capsys, *args)
+    return status, errors
 
 
 def _train_args(cache, out, *extra) -> list[str]:
@@ -196,3 +209,113 @@ def test_a_read_only_run_directory_fails_before_training(synthetic_cache, tmp_pa
     status, errors = _main(capsys, *_train_args(synthetic_cache, run))
     expected = f"mtrvp train: error: {run / 'checkpoints'}: cannot write the run directory: read-only file system"
     assert (status, errors) == (1, [expected])
+
+
+# --- score and submit ------------------------------------------------------------------------
+
+def _val_names(cache) -> list[str]:
+    return list(ScoringTargets.read(cache, "val").frame_names)
+
+
+def _pack(path: Path, names: list[str], trajectories: np.ndarray) -> Path:
+    """A submission tar.gz as the server reads it, with whatever the caller put in (no checks)."""
+    data = submission._shard_message(names, trajectories, INFO).SerializeToString()
+    with tarfile.open(path, "w:gz") as tar:
+        member = tarfile.TarInfo("sub/part0")
+        member.size = len(data)
+        tar.addfile(member, io.BytesIO(data))
+    return path
+
+
+INFO = submission.SubmissionInfo("a@b.c", "m", "1K", False)
+
+
+@pytest.mark.parametrize("fault, complaint", [
+    ("nan", "bad submission: 1 trajectories are not finite, e.g. frame {frame}"),
+    ("duplicate", "bad submission: 1 frames appear more than once, e.g. {frame}"),
+])
+def test_score_refuses_a_submission_with_non_finite_or_duplicate_frames(synthetic_cache, tmp_path, capsys,
+                                                                         fault, complaint):
+    names = _val_names(synthetic_cache)
+    trajectories = np.zeros((len(names), 20, 2), dtype=np.float32)
+    if fault == "nan":
+        trajectories[3, 7, 1] = np.nan
+    else:
+        names[5] = names[3]
+    path = _pack(tmp_path / "sub.tar.gz", names, trajectories)
+    status, errors = _main(capsys, "score", "--cache", synthetic_cache, "--submission", path, "--out", tmp_path / "s")
+    assert (status, errors) == (1, [f"mtrvp score: bad input: {path}: {complaint.format(frame=names[3])}"])
+    assert not (tmp_path / "s").exists()
+
+
+def test_a_partial_submission_is_scored_with_a_warning_without_out_too(synthetic_cache, tmp_path, capsys):
+    names = _val_names(synthetic_cache)
+    half = len(names) // 2
+    path = _pack(tmp_path / "half.tar.gz", names[:half], np.zeros((half, 20, 2), dtype=np.float32))
+    status, printed, errors = _run(capsys, "score", "--cache", synthetic_cache, "--submission", path)
+    assert (status, errors) == (0, [])
+    warning = f"{half} of {len(names)} val frames submitted"
+    assert f"WARNING: {warning}" in printed
+    saved = json.loads((tmp_path / "half-score-val" / score.METRICS_FILE).read_text())  # the help's default
+    assert saved["partial_coverage"].startswith(warning) and "not the leaderboard's" in saved["partial_coverage"]
+    assert saved["n_split_frames_not_submitted"] == len(names) - half and saved["n_frames"] == half
+
+
+def test_a_cache_made_without_the_cluster_file_is_scored_with_a_warning(synthetic_data, tmp_path, capsys):
+    data = tmp_path / "data"
+    data.mkdir()
+    for shard in synthetic_data.glob("val_*.tfrecord-*"):
+        shutil.copy(shard, data)  # the val shards, not val_sequence_name_to_scenario_cluster.json
+    cache = tmp_path / "cache"
+    preprocess(PreprocessConfig(data=data, cache=cache, stages=("kinematics",), splits=("val",), workers=0),
+               progress=False)
+    names = _val_names(cache)
+    path = _pack(tmp_path / "sub.tar.gz", names, np.zeros((len(names), 20, 2), dtype=np.float32))
+    status, printed, errors = _run(capsys, "score", "--cache", cache, "--submission", path, "--out", tmp_path / "s")
+    assert (status, errors) == (0, [])
+    saved = json.loads((tmp_path / "s" / score.METRICS_FILE).read_text())
+    rated = saved["n_rated_frames"]
+    assert rated > 0 and saved["rfs_clusters_missing"].startswith(f"{rated} of {rated} rated frames have no scenario "
+                                                                  "cluster")
+    assert f"WARNING: {saved['rfs_clusters_missing']}" in printed
+
+
+def test_submit_to_a_directory_fails_before_predicting(synthetic_cache, tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()  # no checkpoint: the --out check comes first
+    status, errors = _main(capsys, "submit", "--cache", synthetic_cache, "--run", run, "--out", tmp_path,
+                           "--method-name", "m", "--account", "a@b.c")
+    expected = f"mtrvp submit: error: --out {tmp_path} is a directory; give the file to write, e.g. {tmp_path / 'm'}.tar.gz"
+    assert (status, errors) == (2, [expected])
+
+
+@pytest.mark.parametrize("content", [b"", b"not a checkpoint", "a dict"])
+def test_a_checkpoint_that_is_not_one_is_one_line(synthetic_cache, tmp_path, capsys, content):
+    path = tmp_path / "bogus.pt"
+    if content == "a dict":
+        torch.save({"weights": torch.zeros(3)}, path)
+    else:
+        path.write_bytes(content)
+    status, errors = _main(capsys, "score", "--cache", synthetic_cache, "--run", tmp_path, "--checkpoint", path,
+                           "--out", tmp_path / "s")
+    assert status == 1 and len(errors) == 1
+    assert errors[0].startswith(f"mtrvp score: bad input: {path}: not a checkpoint of `cli.py train`: ")
+
+
+def test_a_truncated_submission_is_one_line(synthetic_cache, tmp_path, capsys):
+    names = _val_names(synthetic_cache)
+    path = _pack(tmp_path / "sub.tar.gz", names, np.zeros((len(names), 20, 2), dtype=np.float32))
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    status, errors = _main(capsys, "score", "--cache", synthetic_cache, "--submission", path, "--out", tmp_path / "s")
+    assert status == 1 and len(errors) == 1
+    assert errors[0].startswith(f"mtrvp score: bad input: {path}: not a readable submission tar.gz: ")
+
+
+def test_scores_into_a_read_only_folder_are_one_line(synthetic_cache, tmp_path, read_only, capsys):
+    names = _val_names(synthetic_cache)
+    path = _pack(tmp_path / "sub.tar.gz", names, np.zeros((len(names), 20, 2), dtype=np.float32))
+    out = tmp_path / "scores"
+    out.mkdir()
+    read_only(out)
+    status, errors = _main(capsys, "score", "--cache", synthetic_cache, "--submission", path, "--out", out)
+    assert (status, errors) == (1, [f"mtrvp score: error: {out / score.METRICS_FILE}: read-only file system"])

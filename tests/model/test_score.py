@@ -19,7 +19,7 @@ from model.predict import checkpoint_path, load_run
 from model.report import html as report_html
 from model.submission import SubmissionInfo, format_parameter_count, read_submission, write_submission
 from model.train import TrainConfig, train, train_seeds
-from pipeline.wod_e2e.errors import UsageError
+from pipeline.wod_e2e.errors import BadInput, UsageError
 from pipeline.wod_e2e.frames import frame_key
 from pipeline.wod_e2e.shards import load_submission_frames
 from tests.model.test_metrics import reference_rfs
@@ -213,7 +213,7 @@ def test_a_submission_file_is_scored_like_the_model(synthetic_cache, run_dir, sc
 def test_scoring_a_frame_that_is_not_in_the_split_is_refused(synthetic_cache, tmp_path):
     path = tmp_path / "stranger.tar.gz"
     write_submission(path, ["nope-1"], np.zeros((1, 20, 2)), SubmissionInfo("a@b.c", "m", "1K", False))
-    with pytest.raises(UsageError, match="not in this split"):
+    with pytest.raises(BadInput, match=f"{path}: bad submission: 1 predicted frames are not in this split, e.g. nope-1"):
         score.score_submission(synthetic_cache, path, "val")
 
 

@@ -5,7 +5,7 @@ import pytest
 
 from model import submission
 from pipeline.wod_e2e import schema
-from pipeline.wod_e2e.errors import UsageError
+from pipeline.wod_e2e.errors import BadInput, UsageError
 
 NAMES = [f"seq{i}-{i * 10}" for i in range(7)]
 KEYS = [(f"seq{i}", i * 10) for i in range(7)]  # what load_submission_frames returns for NAMES
@@ -68,8 +68,8 @@ def test_parameter_count_format():
         ["1K", "200K", "86M", "2B"]
 
 
-def test_unreadable_file_is_a_usage_error(tmp_path):
+def test_an_unreadable_file_is_bad_input_naming_it(tmp_path):
     path = tmp_path / "junk.tar.gz"
     path.write_bytes(b"not a tar")
-    with pytest.raises(UsageError, match="not a readable submission"):
+    with pytest.raises(BadInput, match=f"{path}: not a readable submission"):
         submission.read_submission(path)
