@@ -349,11 +349,11 @@ class PretrainedEncoder(ImageEncoder):
                                 enabled=self.autocast_dtype is not None):
                 output = self.model(pixel_values=pixels)
                 embeddings = self._embedding(output)  # [B, D]
-            tokens = None if grid is None else _pool_patches(output.last_hidden_state.float(), grid)
+            tokens = None if grid is None else pool_patches(output.last_hidden_state.float(), grid)
         return embeddings.float(), tokens
 
 
-def _pool_patches(hidden: torch.Tensor, grid: TokenGrid) -> torch.Tensor:
+def pool_patches(hidden: torch.Tensor, grid: TokenGrid) -> torch.Tensor:
     """[B, 1 + h * w, C] (CLS first, then the square patch grid row-major) -> [B, rows * columns, C],
     each token the mean of the patches in its grid cell (adaptive pooling: cells share a patch
     where h is not a multiple of the grid)."""

@@ -8,6 +8,14 @@ The three variants of the paper share everything but how the image reaches the d
 - `clip_dino`: as `mtrvp`, and the decoder's query is a 2-layer MLP over concat(intent embedding,
   CLIP embedding, DINOv2 embedding) instead of the intent embedding alone.
 
+With `image_tokens="grid"` the image is not one embedding but an encoder's cached image tokens
+[B, T, C] (patch tokens pooled to a camera-aligned grid, features/token_grid.py), each projected
+to the token width plus learned embeddings of its camera, row and column: `mtrvp` puts the T tokens
+beside the state tokens, [B, T + 16, d]; in `fusion` each state token attends over the T tokens, a
+real choice of keys; `clip_dino` reads the ViT tokens as `mtrvp` does and its query MLP takes,
+instead of the CLIP and DINOv2 embeddings, an attention pooling of each one's tokens with the
+projected intent as the query.
+
 The intent is embedded by `nn.Embedding`, a learned vector per value (`intent="embedding"`), or as
 the paper does by a linear layer on the integer itself (`intent="linear"`), which makes it an
 ordinal code: GO_LEFT's query lies between GO_STRAIGHT's and GO_RIGHT's. The decoder is one cross-attention block
@@ -33,6 +41,7 @@ import torch.nn.functional as F
 from pipeline.wod_e2e.schema import FUTURE_STEPS, PAST_COLUMNS, PAST_STEPS, Intent
 
 VARIANTS = ("mtrvp", "fusion", "clip_dino")
+IMAGE_TOKENS = ("embedding", "grid")  # one cached embedding per encoder, or its grid of image tokens
 INTENT_ENCODINGS = ("embedding", "linear")  # how the intent becomes the decoder's query (module doc)
 QUERY_ENCODERS = ("clip", "dino")  # the embeddings clip_dino's decoder query reads, in that order
 DECODER_MLP_RATIO = 4  # hidden width of the decoder block's MLP, as in a standard transformer block
@@ -45,6 +54,9 @@ class ModelConfig:
     variant: str = "mtrvp"  # mtrvp | fusion | clip_dino
     image_encoder: str = "vit"  # the cached embedding that becomes the image token
     embedding_dims: dict[str, int] = dataclasses.field(default_factory=dict)  # encoder -> D
+    image_tokens: str = "embedding"  # embedding | grid, see the module docstring
+    # encoder -> its tokens' layout as the cache stores it: dimension C, and per token camera, row, column
+    token_layouts: dict[str, dict] = dataclasses.field(default_factory=dict)
     d_model: int = 768  # state and image tokens
     n_heads: int = 8  # state encoder and fusion attention heads
     n_layers: int = 4  # state encoder layers
@@ -63,6 +75,11 @@ class ModelConfig:
         """The cached embeddings this model reads, image token first."""
         query = QUERY_ENCODERS if self.variant == "clip_dino" else ()
         return tuple(dict.fromkeys((self.image_encoder, *query)))
+
+    @property
+    def token_encoders(self) -> tuple[str, ...]:
+        """The encoders whose cached image tokens this model reads (none with single embeddings)."""
+        return self.encoders if self.image_tokens == "grid" else ()
 
 
 # Named sizes for `--size`. The compact one is small enough for the CPU demo to train all its runs
@@ -88,6 +105,9 @@ class Normalization:
     future_std: torch.Tensor  # [20, 2]
     embedding_mean: dict[str, torch.Tensor]  # encoder -> [D] per dimension
     embedding_std: dict[str, torch.Tensor]  # encoder -> [D]
+    # encoder -> [T, C] per token and dimension: a token's place in the grid sets its statistics
+    token_mean: dict[str, torch.Tensor] = dataclasses.field(default_factory=dict)
+    token_std: dict[str, torch.Tensor] = dataclasses.field(default_factory=dict)
 
     def state_dict(self) -> dict:
         return {field.name: getattr(self, field.name) for field in dataclasses.fields(self)}
@@ -101,9 +121,12 @@ class InputNormalization(nn.Module):
     """The training part's statistics as (non-persistent) buffers, so they move with the model;
     the checkpoint stores them once, as the `Normalization` they come from."""
 
-    def __init__(self, normalization: Normalization, encoders: tuple[str, ...]):
+    def __init__(self, normalization: Normalization, encoders: tuple[str, ...], token_encoders: tuple[str, ...] = ()):
         super().__init__()
-        self.encoders = encoders
+        self.encoders, self.token_encoders = encoders, token_encoders
+        for i, name in enumerate(token_encoders):
+            self.register_buffer(f"token_mean_{i}", normalization.token_mean[name].clone(), persistent=False)
+            self.register_buffer(f"token_std_{i}", normalization.token_std[name].clone(), persistent=False)
         self.register_buffer("past_mean", normalization.past_mean.clone(), persistent=False)
         self.register_buffer("past_std", normalization.past_std.clone(), persistent=False)
         self.register_buffer("future_mean", normalization.future_mean.clone(), persistent=False)
@@ -122,8 +145,36 @@ class InputNormalization(nn.Module):
         mean, std = getattr(self, f"embedding_mean_{i}"), getattr(self, f"embedding_std_{i}")
         return (values.float() - mean) / std  # [B, D] float32
 
+    def tokens(self, name: str, values: torch.Tensor) -> torch.Tensor:
+        i = self.token_encoders.index(name)
+        mean, std = getattr(self, f"token_mean_{i}"), getattr(self, f"token_std_{i}")
+        return (values.float() - mean) / std  # [B, T, C] float32
+
     def future(self, normalised: torch.Tensor) -> torch.Tensor:
         return normalised * self.future_std + self.future_mean  # [..., T, 2] metres
+
+
+class TokenInput(nn.Module):
+    """Normalised image tokens [B, T, C] -> [B, T, width]: a linear projection plus learned
+    embeddings of each token's camera, row and column (its place in the grid: the cached values
+    say what is there, these where)."""
+
+    def __init__(self, layout: dict, width: int):
+        super().__init__()
+        self.project = nn.Linear(layout["dimension"], width)
+        self.places = ("camera", "row", "column")
+        for place in self.places:
+            index = torch.tensor(layout[place], dtype=torch.long)  # [T]
+            self.register_buffer(f"{place}_index", index, persistent=False)
+            table = nn.Embedding(int(index.max()) + 1, width)
+            nn.init.normal_(table.weight, std=0.02)
+            self.add_module(f"{place}_position", table)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        x = self.project(tokens)  # [B, T, width]
+        for place in self.places:
+            x = x + getattr(self, f"{place}_position")(getattr(self, f"{place}_index"))  # + [T, width]
+        return x
 
 
 class MTRVP(nn.Module):
@@ -136,8 +187,14 @@ class MTRVP(nn.Module):
         if missing:
             raise ValueError(f"ModelConfig.embedding_dims lacks {missing}")
         self.config = config
+        if config.image_tokens not in IMAGE_TOKENS:
+            raise ValueError(f"unknown image tokens {config.image_tokens!r}; expected one of {IMAGE_TOKENS}")
+        missing = [name for name in config.token_encoders if name not in config.token_layouts]
+        if missing:
+            raise ValueError(f"ModelConfig.token_layouts lacks {missing}")
         d, dims = config.d_model, config.embedding_dims
-        self.normalization = InputNormalization(normalization, config.encoders)
+        grid = config.image_tokens == "grid"
+        self.normalization = InputNormalization(normalization, config.encoders, config.token_encoders)
 
         # State encoder: each past step -> a token, plus a learned embedding of its position.
         self.state_in = nn.Linear(len(PAST_COLUMNS), d)
@@ -146,9 +203,14 @@ class MTRVP(nn.Module):
                                            activation="gelu", batch_first=True, norm_first=True)
         self.state_encoder = nn.TransformerEncoder(layer, config.n_layers, norm=nn.LayerNorm(d),
                                                    enable_nested_tensor=False)
-        self.image_in = nn.Linear(dims[config.image_encoder], d)
+        if grid:
+            self.image_in = TokenInput(config.token_layouts[config.image_encoder], d)
+        else:
+            self.image_in = nn.Linear(dims[config.image_encoder], d)
         if config.variant == "fusion":
             self.fusion_norm = nn.LayerNorm(d)
+            if grid:
+                self.fusion_key_norm = nn.LayerNorm(d)
             self.fusion = nn.MultiheadAttention(d, config.n_heads, dropout=config.dropout,
                                                 batch_first=True)
 
@@ -157,8 +219,17 @@ class MTRVP(nn.Module):
             raise ValueError(f"unknown intent encoding {config.intent!r}; expected one of {INTENT_ENCODINGS}")
         self.intent = (nn.Embedding(len(Intent), config.d_intent) if config.intent == "embedding"
                        else nn.Linear(1, config.d_intent))
+        if config.variant == "clip_dino" and grid:
+            # each encoder's tokens pooled by attention, the projected intent as the one query
+            self.pool_query = nn.Linear(config.d_intent, config.d_decoder)
+            self.pool_tokens = nn.ModuleDict({name: TokenInput(config.token_layouts[name], config.d_decoder)
+                                              for name in QUERY_ENCODERS})
+            self.pool = nn.ModuleDict({name: nn.MultiheadAttention(config.d_decoder, config.decoder_heads,
+                                                                   dropout=config.dropout, batch_first=True)
+                                       for name in QUERY_ENCODERS})
         if config.variant == "clip_dino":
-            query_in = config.d_intent + sum(dims[name] for name in QUERY_ENCODERS)
+            query_in = config.d_intent + (len(QUERY_ENCODERS) * config.d_decoder if grid
+                                          else sum(dims[name] for name in QUERY_ENCODERS))
             self.query_mlp = nn.Sequential(nn.Linear(query_in, config.d_decoder), nn.GELU(),
                                            nn.Linear(config.d_decoder, config.d_intent))
 
@@ -181,9 +252,25 @@ class MTRVP(nn.Module):
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
-    def forward(self, past: torch.Tensor, intent: torch.Tensor,
-                embeddings: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """past [B, 16, 6] metres, intent [B] int64, embeddings encoder -> [B, D] float16.
+    def image(self, embeddings: dict[str, torch.Tensor], tokens: dict[str, torch.Tensor] | None) -> torch.Tensor:
+        """The image tokens of the scene context: [B, 1, d] from the embedding, or [B, T, d] from the grid."""
+        name = self.config.image_encoder
+        if self.config.image_tokens == "grid":
+            return self.image_in(self.normalization.tokens(name, tokens[name]))  # [B, T, d]
+        return self.image_in(self.normalization.embedding(name, embeddings[name]))[:, None]  # [B, 1, d]
+
+    def fusion_attention(self, states: torch.Tensor, image: torch.Tensor,
+                         need_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Vision Fusion: each state token [B, P, d] attends over the image tokens [B, T, d];
+        returns (the fused states [B, P, d], and where asked the weights [B, P, T] averaged over heads)."""
+        keys = self.fusion_key_norm(image) if self.config.image_tokens == "grid" else image
+        fused, weights = self.fusion(self.fusion_norm(states), keys, keys, need_weights=need_weights)
+        return states + fused, weights
+
+    def forward(self, past: torch.Tensor, intent: torch.Tensor, embeddings: dict[str, torch.Tensor],
+                tokens: dict[str, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """past [B, 16, 6] metres, intent [B] int64, embeddings encoder -> [B, D] float16, and for a
+        grid model tokens encoder -> [B, T, C] float16.
 
         Returns (trajectories [B, K, T, 2] metres in the t=0 ego frame, logits [B, K]).
         """
@@ -192,19 +279,24 @@ class MTRVP(nn.Module):
 
         states = self.state_in(norm.past(past)) + self.state_position  # [B, P, d]
         states = self.state_encoder(states)  # [B, P, d]
-        image = self.image_in(norm.embedding(config.image_encoder,
-                                             embeddings[config.image_encoder]))[:, None]  # [B, 1, d]
+        image = self.image(embeddings, tokens)  # [B, 1 or T, d]
         if config.variant == "fusion":
-            fused, _ = self.fusion(self.fusion_norm(states), image, image, need_weights=False)
-            context = states + fused  # [B, P, d]
+            context, _ = self.fusion_attention(states, image)  # [B, P, d]
         else:
-            context = torch.cat([image, states], dim=1)  # [B, 1 + P, d]
+            context = torch.cat([image, states], dim=1)  # [B, 1 or T + P, d]
 
         if config.intent == "embedding":
             query = self.intent(intent)  # [B, d_intent]
         else:
             query = self.intent(intent[:, None].float())  # [B, d_intent], affine in the integer
-        if config.variant == "clip_dino":
+        if config.variant == "clip_dino" and config.image_tokens == "grid":
+            pool_query = self.pool_query(query)[:, None]  # [B, 1, e]
+            pooled = []
+            for name in QUERY_ENCODERS:
+                keys = self.pool_tokens[name](norm.tokens(name, tokens[name]))  # [B, T, e]
+                pooled.append(self.pool[name](pool_query, keys, keys, need_weights=False)[0][:, 0])  # [B, e]
+            query = self.query_mlp(torch.cat([query, *pooled], dim=1))
+        elif config.variant == "clip_dino":
             query = self.query_mlp(torch.cat(
                 [query, *(norm.embedding(name, embeddings[name]) for name in QUERY_ENCODERS)], dim=1))
         query = self.query_in(query)[:, None]  # [B, 1, e]

@@ -1,7 +1,7 @@
 """Predictions from a trained run: load a checkpoint, predict K trajectories with probabilities.
 
     run = load_run("runs/mtrvp", checkpoint="best", device="cuda")
-    data = load_split(cache, "val", run.encoders)
+    data = load_split(cache, "val", run.encoders, run.token_encoders)
     trajectories, probabilities = run.predict(data)  # [N, K, 20, 2] metres, [N, K]
 
 A run trained with `--blank-images` always predicts from the blank-panorama embeddings, whatever
@@ -51,8 +51,8 @@ def predict_rows(model: MTRVP, data: SplitData, rows: torch.Tensor | None = None
     rows = torch.arange(len(data)) if rows is None else rows
     trajectories, probabilities = [], []
     for chunk in rows.split(batch_size):
-        batch = data.batch(chunk.to(data.past.device), model.config.encoders).to(device)
-        predicted, logits = model(batch.past, batch.intent, batch.embeddings)  # [b, K, T, 2], [b, K]
+        batch = data.batch(chunk.to(data.past.device), model.config.encoders, model.config.token_encoders).to(device)
+        predicted, logits = model(batch.past, batch.intent, batch.embeddings, batch.tokens)  # [b, K, T, 2], [b, K]
         trajectories.append(predicted.float().cpu())
         probabilities.append(logits.float().softmax(dim=-1).cpu())
     model.train(was_training)
@@ -75,6 +75,11 @@ class TrainedRun:
     def encoders(self) -> tuple[str, ...]:
         """The cached embeddings `predict` needs in its SplitData."""
         return self.model_config.encoders
+
+    @property
+    def token_encoders(self) -> tuple[str, ...]:
+        """The encoders whose image tokens `predict` needs in its SplitData."""
+        return self.model_config.token_encoders
 
     @property
     def blank_images(self) -> bool:
@@ -101,6 +106,13 @@ class TrainedRun:
             if trained != given:
                 raise UsageError(f"the cache's '{name}' embeddings ({given}) are not the ones "
                                  f"{self.checkpoint} was trained on ({trained})")
+        for name, layout in self.model_config.token_layouts.items():
+            if name not in data.tokens:
+                raise UsageError(f"{self.checkpoint} reads '{name}' image tokens: load the split with tokens "
+                                 f"{list(self.token_encoders)}")
+            if data.tokens[name].layout != layout:
+                raise UsageError(f"the cache's '{name}' tokens (grid {data.tokens[name].layout.get('grid')}) are not "
+                                 f"the ones {self.checkpoint} was trained on (grid {layout.get('grid')})")
         if blank_images or self.blank_images:
             data = data.with_blank_images()
         return predict_rows(self.model, data, batch_size=batch_size)

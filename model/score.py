@@ -102,7 +102,7 @@ def score(config: ScoreConfig) -> dict:
     device = config.device or default_device()
     runs = {seed: load_run(path, config.checkpoint, device) for seed, path in members.items()}
     first = next(iter(runs.values()))
-    data = load_split(config.cache, config.split, first.encoders)
+    data = load_split(config.cache, config.split, first.encoders, first.token_encoders)
     targets_all = ScoringTargets.read(config.cache, config.split)
     targets = targets_all.select(data.frame_names)
 

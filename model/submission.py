@@ -184,7 +184,7 @@ def submit(config: SubmitConfig) -> dict:
         raise UsageError(f"--out {config.out} is a directory; give the file to write, e.g. "
                          f"{Path(config.out) / config.method_name}.tar.gz")
     run = load_run(config.run, config.checkpoint, config.device or default_device())
-    data = load_split(config.cache, TEST_SPLIT, run.encoders)
+    data = load_split(config.cache, TEST_SPLIT, run.encoders, run.token_encoders)
     trajectories, probabilities = run.predict(data)
     top1 = most_probable(trajectories, probabilities)  # [N, 20, 2]
 

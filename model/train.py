@@ -40,12 +40,29 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
-from features.dataset import CHUNK_ROWS, SplitData, holdout_split, load_split
+from features.dataset import (
+    CHUNK_ROWS,
+    TOKEN_CHUNK_ROWS,
+    TOKEN_PLACEMENTS,
+    ImageTokens,
+    SplitData,
+    holdout_split,
+    load_split,
+)
 from features.device import autocast_dtype, rank_device
 from features.device import processes as torchrun_place
 from features.encoder_names import ENCODERS
 from model.evaluation.metrics import ade_against_log
-from model.mtrvp import INTENT_ENCODINGS, MTRVP, SIZES, VARIANTS, ModelConfig, Normalization, winner_takes_all_loss
+from model.mtrvp import (
+    IMAGE_TOKENS,
+    INTENT_ENCODINGS,
+    MTRVP,
+    SIZES,
+    VARIANTS,
+    ModelConfig,
+    Normalization,
+    winner_takes_all_loss,
+)
 from model.predict import SEED_DIR, checkpoint_path, predict_rows
 from pipeline.wod_e2e.atomic import atomic_file, naming, remove_stale, temporary_path, write_json
 from pipeline.wod_e2e.errors import UsageError
@@ -79,6 +96,13 @@ class TrainConfig:
     out: str = option(help="the run directory: config.json, metrics.jsonl, checkpoints/")
     variant: str = option("mtrvp", "network variant: mtrvp, fusion or clip_dino", choices=VARIANTS)
     image_encoder: str = option("vit", "cached embedding for the image token", choices=ENCODERS)
+    image_tokens: str = option("embedding", "what of the image the model reads: embedding (one cached vector per "
+                                            "encoder, the paper's) or grid (the encoder's cached grid of image "
+                                            "tokens, with learned camera, row and column embeddings)",
+                               choices=IMAGE_TOKENS)
+    token_placement: str = option("auto", "with --image-tokens grid, where the tokens live: device (copied to it), "
+                                          "stream (read from the cache per batch) or auto (device when they take at "
+                                          "most half its free memory)", choices=TOKEN_PLACEMENTS)
     modes: int = option(20, "K predicted trajectories; 1 is the single-trajectory ablation")
     intent: str = option("embedding", "how the intent enters the decoder query: embedding (a learned vector "
                                       "per value) or linear (the paper's: a linear layer on the integer)",
@@ -168,9 +192,10 @@ def model_config(config: TrainConfig, data: SplitData | None = None) -> ModelCon
         raise UsageError(f"--variant must be one of {list(VARIANTS)}, got {config.variant!r}")
     overrides = {name: getattr(config, name) for name in MODEL_SIZE_FIELDS if getattr(config, name) is not None}
     result = ModelConfig(variant=config.variant, image_encoder=config.image_encoder, modes=config.modes,
-                         intent=config.intent, **{**SIZES[config.size], **overrides})
+                         intent=config.intent, image_tokens=config.image_tokens, **{**SIZES[config.size], **overrides})
     if data is not None:
         result.embedding_dims = {name: int(data.embeddings[name].shape[1]) for name in result.encoders}
+        result.token_layouts = {name: data.tokens[name].layout for name in result.token_encoders}
     return result
 
 
@@ -184,17 +209,20 @@ def learning_rate(step: int, total_steps: int, config: TrainConfig) -> float:
     return min_lr + 0.5 * (1.0 + math.cos(math.pi * progress)) * (config.lr - min_lr)
 
 
-def _mean_std(values: torch.Tensor, rows: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _mean_std(values: torch.Tensor | ImageTokens, rows: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
     """CPU float32 (mean [width], std [width]) over values[rows] [M, ...] seen as [-1, width],
     gathered and summed in float64 a chunk at a time where `values` lives, so that a float16
-    [N, D] (or an expanded blank view of one) is never copied whole."""
-    total = torch.zeros(width, dtype=torch.float64, device=values.device)
+    [N, D] (or an expanded blank view of one, or tokens read from the cache) is never copied whole."""
+    tokens = isinstance(values, ImageTokens)
+    device = values.blank.device if tokens else values.device
+    total = torch.zeros(width, dtype=torch.float64, device=device)
     squares = torch.zeros_like(total)
-    for chunk_rows in rows.to(values.device).split(CHUNK_ROWS):
-        chunk = values[chunk_rows].double().reshape(-1, width)
+    count = 0
+    for chunk_rows in rows.to(device).split(TOKEN_CHUNK_ROWS if tokens else CHUNK_ROWS):
+        chunk = (values.gather(chunk_rows) if tokens else values[chunk_rows]).double().reshape(-1, width)
         total += chunk.sum(0)
         squares += (chunk * chunk).sum(0)
-    count = len(rows) * values[:1].numel() // width
+        count += len(chunk)
     mean = total / count
     std = (squares / count - mean * mean).clamp(min=0).sqrt()
     std = torch.where(std < MIN_STD, torch.ones_like(std), std)
@@ -207,11 +235,14 @@ def compute_normalization(data: SplitData, rows: torch.Tensor) -> Normalization:
     future_mean, future_std = _mean_std(data.future, rows, FUTURE_STEPS * 2)
     embedding_stats = {name: _mean_std(values, rows, values.shape[1])
                        for name, values in data.embeddings.items()}
+    token_stats = {name: _mean_std(tokens, rows, tokens.blank.numel()) for name, tokens in data.tokens.items()}
     return Normalization(
         past_mean=past_mean, past_std=past_std,
         future_mean=future_mean.reshape(FUTURE_STEPS, 2), future_std=future_std.reshape(FUTURE_STEPS, 2),
         embedding_mean={name: stats[0] for name, stats in embedding_stats.items()},
-        embedding_std={name: stats[1] for name, stats in embedding_stats.items()})
+        embedding_std={name: stats[1] for name, stats in embedding_stats.items()},
+        token_mean={name: stats[0].view(data.tokens[name].blank.shape) for name, stats in token_stats.items()},
+        token_std={name: stats[1].view(data.tokens[name].blank.shape) for name, stats in token_stats.items()})
 
 
 def evaluate(model: MTRVP, data: SplitData, rows: torch.Tensor) -> dict[str, float]:
@@ -368,11 +399,12 @@ def _load_data(config: TrainConfig, device: torch.device
                ) -> tuple[SplitData, torch.Tensor, torch.Tensor, Normalization, ModelConfig]:
     """The training split on `device`, its training and holdout rows, the normalisation of the
     training rows and the network that fits the data's embeddings."""
-    data = load_split(config.cache, config.split, model_config(config).encoders)
+    network = model_config(config)
+    data = load_split(config.cache, config.split, network.encoders, network.token_encoders)
     train_rows, holdout_rows = holdout_split(data, config.holdout, config.seed)  # [N_train], [N_holdout]
     if len(train_rows) < config.batch_size:
         raise UsageError(f"--batch-size {config.batch_size} exceeds the {len(train_rows)} training frames")
-    data = data.to(device)
+    data = data.to(device, config.token_placement)
     if config.blank_images:  # after the move: a blank view stays one row on the device
         data = data.with_blank_images()
     normalization = compute_normalization(data, train_rows)  # training part only
@@ -589,9 +621,9 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
             group["lr"] = lr
 
         first = (step % steps_per_epoch) * config.batch_size + processes.rank * rank_batch
-        batch = data.batch(order[first:first + rank_batch], network.encoders)  # this rank's share
+        batch = data.batch(order[first:first + rank_batch], network.encoders, network.token_encoders)  # this rank's share
         with autocast:
-            trajectories, logits = model(batch.past, batch.intent, batch.embeddings)  # float32 metres
+            trajectories, logits = model(batch.past, batch.intent, batch.embeddings, batch.tokens)  # float32 metres
         loss, parts = winner_takes_all_loss(trajectories, logits, batch.future)
         optimizer.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()

@@ -169,3 +169,74 @@ def test_the_papers_linear_intent_is_an_ordinal_code_and_the_embedding_is_not(en
 def test_an_unknown_intent_encoding_is_refused():
     with pytest.raises(ValueError, match="unknown intent encoding 'onehot'"):
         MTRVP(ModelConfig(intent="onehot", embedding_dims=DIMS, **TINY), normalization())
+
+
+# Grid tokens: 6 columns x 2 rows, each camera two columns.
+GRID_LAYOUTS = {name: {"grid": "6x2", "dimension": d + 2, "camera": [0, 0, 1, 1, 2, 2] * 2,
+                       "row": [0] * 6 + [1] * 6, "column": list(range(6)) * 2} for name, d in DIMS.items()}
+
+
+def grid_model(variant: str) -> MTRVP:
+    stats = normalization()
+    stats.token_mean = {k: torch.zeros(12, layout["dimension"]) for k, layout in GRID_LAYOUTS.items()}
+    stats.token_std = {k: torch.ones(12, layout["dimension"]) for k, layout in GRID_LAYOUTS.items()}
+    config = ModelConfig(variant=variant, embedding_dims=DIMS, image_tokens="grid", token_layouts=GRID_LAYOUTS, **TINY)
+    return MTRVP(config, stats)
+
+
+def grid_tokens(batch: int = 3) -> dict[str, torch.Tensor]:
+    torch.manual_seed(1)
+    return {k: torch.randn(batch, 12, layout["dimension"]).half() for k, layout in GRID_LAYOUTS.items()}
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_every_variant_reads_each_grid_token_and_not_the_embedding(variant):
+    model = grid_model(variant).eval()
+    past, intent, embeddings = inputs()
+    tokens = grid_tokens()
+    assert model.config.token_encoders == model.config.encoders
+    reference, _ = model(past, intent, embeddings, tokens)
+    assert reference.shape == (3, 20, 20, 2)
+    torch.testing.assert_close(model(past, intent, {k: -v for k, v in embeddings.items()}, tokens)[0], reference)
+    readers = ("vit", "clip", "dino") if variant == "clip_dino" else ("vit",)
+    for name in readers:
+        for token in (0, 11):  # the first and the last cell both count
+            changed = {**tokens, name: tokens[name].clone()}
+            changed[name][:, token] = -changed[name][:, token]
+            assert not torch.allclose(model(past, intent, embeddings, changed)[0], reference), (name, token)
+
+
+def test_the_same_tokens_in_other_cells_give_another_output():
+    # the camera, row and column embeddings tell the cells apart
+    model = grid_model("mtrvp").eval()
+    past, intent, embeddings = inputs()
+    tokens = grid_tokens()
+    swapped = {**tokens, "vit": tokens["vit"].flip(1)}
+    assert not torch.allclose(model(past, intent, embeddings, swapped)[0], model(past, intent, embeddings, tokens)[0])
+
+
+def test_fusion_over_grid_tokens_is_an_attention_that_chooses_and_learns_where():
+    model = grid_model("fusion")
+    past, intent, embeddings = inputs()
+    tokens = grid_tokens()
+    states = model.state_encoder(model.state_in(model.normalization.past(past)) + model.state_position)
+    _, weights = model.fusion_attention(states, model.image(embeddings, tokens), need_weights=True)
+    assert weights.shape == (3, 16, 12)
+    torch.testing.assert_close(weights.sum(-1), torch.ones(3, 16))
+    assert (weights.std(dim=-1) > 1e-3).all()  # not uniform over the 12 keys for any state token
+    trajectories, logits = model(past, intent, embeddings, tokens)
+    winner_takes_all_loss(trajectories, logits, torch.randn(3, 20, 2) * 5)[0].backward()
+    d = model.config.d_model
+    grad = model.fusion.in_proj_weight.grad  # rows: query, key, value projections
+    query, key, value = grad[:d].norm(), grad[d:2 * d].norm(), grad[2 * d:].norm()
+    assert query > 1e-3 * value and key > 1e-3 * value, (query, key, value)
+
+
+def test_fusion_over_one_embedding_is_the_constant_the_paper_has():
+    # with a single key the softmax is 1: the query and key weights get no gradient to speak of
+    model = MTRVP(ModelConfig(variant="fusion", embedding_dims=DIMS, **TINY), normalization())
+    trajectories, logits = model(*inputs())
+    winner_takes_all_loss(trajectories, logits, torch.randn(3, 20, 2) * 5)[0].backward()
+    d = model.config.d_model
+    grad = model.fusion.in_proj_weight.grad
+    assert grad[:2 * d].norm() < 1e-4 * grad[2 * d:].norm()

@@ -245,3 +245,23 @@ def test_several_seeds_train_into_one_directory_each_and_score_as_one_row(synthe
     assert (tmp_path / "run" / "score-val" / "seed-3" / score.PREDICTIONS_FILE).is_file()
     with pytest.raises(UsageError, match="one run per seed"):
         load_run(tmp_path / "run")
+
+
+def test_a_grid_run_is_scored_and_submitted_from_its_tokens(synthetic_cache, tmp_path):
+    out = tmp_path / "grid"
+    train(TrainConfig(cache=str(synthetic_cache), out=str(out), size="compact", d_model=32, n_layers=1,
+                      d_feedforward=64, d_decoder=32, d_intent=16, modes=6, steps=6, batch_size=16,
+                      warmup_steps=2, eval_every=6, device="cpu", variant="fusion", image_tokens="grid"))
+    result = score.score(score.ScoreConfig(cache=synthetic_cache, run=out, split="val", report=False))
+    data = load_split(synthetic_cache, "val", ("vit",), ("vit",))
+    trajectories, probabilities = load_run(out).predict(data)
+    _, saved, _ = score.load_predictions(out / "score-val" / score.PREDICTIONS_FILE)
+    np.testing.assert_allclose(saved, trajectories, rtol=1e-5, atol=1e-5)
+    assert result["ade_5s_top1"] != result["blank_images"]["ade_5s_top1"]  # the blank tokens change the output
+    summary = submission.submit(submission.SubmitConfig(cache=synthetic_cache, run=out, out=tmp_path / "s.tar.gz",
+                                                        method_name="grid", account="a@b.c", description="grid"))
+    names, submitted, _ = read_submission(summary["path"])
+    test = load_split(synthetic_cache, "test", ("vit",), ("vit",))
+    predicted, probabilities = load_run(out).predict(test)
+    rows = [list(test.frame_names).index(name) for name in names]
+    np.testing.assert_allclose(submitted, _top1(predicted, probabilities)[rows], atol=1e-3)

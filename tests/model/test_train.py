@@ -148,15 +148,19 @@ def test_training_drives_the_loss_down_and_beats_constant_velocity(cache, tmp_pa
     assert saved["train_frames"] + saved["holdout_frames"] == len(data)
 
 
+@pytest.mark.parametrize("image_tokens", ["embedding", "grid"])
 @pytest.mark.parametrize("variant", ["mtrvp", "fusion", "clip_dino"])
-def test_every_variant_trains_and_predicts_on_the_preprocessed_synthetic_cache(synthetic_cache, tmp_path, variant):
+def test_every_variant_trains_and_predicts_on_the_preprocessed_synthetic_cache(synthetic_cache, tmp_path, variant,
+                                                                               image_tokens):
     # The real path end to end: generator -> preprocess (tiny encoders) -> train -> predict on val.
     # Its 60 training frames are too few to learn from; the toy cache above tests learning.
     summary = train(config(synthetic_cache, tmp_path / variant, variant=variant, batch_size=16, steps=6,
-                           eval_every=3, log_every=3))
+                           eval_every=3, log_every=3, image_tokens=image_tokens))
     assert np.isfinite(summary["best"]["holdout_ade_5s_top1"])
     run = load_run(tmp_path / variant, "best")
-    val = load_split(synthetic_cache, "val", run.encoders)
+    assert run.train_config["image_tokens"] == image_tokens
+    assert run.token_encoders == (run.encoders if image_tokens == "grid" else ())
+    val = load_split(synthetic_cache, "val", run.encoders, run.token_encoders)
     trajectories, probabilities = run.predict(val)
     assert trajectories.shape == (len(val), 20, 20, 2) and np.isfinite(trajectories).all()
     assert run.encoder_metadata.keys() == set(run.encoders) and not run.uses_public_model_pretraining
@@ -179,6 +183,30 @@ def test_blank_images_replace_the_embeddings_in_training_and_prediction(cache, t
     expected, _ = seeing.predict(data.with_blank_images())
     np.testing.assert_array_equal(blanked, expected)
     assert not np.allclose(with_images, blanked)
+
+
+def test_grid_tokens_train_alike_read_per_batch_or_held_and_blank_ignores_them(tmp_path):
+    toy = write_toy_cache(tmp_path / "cache", sequences=20, frames_per_sequence=8, encoders={"vit": 8},
+                          token_grid="6x2").path
+    with one_thread():
+        streamed = train(config(toy, tmp_path / "stream", image_tokens="grid", token_placement="stream", steps=20))
+        held = train(config(toy, tmp_path / "device", image_tokens="grid", token_placement="device", steps=20))
+    assert streamed["best"] == held["best"]
+    run = load_run(tmp_path / "stream", "last")
+    assert run.normalization.token_mean["vit"].shape == (12, 8)
+    data = load_split(toy, "training", run.encoders, run.token_encoders).to("cpu", "device")
+    seen, _ = run.predict(data)
+    blanked, _ = run.predict(data, blank_images=True)
+    assert not np.allclose(seen, blanked)
+
+    train(config(toy, tmp_path / "blank", image_tokens="grid", blank_images=True, steps=10))
+    blank = load_run(tmp_path / "blank", "last")
+    before, _ = blank.predict(data)
+    data.tokens["vit"].values.normal_()  # what the cameras show must not matter any more
+    np.testing.assert_array_equal(blank.predict(data)[0], before)
+    other = dataclasses.replace(data.tokens["vit"], layout={**data.tokens["vit"].layout, "grid": "3x4"})
+    with pytest.raises(UsageError, match="grid 3x4"):
+        run.predict(dataclasses.replace(data, tokens={"vit": other}))
 
 
 def test_prediction_refuses_embeddings_of_another_encoder(cache, tmp_path):

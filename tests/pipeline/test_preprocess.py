@@ -335,7 +335,7 @@ def test_killed_run_resumes_to_the_same_result(synthetic_data, synthetic_cache, 
     cache = tmp_path / "killed"
     killed = subprocess.run(
         [sys.executable, "-c", KILL_AT_THE_THIRD_OUTPUT, "preprocess", "--data", str(synthetic_data), "--cache",
-         str(cache), "--encoders", "thumbnail", "--workers", "0", "--quiet"],
+         str(cache), "--encoders", "thumbnail", "--token-grid", "none", "--workers", "0", "--quiet"],
         check=False, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True, timeout=300)
     assert killed.returncode == -signal.SIGKILL, killed.stderr
     # The first shard's two outputs are done; the second's table is complete but not renamed.
@@ -343,7 +343,7 @@ def test_killed_run_resumes_to_the_same_result(synthetic_data, synthetic_cache, 
     temporaries = list(cache.rglob("*.tmp-*"))
     assert len(temporaries) == 1 and temporaries[0].parent == cache / KINEMATICS_DIR
 
-    resumed = _run(synthetic_data, cache)
+    resumed = _run(synthetic_data, cache, token_grid="none")
     total = 2 * len(find_shards(synthetic_data))  # kinematics and thumbnail per shard
     assert resumed["outputs_written"] == total - 2
     assert not list(cache.rglob("*.tmp-*")), "the killed run's temporary was not cleaned up"
@@ -361,7 +361,9 @@ def test_an_output_missing_from_the_cache_is_made_again(synthetic_data, tmp_path
     table_path(cache, shard.name).unlink()
     shutil.rmtree(group_path(cache, "thumbnail", shard.name))
     again = _run(synthetic_data, cache, splits=("val",))
-    assert again["outputs_written"] == 2 and set(again["stages"]) == {"kinematics", "images/thumbnail"}
+    # the tokens went with their embeddings' group
+    assert again["outputs_written"] == 3 and set(again["stages"]) == {"kinematics", "images/thumbnail",
+                                                                      "tokens/thumbnail"}
     assert read_kinematics(cache, "val").equals(table)
 
 
