@@ -40,29 +40,14 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
-from features.dataset import (
-    CHUNK_ROWS,
-    TOKEN_CHUNK_ROWS,
-    TOKEN_PLACEMENTS,
-    ImageTokens,
-    SplitData,
-    holdout_split,
-    load_split,
-)
+from features.dataset import (CHUNK_ROWS, TOKEN_CHUNK_ROWS, TOKEN_PLACEMENTS, ImageTokens, SplitData, holdout_split,
+                              load_split)
 from features.device import autocast_dtype, rank_device
 from features.device import processes as torchrun_place
 from features.encoder_names import ENCODERS
 from model.evaluation.metrics import ade_against_log
-from model.mtrvp import (
-    IMAGE_TOKENS,
-    INTENT_ENCODINGS,
-    MTRVP,
-    SIZES,
-    VARIANTS,
-    ModelConfig,
-    Normalization,
-    winner_takes_all_loss,
-)
+from model.mtrvp import (IMAGE_TOKENS, INTENT_ENCODINGS, MTRVP, SIZES, VARIANTS, ModelConfig, Normalization,
+                         winner_takes_all_loss)
 from model.predict import SEED_DIR, checkpoint_path, predict_rows
 from pipeline.wod_e2e.atomic import atomic_file, naming, remove_stale, temporary_path, write_json
 from pipeline.wod_e2e.errors import UsageError
