@@ -69,6 +69,14 @@ def default_device() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
+def check_device_spec(spec: str) -> re.Match:
+    """The parts of a device SPEC (see the module docstring), or a UsageError saying what fits."""
+    match = DEVICE_SPEC.fullmatch(spec)
+    if match is None or (match[1] == "cpu" and match[2] is not None):
+        raise UsageError(f"device {spec!r}: choose cpu, cuda or cuda:N")
+    return match
+
+
 def rank_device(spec: str | None, place: Processes | None = None):
     """The torch.device of this rank for a device SPEC (see the module docstring); on CUDA it is
     also made the current device, so that NCCL and every library that uses the current device
@@ -77,9 +85,7 @@ def rank_device(spec: str | None, place: Processes | None = None):
 
     place = place or processes()
     spec = spec or default_device()
-    match = DEVICE_SPEC.fullmatch(spec)
-    if match is None or (match[1] == "cpu" and match[2] is not None):
-        raise UsageError(f"device {spec!r}: choose cpu, cuda or cuda:N")
+    match = check_device_spec(spec)
     if match[1] == "cpu":
         return torch.device("cpu")
     if not torch.cuda.is_available():

@@ -13,8 +13,9 @@ tokens (`last_hidden_state` without its CLS) average-pooled to a camera-aligned 
 panorama, so their grid cells are the panorama's; DINOv2's centre crop (224 of 256) leaves out 6 %
 on each side, so its outer columns are a little narrower in the panorama.
 
-A SPEC names the weights: a Hub name (read from the local Hugging Face cache, offline when
-HF_HUB_OFFLINE / TRANSFORMERS_OFFLINE say so), a checkpoint directory, or `tiny`, a small randomly
+A SPEC names the weights: a Hub name (read from the local Hugging Face cache first; only if it is
+not there, one short probe of the Hub, then the download; never online when HF_HUB_OFFLINE /
+TRANSFORMERS_OFFLINE say so), a checkpoint directory, or `tiny`, a small randomly
 initialised model of the same architecture built from a fixed seed and saved under `backbones_dir`,
 then loaded from there exactly like a downloaded checkpoint (for tests and smoke runs).
 
@@ -45,6 +46,7 @@ import warnings
 from pathlib import Path
 from typing import Callable, Sequence
 
+import huggingface_hub
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -63,6 +65,7 @@ from pipeline.wod_e2e.errors import UsageError
 TINY_SEED = 0
 POOLER_SEED = 0  # initialises a ViT pooler that the checkpoint lacks
 RANDOM_INIT_FILE = "random_init.json"  # in a checkpoint directory: its weights are random, from a seed
+HUB_PROBE_S = 3.0  # the one reachability check before a download: an unreachable Hub costs this, not retries
 _OFFLINE_VARIABLES = ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE")
 _TRUE = {"1", "ON", "YES", "TRUE"}  # how huggingface_hub reads a boolean environment variable
 _RESAMPLE_MODES = {PILImageResampling.BILINEAR: "bilinear", PILImageResampling.BICUBIC: "bicubic"}
@@ -443,16 +446,47 @@ def _hub_revision(spec: str) -> str | None:
     return snapshot.name if snapshot.parent.name == "snapshots" else None
 
 
-def _weights_unavailable(name: str, spec: str, error: OSError) -> UsageError:
+def _first_line(error: Exception) -> str:
+    text = str(error).strip()
+    return text.splitlines()[0] if text else type(error).__name__
+
+
+def _is_repo_id(spec: str) -> bool:
+    try:
+        huggingface_hub.utils.validate_repo_id(spec)
+    except huggingface_hub.errors.HFValidationError:
+        return False
+    return True
+
+
+def _hub_unreachable(spec: str) -> str | None:
+    """Why the Hub cannot give `spec` now, from one request of at most HUB_PROBE_S; None if it can."""
+    try:
+        huggingface_hub.HfApi().model_info(spec, timeout=HUB_PROBE_S)
+    except huggingface_hub.errors.RepositoryNotFoundError:
+        return "the Hub has no such model (or it is private: log in with `hf auth login`)"
+    except Exception as error:  # noqa: BLE001 - whatever stops the probe (DNS, proxy, timeout, HTTP) stops a download
+        return f"the Hub cannot be reached ({type(error).__name__}: {_first_line(error)})"
+    return None
+
+
+def _weights_unavailable(name: str, spec: str, reason: str) -> UsageError:
     if Path(spec).is_dir():
-        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
         return UsageError(f"{name} checkpoint directory {spec} does not load: {reason}")
-    where = "not a directory and not in the Hugging Face cache" + (" (offline)" if _offline() else "")
     return UsageError(
-        f"{name} weights {spec!r} are not here: {where}; on a machine with internet run `hf download {spec}` "
-        f"(`huggingface-cli download` with older huggingface_hub), copy the cache (HF_HOME) or the snapshot "
-        f"directory here and pass that directory as the {name} SPEC; the SPEC '{TINY}' builds a small "
-        f"random model for tests")
+        f"{name} weights {spec!r} are not here: not in the Hugging Face cache, and {reason}; on a machine with "
+        f"internet run `hf download {spec}` (`huggingface-cli download` with older huggingface_hub), copy the "
+        f"cache (HF_HOME) or the snapshot directory here and pass that directory as the {name} SPEC; the SPEC "
+        f"'{TINY}' builds a small random model for tests")
+
+
+def _from_pretrained(architecture: _Architecture, source: str, local_files_only: bool):
+    # Only the processor's settings are read; the PIL backend needs no torchvision.
+    processor = transformers.AutoImageProcessor.from_pretrained(source, backend="pil",
+                                                                local_files_only=local_files_only)
+    model, loading = architecture.model_class.from_pretrained(source, local_files_only=local_files_only,
+                                                              output_loading_info=True)
+    return processor, model, loading
 
 
 def _seed_pooler(model: transformers.ViTModel) -> None:
@@ -467,14 +501,21 @@ def _load_pretrained(name: str, source: str, checkpoint: str, device: torch.devi
     """Load a checkpoint (Hub name or directory) through `from_pretrained`, frozen, on the device."""
     architecture = _ARCHITECTURES[name]
     local = Path(source).is_dir()
-    offline = _offline()
-    try:
-        # Only the processor's settings are read; the PIL backend needs no torchvision.
-        processor = transformers.AutoImageProcessor.from_pretrained(source, backend="pil", local_files_only=offline)
-        model, loading = architecture.model_class.from_pretrained(
-            source, local_files_only=offline, output_loading_info=True)
+    try:  # a directory, or a Hub name already in the local cache: no network
+        processor, model, loading = _from_pretrained(architecture, source, local_files_only=True)
     except OSError as error:
-        raise _weights_unavailable(name, source, error) from None
+        if local:
+            raise _weights_unavailable(name, source, _first_line(error)) from None
+        if _offline():
+            raise _weights_unavailable(name, source, "the Hub is off (HF_HUB_OFFLINE)") from None
+        # One short probe first: an unreachable Hub would otherwise cost minutes of retries.
+        unreachable = _hub_unreachable(source)
+        if unreachable is not None:
+            raise _weights_unavailable(name, source, unreachable) from None
+        try:
+            processor, model, loading = _from_pretrained(architecture, source, local_files_only=False)
+        except OSError as error:
+            raise _weights_unavailable(name, source, _first_line(error)) from None
     missing = sorted(loading["missing_keys"])
     pooler_missing = name == "vit" and any(key.startswith("pooler.") for key in missing)
     lacking = [key for key in missing if not (name == "vit" and key.startswith("pooler."))]
@@ -556,6 +597,9 @@ def load_encoder(name: str, spec: str | None = None, device: str = "cpu",
         raise UsageError(f"device {device!r} asked for, but CUDA is not available here")
     checkpoint = spec or DEFAULT_CHECKPOINTS[name]
     source = checkpoint
+    if checkpoint != TINY and not Path(checkpoint).is_dir() and not _is_repo_id(checkpoint):
+        state = "is a file, not a checkpoint directory" if Path(checkpoint).exists() else "does not exist"
+        raise UsageError(f"{name} checkpoint directory {checkpoint} {state} (and it is not a Hub name)")
     if checkpoint == TINY:
         if backbones_dir is None:
             raise UsageError(f"the '{TINY}' {name} encoder is saved under CACHE/backbones: give backbones_dir")

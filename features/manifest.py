@@ -21,6 +21,7 @@ from pathlib import Path
 from pipeline.wod_e2e.atomic import write_json
 
 MANIFEST_DIR = "manifest"
+CHECKPOINTS_FILE = "checkpoints.json"  # in MANIFEST_DIR: encoder -> the SPEC its arrays were last made with
 
 
 def config_hash(config: dict) -> str:
@@ -69,6 +70,16 @@ def input_path(cache: str | os.PathLike, input_name: str) -> Path | None:
     for path in sorted((Path(cache) / MANIFEST_DIR).glob(f"*/{input_name}.json")):
         return Path(json.loads(path.read_text())["input_path"])
     return None
+
+
+def read_checkpoints(cache: str | os.PathLike) -> dict[str, str]:
+    """encoder -> the checkpoint SPEC that made its arrays in this cache (as last given)."""
+    path = Path(cache) / MANIFEST_DIR / CHECKPOINTS_FILE
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def write_checkpoints(cache: str | os.PathLike, checkpoints: dict[str, str]) -> None:
+    write_json(Path(cache) / MANIFEST_DIR / CHECKPOINTS_FILE, checkpoints)
 
 
 def entries(cache: str | os.PathLike) -> list[dict]:

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from pipeline.wod_e2e.atomic import commit, discard, temporary_path
+from pipeline.wod_e2e.atomic import commit, discard, naming, temporary_path
 from pipeline.wod_e2e.errors import UsageError
 
 FEATURES_DIR = "features"
@@ -51,8 +51,9 @@ def write_embeddings(cache: str | os.PathLike, encoder: str, source_file: str, s
     tmp = temporary_path(final, Path(cache) / TMP_DIR)
     tmp.parent.mkdir(parents=True, exist_ok=True)
     try:
-        _write_group(tmp, split, source_file, frame_names, embeddings, blank_embedding, metadata)
-        commit(tmp, final)
+        with naming(final, tmp):
+            _write_group(tmp, split, source_file, frame_names, embeddings, blank_embedding, metadata)
+            commit(tmp, final)
     finally:
         discard(tmp)
     return final

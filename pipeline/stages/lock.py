@@ -21,10 +21,15 @@ def cache_lock(cache: str | os.PathLike, part: tuple[int, int] = (0, 1)):
     A whole run takes the cache exclusively. A task of an array job (`part` = (index, count) with
     count > 1) takes it shared plus its own part exclusively, so the tasks of one job run side by
     side while a whole run, or a second copy of the same task, is refused. Uses flock(2), which
-    some network filesystems do not honour: on those, give each job its own cache directory.
+    some network filesystems do not honour: on those, give each job its own cache directory. A
+    cache this process cannot write is not locked: nothing can be written into it from here, and
+    the run refuses to go on if it has anything to write.
     """
     cache = Path(cache)
     cache.mkdir(parents=True, exist_ok=True)
+    if not os.access(cache, os.W_OK):
+        yield
+        return
     index, count = part
     whole = open(cache / LOCK_FILE, "a+")
     handles = [whole]

@@ -27,6 +27,7 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import dataclasses
+import os
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Iterator
@@ -36,7 +37,7 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from features import manifest
-from features.device import cores_per_rank, processes, rank_device
+from features.device import check_device_spec, cores_per_rank, processes, rank_device
 from features.encoder_names import CHECKPOINT_SPEC, DEFAULT_CHECKPOINTS, ENCODERS, THUMBNAIL_GRID
 from features.kinematics import kinematics_table, table_path, write_kinematics
 from features.panorama import PANORAMA_SIZE
@@ -93,6 +94,22 @@ class PreprocessConfig:
     @property
     def grid(self) -> TokenGrid | None:
         return None if self.token_grid == NO_TOKENS else TokenGrid.parse(self.token_grid)
+
+    def validate(self) -> None:
+        """Refuse, before any work, a config that cannot run as asked (UsageError: one line, exit 2)."""
+        unknown = [s for s in self.stages if s not in STAGES]
+        if unknown:
+            raise UsageError(f"unknown stage {unknown[0]!r}: choose from {', '.join(STAGES)}")
+        if self.on_error not in ON_ERROR:
+            raise UsageError(f"--on-error must be one of {', '.join(ON_ERROR)}")
+        if Path(self.cache).exists() and not Path(self.cache).is_dir():
+            raise UsageError(f"--cache {self.cache} is a file, not a directory")
+        if self.batch_size < 1:
+            raise UsageError(f"--batch-size must be at least 1, got {self.batch_size}")
+        if self.workers is not None and self.workers < 0:
+            raise UsageError(f"--workers must be 0 (in the main process) or more, got {self.workers}")
+        if self.device is not None:
+            check_device_spec(self.device)
 
     def checkpoints(self) -> dict[str, str]:
         """encoder -> the checkpoint asked for, for the encoders given one."""
@@ -324,6 +341,12 @@ def _commit(run: _ShardRun, config: PreprocessConfig, encoders: dict, blanks: di
         _count(tallies[output.stage], len(run.names), run.skipped_images)
 
 
+def _recordable(encoder: str, spec: str) -> str:
+    """A checkpoint SPEC as the cache records it: a directory by its absolute path, so that a rerun
+    from anywhere finds it (the thumbnail's SPEC is its grid size)."""
+    return str(Path(spec).resolve()) if encoder != "thumbnail" and Path(spec).is_dir() else spec
+
+
 def _count(tally: StageTally, rows: int, skipped: list[dict]) -> None:
     tally.outputs += 1
     tally.rows += rows
@@ -350,11 +373,7 @@ def _refuse_accepted_skips(entries: list[dict], cache: Path) -> None:
 
 def preprocess(config: PreprocessConfig, progress: bool = True) -> dict:
     """Run the requested stages over this task's share of the shards; returns a summary."""
-    unknown = [s for s in config.stages if s not in STAGES]
-    if unknown:
-        raise UsageError(f"unknown stage {unknown[0]!r}: choose from {', '.join(STAGES)}")
-    if config.on_error not in ON_ERROR:
-        raise UsageError(f"--on-error must be one of {', '.join(ON_ERROR)}")
+    config.validate()
     place = processes()
     part = (config.shard_index * place.world_size + place.rank, config.num_shards * place.world_size)
     shards = partition(find_shards(config.data, config.splits), *part)
@@ -363,20 +382,31 @@ def preprocess(config: PreprocessConfig, progress: bool = True) -> dict:
     started = time.perf_counter()
 
     with cache_lock(config.cache, part):
-        atomic.remove_stale(config.cache)
-        encoders, device = {}, None
+        writable = os.access(config.cache, os.W_OK)  # a read-only cache is fine when it is up to date
+        if writable:
+            atomic.remove_stale(config.cache)
+        encoders, device, reused = {}, None, {}
         if "images" in config.stages:
             # Imported here: torch and transformers take seconds that the kinematics stage never needs.
             from features.encoders import load_encoder
 
             device = rank_device(config.device, place)
             backbones = Path(config.cache) / "backbones"
-            encoders = {name: load_encoder(name, config.checkpoints().get(name), device, backbones)
-                        for name in config.encoders}
+            recorded = manifest.read_checkpoints(config.cache)
+            reused = {name: recorded[name] for name in config.encoders
+                      if name in recorded and name not in config.checkpoints()}
+            specs = {name: _recordable(name, spec) for name, spec in config.checkpoints().items()
+                     if name in config.encoders} | reused
+            encoders = {name: load_encoder(name, specs.get(name), device, backbones) for name in config.encoders}
+            if writable and recorded | specs != recorded:
+                manifest.write_checkpoints(config.cache, recorded | specs)
         plans = [(shard, *_plan(shard, config, encoders, clusters_hash)) for shard in shards]
         if config.on_error != "skip":
             _refuse_accepted_skips([entry for _, _, entries in plans for entry in entries], Path(config.cache))
         plans = [(shard, outputs) for shard, outputs, _ in plans if outputs]
+        if plans and not writable:
+            raise UsageError(f"cache {config.cache} is read-only here, and {sum(len(o) for _, o in plans)} outputs "
+                             f"of {len(plans)} shards need writing: give a --cache this process can write")
         per_encoder = 1 + (config.grid is not None)  # embeddings, and tokens
         up_to_date = (len(shards) * (("kinematics" in config.stages) + per_encoder * len(encoders))
                       - sum(len(o) for _, o in plans))
@@ -396,14 +426,18 @@ def preprocess(config: PreprocessConfig, progress: bool = True) -> dict:
             "outputs_written": sum(len(o) for _, o in plans), "frames_read": frames_read,
             "seconds": time.perf_counter() - started, "workers": workers, "device": str(device),
             "frames_per_second": frames_read / processing_seconds if processing_seconds else 0.0,
+            "checkpoints_from_cache": reused,
             "stages": {stage: dataclasses.asdict(t) | {"skipped": dict(t.skipped)} for stage, t in tallies.items()}}
 
 
 def format_summary(summary: dict) -> str:
     """The lines a user reads at the end of a run."""
+    reused = summary["checkpoints_from_cache"]
+    note = (f"\n  checkpoints as recorded in the cache: {', '.join(f'{n} {s}' for n, s in reused.items())} "
+            f"(give --{'/--'.join(reused)} to change)" if reused else "")
     if not summary["outputs_written"]:
         return (f"preprocess: nothing to do: all {summary['outputs_up_to_date']} outputs of "
-                f"{summary['shards']} shards are up to date")
+                f"{summary['shards']} shards are up to date{note}")
     lines = [f"preprocess: wrote {summary['outputs_written']} outputs ({summary['outputs_up_to_date']} "
              f"already up to date) from {summary['shards']} shards: {summary['frames_read']} frames "
              f"in {summary['seconds']:.1f} s ({summary['frames_per_second']:.1f} frames/s once loaded, "
@@ -414,4 +448,4 @@ def format_summary(summary: dict) -> str:
             skipped += (f" ({'at least ' if not tally['lost_frames_known'] else ''}{tally['lost_frames']} "
                         f"frames lost, {tally['lost_bytes']} bytes unreadable)")
         lines.append(f"  {stage:<18} {tally['rows']:>8} frames in {tally['outputs']} outputs, skipped: {skipped}")
-    return "\n".join(lines)
+    return "\n".join(lines) + note

@@ -376,6 +376,8 @@ def generate(out_dir: str | os.PathLike, config: SynthConfig = SynthConfig(), pr
     if workers < 1:
         raise UsageError(f"workers must be >= 1, got {workers}")
     out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UsageError(f"--out {out_dir} is a file, not a directory")
     if out_dir.exists() and any(split_of(p.name) for p in out_dir.iterdir()):
         raise UsageError(f"{out_dir} already holds WOD-E2E shards: generate into an empty directory")
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -58,7 +58,8 @@ def naming(path: str | os.PathLike, *aliases: str | os.PathLike):
     except OSError as error:
         if error.errno is None or (error.filename is not None and error.filename not in map(str, aliases)):
             raise
-        raise OSError(error.errno, error.strerror, str(path)) from error
+        # The system's words for the errno: pyarrow's strerror wraps them in its own detail.
+        raise OSError(error.errno, os.strerror(error.errno), str(path)) from error
 
 
 @contextlib.contextmanager

@@ -46,7 +46,7 @@ def find_shards(data_dir: str | os.PathLike, splits: tuple[str, ...] = schema.SP
     """All shards of the given splits in `data_dir`, sorted by split order then name."""
     data_dir = Path(data_dir)
     if not data_dir.is_dir():
-        raise UsageError(f"data directory {data_dir} does not exist")
+        raise UsageError(f"data directory {data_dir} {'is a file' if data_dir.exists() else 'does not exist'}")
     unknown = [s for s in splits if s not in schema.SPLITS]
     if unknown:
         raise UsageError(f"unknown split {unknown[0]!r}: choose from {', '.join(schema.SPLITS)}")

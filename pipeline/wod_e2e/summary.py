@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from pipeline.wod_e2e import schema
-from pipeline.wod_e2e.errors import BadInput
+from pipeline.wod_e2e.errors import BadInput, UsageError
 from pipeline.wod_e2e.frames import Frame, parse_frame
 from pipeline.wod_e2e.options import option
 from pipeline.wod_e2e.progress import progress_bar
@@ -203,6 +203,9 @@ class _Tally:
 def summarize_shards(paths, progress: bool = True, decode: str = "first") -> dict:
     """Counts over all frames of the shards among `paths`; problems are collected, not raised."""
     shards, aside = input_shards(paths)
+    if not shards:
+        raise UsageError(f"no shards in {', '.join(map(str, paths))} (named like "
+                         f"'training_<stamp>.tfrecord-00000-of-00263', or given by name)")
     tally = _Tally(decode)
     total = sum(p.stat().st_size for p in shards)
     with progress_bar(total=total, unit="B", unit_scale=True, desc="inspect", disable=not progress) as bar:

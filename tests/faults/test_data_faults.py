@@ -10,18 +10,22 @@ or 2, with nothing already written lost.
 from __future__ import annotations
 
 import shutil
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import cli
 from features import manifest
 from features.kinematics import read_kinematics
+from features.store import read_embeddings
 from pipeline.stages.preprocess import PreprocessConfig, preprocess
 from pipeline.wod_e2e.errors import BadInput
 from pipeline.wod_e2e.shards import find_shards
 from pipeline.wod_e2e.summary import summarize_shards
 from pipeline.wod_e2e.tfrecord import FRAMING_BYTES, index_records
+from tests.faults.conftest import SMALL_FILESYSTEM_BYTES
 
 
 def _main(capsys, *args) -> tuple[int, str, str]:
@@ -137,3 +141,118 @@ def test_a_default_rerun_over_a_cache_with_skips_fails_naming_the_shards(synthet
     assert f"of 1 shards were made with --on-error skip and lack 1 frames of bad input: {shard.name}" in err
     status, out, _ = _main(capsys, *args, "--on-error", "skip")
     assert status == 0 and "nothing to do" in out
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_a_full_disk_stops_preprocess_with_one_line_and_keeps_what_was_committed(synthetic_data, synthetic_cache,
+                                                                                  small_filesystem, capsys):
+    cache = small_filesystem / "cache"
+    # Room for about half of this cache (tmpfs holds whole 4 KiB pages): the run fills the disk partway.
+    (small_filesystem / "filler").write_bytes(b"\0" * (SMALL_FILESYSTEM_BYTES - 200_000))
+    args = ("preprocess", "--data", synthetic_data, "--cache", cache, "--encoders", "thumbnail", "--workers", "0",
+            "--quiet")
+    status, _, err = _main(capsys, *args)
+    assert status == 1 and len(err.splitlines()) == 1, err
+    assert err.startswith(f"mtrvp preprocess: error: {cache}/") and err.strip().endswith(": no space left on device")
+    committed = manifest.entries(cache)
+    assert 0 < len(committed) < 2 * len(find_shards(synthetic_data))
+    assert all((cache / entry["output"]).exists() for entry in committed)
+    assert not list(cache.rglob("*.tmp-*"))  # the unfinished output was removed
+
+    (small_filesystem / "filler").unlink()
+    status, out, _ = _main(capsys, *args)
+    assert status == 0 and f"({len(committed)} already up to date)" in out
+    for split in ("training", "val", "test"):
+        assert read_kinematics(cache, split).equals(read_kinematics(synthetic_cache, split))
+        a, b = read_embeddings(cache, "thumbnail", split), read_embeddings(synthetic_cache, "thumbnail", split)
+        assert list(a[0]) == list(b[0]) and np.array_equal(a[1], b[1])
+
+
+def test_a_read_only_cache_that_is_up_to_date_succeeds_and_one_with_work_is_refused(synthetic_data, tmp_path,
+                                                                                    read_only, capsys):
+    cache = tmp_path / "cache"
+    args = ("preprocess", "--data", synthetic_data, "--cache", cache, "--workers", "0", "--quiet")
+    assert _main(capsys, *args, "--stages", "kinematics")[0] == 0
+    before = _files(cache)
+    read_only(cache)
+    status, out, _ = _main(capsys, *args, "--stages", "kinematics")
+    assert status == 0 and "nothing to do" in out
+    status, _, err = _main(capsys, *args, "--encoders", "thumbnail")
+    assert status == 2 and err.strip() == (
+        f"mtrvp preprocess: error: cache {cache} is read-only here, and {len(find_shards(synthetic_data))} outputs "
+        f"of {len(find_shards(synthetic_data))} shards need writing: give a --cache this process can write")
+    assert _files(cache) == before
+
+
+@pytest.mark.parametrize("mistake, expected", [
+    (("preprocess", "--cache", "{file}"), "--cache {file} is a file, not a directory"),
+    (("preprocess", "--data", "{file}"), "data directory {file} is a file"),
+    (("preprocess", "--device", "bogus"), "device 'bogus': choose cpu, cuda or cuda:N"),
+    (("preprocess", "--device", "cpu:1"), "device 'cpu:1': choose cpu, cuda or cuda:N"),
+    (("preprocess", "--batch-size", "0"), "--batch-size must be at least 1, got 0"),
+    (("preprocess", "--workers", "-1"), "--workers must be 0 (in the main process) or more, got -1"),
+    (("synth", "--out", "{file}"), "--out {file} is a file, not a directory"),
+    (("slim", "--out", "{file}"), "--out {file} is a file, not a directory"),
+    (("inspect", "{empty}"), ("no shards in {empty} (named like 'training_<stamp>.tfrecord-00000-of-00263', "
+                              "or given by name)")),
+])
+def test_a_path_or_option_that_cannot_work_is_one_line_exit_2_and_writes_nothing(synthetic_data, tmp_path, capsys,
+                                                                                  mistake, expected):
+    file, empty, cache = tmp_path / "a_file", tmp_path / "empty", tmp_path / "cache"
+    file.write_text("not a directory")
+    empty.mkdir()
+    assert _main(capsys, "preprocess", "--data", synthetic_data, "--cache", cache, "--stages", "kinematics",
+                 "--workers", "0", "--quiet")[0] == 0
+    before = _files(cache)
+    command, *options = (part.format(file=file, empty=empty) for part in mistake)
+    defaults = {"preprocess": ["--data", synthetic_data, "--cache", cache, "--stages", "kinematics"],
+                "synth": [], "slim": ["--data", synthetic_data], "inspect": []}[command]
+    given = dict(zip(options[::2], options[1::2])) if command != "inspect" else {}
+    args = [a for k, v in zip(defaults[::2], defaults[1::2]) if k not in given for a in (k, v)] + options
+    status, _, err = _main(capsys, command, *args, "--quiet")
+    assert status == 2 and err.strip() == f"mtrvp {command}: error: {expected.format(file=file, empty=empty)}"
+    assert _files(cache) == before and file.read_text() == "not a directory" and not any(empty.iterdir())
+
+
+def test_a_rerun_without_the_checkpoint_option_reuses_the_one_recorded_in_the_cache(synthetic_data, tmp_path,
+                                                                                   capsys, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")  # a lookup of the default checkpoint would fail here
+    shard = _one_val_shard(synthetic_data, tmp_path)
+    args = ("preprocess", "--data", shard.parent, "--cache", tmp_path / "cache", "--stages", "images",
+            "--encoders", "vit", "--workers", "0", "--quiet")
+    assert _main(capsys, *args, "--vit", "tiny")[0] == 0
+    assert manifest.read_checkpoints(tmp_path / "cache") == {"vit": "tiny"}
+    status, out, err = _main(capsys, *args)
+    assert status == 0, err
+    assert out.splitlines() == ["preprocess: nothing to do: all 1 outputs of 1 shards are up to date",
+                                "  checkpoints as recorded in the cache: vit tiny (give --vit to change)"]
+
+
+def test_weights_that_are_nowhere_fail_at_once_with_one_line_saying_how_to_get_them(synthetic_data, tmp_path,
+                                                                                    capsys, monkeypatch):
+    import huggingface_hub
+
+    from features import encoders
+
+    shard = _one_val_shard(synthetic_data, tmp_path)
+    args = ("preprocess", "--data", shard.parent, "--cache", tmp_path / "cache", "--stages", "images",
+            "--encoders", "vit", "--workers", "0", "--quiet", "--vit")
+    status, _, err = _main(capsys, *args, tmp_path / "no" / "such" / "dir")
+    assert status == 2 and err.strip() == (f"mtrvp preprocess: error: vit checkpoint directory "
+                                           f"{tmp_path / 'no' / 'such' / 'dir'} does not exist (and it is not a "
+                                           f"Hub name)")
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    status, _, err = _main(capsys, *args, "mtrvp-tests/not-a-cached-model")
+    assert status == 2 and len(err.splitlines()) == 1
+    assert "not in the Hugging Face cache, and the Hub is off (HF_HUB_OFFLINE)" in err
+    assert "run `hf download mtrvp-tests/not-a-cached-model`" in err
+    # Online but unreachable (a port where nothing listens): one probe, then the same line.
+    monkeypatch.delenv("HF_HUB_OFFLINE")
+    monkeypatch.setattr(huggingface_hub.constants, "ENDPOINT", "http://127.0.0.1:9")
+    started = time.monotonic()
+    status, _, err = _main(capsys, *args, "mtrvp-tests/not-a-cached-model")
+    assert status == 2 and len(err.splitlines()) == 1 and "the Hub cannot be reached" in err
+    assert time.monotonic() - started < encoders.HUB_PROBE_S + 20  # loading torch included; no retries for minutes
