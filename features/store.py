@@ -99,15 +99,16 @@ def write_tokens(cache: str | os.PathLike, encoder: str, source_file: str, frame
     tmp = temporary_path(final, Path(cache) / TMP_DIR)
     tmp.parent.mkdir(parents=True, exist_ok=True)
     try:
-        group = zarr.open_group(tmp, mode="w")
-        group.attrs.update({**layout, "rows": len(frame_names)})
-        array = group.create_array("tokens", shape=tokens.shape, dtype=EMBEDDING_DTYPE, chunks=(1, count, dim),
-                                   shards=(ROWS_PER_CHUNK, count, dim), compressors=None)
-        if len(tokens):
-            array[:] = tokens
-        blank = group.create_array("blank", shape=(count, dim), dtype=EMBEDDING_DTYPE)
-        blank[:] = np.asarray(blank_tokens, dtype=EMBEDDING_DTYPE)
-        commit(tmp, final)
+        with naming(final, tmp):
+            group = zarr.open_group(tmp, mode="w")
+            group.attrs.update({**layout, "rows": len(frame_names)})
+            array = group.create_array("tokens", shape=tokens.shape, dtype=EMBEDDING_DTYPE, chunks=(1, count, dim),
+                                       shards=(ROWS_PER_CHUNK, count, dim), compressors=None)
+            if len(tokens):
+                array[:] = tokens
+            blank = group.create_array("blank", shape=(count, dim), dtype=EMBEDDING_DTYPE)
+            blank[:] = np.asarray(blank_tokens, dtype=EMBEDDING_DTYPE)
+            commit(tmp, final)
     finally:
         discard(tmp)
     return final

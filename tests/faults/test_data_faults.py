@@ -180,7 +180,7 @@ def test_a_read_only_cache_that_is_up_to_date_succeeds_and_one_with_work_is_refu
     read_only(cache)
     status, out, _ = _main(capsys, *args, "--stages", "kinematics")
     assert status == 0 and "nothing to do" in out
-    status, _, err = _main(capsys, *args, "--encoders", "thumbnail")
+    status, _, err = _main(capsys, *args, "--encoders", "thumbnail", "--token-grid", "none")
     assert status == 2 and err.strip() == (
         f"mtrvp preprocess: error: cache {cache} is read-only here, and {len(find_shards(synthetic_data))} outputs "
         f"of {len(find_shards(synthetic_data))} shards need writing: give a --cache this process can write")
@@ -222,7 +222,7 @@ def test_a_rerun_without_the_checkpoint_option_reuses_the_one_recorded_in_the_ca
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")  # a lookup of the default checkpoint would fail here
     shard = _one_val_shard(synthetic_data, tmp_path)
     args = ("preprocess", "--data", shard.parent, "--cache", tmp_path / "cache", "--stages", "images",
-            "--encoders", "vit", "--workers", "0", "--quiet")
+            "--encoders", "vit", "--token-grid", "none", "--workers", "0", "--quiet")
     assert _main(capsys, *args, "--vit", "tiny")[0] == 0
     assert manifest.read_checkpoints(tmp_path / "cache") == {"vit": "tiny"}
     status, out, err = _main(capsys, *args)
