@@ -27,6 +27,7 @@ Shapes: N frames, G sequences, K clusters (1 for a plain mean), S seeds, R resam
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -172,8 +173,13 @@ class SequenceBootstrap:
         return _row_counts(draws, num_seeds)
 
     def _percentiles(self, resampled: np.ndarray) -> tuple[float, float]:
+        """The interval of the resamples that have a value: one that drew no frame with a value
+        (few rated frames, a partial submission) has no statistic, and is left out."""
         tail = 100 * (1 - self.confidence) / 2
-        low, high = np.percentile(resampled, [tail, 100 - tail])
+        defined = resampled[np.isfinite(resampled)]
+        if not len(defined):
+            return math.nan, math.nan
+        low, high = np.percentile(defined, [tail, 100 - tail])
         return float(low), float(high)
 
 
@@ -194,7 +200,8 @@ def _mean_over_clusters(sums: np.ndarray, counts: np.ndarray) -> np.ndarray:
     """[..., K] sums and counts -> [...] the unweighted mean over the clusters that have frames."""
     present = counts > 0
     means = np.divide(sums, counts, out=np.zeros_like(sums), where=present)
-    return means.sum(-1) / present.sum(-1)
+    clusters = present.sum(-1)
+    return np.divide(means.sum(-1), clusters, out=np.full(clusters.shape, np.nan), where=clusters > 0)
 
 
 def describe(difference: Interval, unit: str = "", percent: bool = False) -> str:

@@ -1,4 +1,5 @@
 import itertools
+import warnings
 
 import numpy as np
 import pytest
@@ -74,6 +75,18 @@ def test_frames_without_a_value_are_left_out_of_every_mean():
     bootstrap = SequenceBootstrap(["a", "a", "b", "b"])
     interval = bootstrap.interval([1.0, np.nan, 3.0, np.nan])
     assert (interval.value, interval.low, interval.high) == (2.0, 1.0, 3.0)
+
+
+def test_a_resample_that_draws_no_frame_with_a_value_has_no_statistic_and_is_left_out():
+    # Only sequence a has a value: drawing {b, b} (p 1/4) gives no mean at all, not a 0 or a warning.
+    bootstrap = SequenceBootstrap(["a", "b"], resamples=4000)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _, resampled = bootstrap.distribution([5.0, np.nan])
+        interval = bootstrap.interval([5.0, np.nan])
+    assert np.isnan(resampled).mean() == pytest.approx(0.25, abs=0.03)
+    assert set(resampled[~np.isnan(resampled)].tolist()) == {5.0}
+    assert (interval.value, interval.low, interval.high) == (5.0, 5.0, 5.0)
 
 
 def test_a_paired_difference_cancels_what_both_models_share():
