@@ -58,9 +58,20 @@ def test_each_camera_shows_the_points_in_its_view_at_the_pinhole_pixels(monkeypa
     assert len(right["top-1"]) == 0
 
 
+def _on_a_hill(payload):
+    """The frame as parsed, its road climbing 0.1 m per waypoint: the synthetic roads are flat, and
+    on a flat road the logged heights and z = 0 cannot be told apart."""
+    frame = parse_frame(payload)
+    if frame.future_states is not None:
+        frame.future_states = frame.future_states.copy()
+        frame.future_states[:, 2] = 0.1 * np.arange(1, len(frame.future_states) + 1)
+    return frame
+
+
 def test_the_report_draws_the_top1_at_the_logged_heights_and_the_logged_future(synthetic_cache, synthetic_data,
                                                                               monkeypatch):
     drawn = []  # (predicted, logged) as handed to each frame's figure
+    monkeypatch.setattr(html, "parse_frame", _on_a_hill)
 
     def record(images, calibrations, predicted, logged):
         drawn.append((predicted, logged))
@@ -74,7 +85,7 @@ def test_the_report_draws_the_top1_at_the_logged_heights_and_the_logged_future(s
     html.frame_figures(synthetic_cache, targets, trajectories, probabilities, count=len(targets.frame_names))
     assert len(drawn) == len(targets.frame_names)
     shards = {shard.name: shard.path for shard in find_shards(synthetic_data, ("val",))}
-    frames = [parse_frame(read_record_at(shards[targets.source_file[i]], int(targets.record_offset[i])))
+    frames = [_on_a_hill(read_record_at(shards[targets.source_file[i]], int(targets.record_offset[i])))
               for i in range(len(targets.frame_names))]
     drawn_frames = set()
     for predicted, logged in drawn:  # the report picks its own order: find each figure's frame
