@@ -74,6 +74,9 @@ def _score(config, progress: bool) -> None:
     from model import score
 
     if config.submission is not None:
+        if config.select != "argmax":
+            raise UsageError(f"--select {config.select} chooses among a run's modes; a submission holds one "
+                             "trajectory per frame")
         result = score.score_submission(config.cache, config.submission, config.split, config.out)
     else:
         result = score.score(config)
@@ -155,8 +158,8 @@ COMMANDS = {
                        "zero, \"no measurable difference\" otherwise.", _classes("model.compare:CompareConfig"),
                        _compare),
     "submit": Command("write a challenge submission for the test split",
-                      "The top-1 trajectory of each listed test frame as E2EDChallengeSubmission shards in "
-                      "one tar.gz.", _classes("model.submission:SubmitConfig"), _submit),
+                      "The top-1 trajectory of each listed test frame (--select: the most probable mode, or the "
+                      "minimum-Bayes-risk one) as E2EDChallengeSubmission shards in one tar.gz.", _classes("model.submission:SubmitConfig"), _submit),
     "demo": Command("the whole paper on synthetic WOD-E2E, end to end",
                     "Generate the synthetic dataset, preprocess it with tiny ViT/CLIP/DINOv2 and the "
                     "thumbnail feature, train MTR-VP, Vision Fusion, CLIP & DINOv2 and the ablations, score "

@@ -19,6 +19,7 @@ from model.evaluation.baselines import BASELINES
 from model.evaluation.bootstrap import Interval, describe
 from model.evaluation.metric_set import ScoringTargets, bootstrap_for, compare, frame_metrics, metric_set, summarize
 from model.evaluation.metrics import rated_frames
+from model.evaluation.select import SELECTIONS, select_modes
 from model.predict import SEED_DIR, load_run, seed_runs
 from model.report import html, plots
 from model.submission import check_predictions, read_submission
@@ -51,6 +52,9 @@ class ScoreConfig:
     out: Path | None = option(None, "output directory (default: RUN/score-SPLIT, or FILE-score-SPLIT beside "
                                     "a --submission FILE.tar.gz)")
     device: str | None = option(None, "where the model predicts: cpu, cuda, cuda:N (default: cuda when available)")
+    select: str = option("argmax", "which mode is each frame's top-1 (the one the leaderboard would score): the most "
+                                   "probable, or mbr, the one with the highest expected RFS against the predicted "
+                                   "modes", choices=tuple(SELECTIONS))
     report: bool = option(True, "write report.html with plots")
     report_frames: int = option(html.SAMPLE_FRAMES, "frames report.html draws from above and through the cameras")
 
@@ -106,20 +110,25 @@ def score(config: ScoreConfig) -> dict:
     targets_all = ScoringTargets.read(config.cache, config.split)
     targets = targets_all.select(data.frame_names)
 
+    def selected_metrics(trajectories: np.ndarray, probabilities: np.ndarray) -> tuple[np.ndarray, dict]:
+        selected = select_modes(trajectories, probabilities, targets.initial_speed, config.select)  # [N]
+        return selected, frame_metrics(trajectories, probabilities, targets, selected)
+
     model_values, blank_values, shown = [], [], None
     for seed, run in runs.items():
         trajectories, probabilities = run.predict(data)
         where = out if seed is None else out / SEED_DIR.format(seed)
         _save_predictions(where / PREDICTIONS_FILE, data.frame_names, trajectories, probabilities)
-        shown = shown or (trajectories, probabilities)  # the report draws the first seed's frames
-        model_values.append(frame_metrics(trajectories, probabilities, targets))
-        blank_values.append(frame_metrics(*run.predict(data, blank_images=True), targets))
+        selected, values = selected_metrics(trajectories, probabilities)
+        shown = shown or (trajectories, probabilities, selected)  # the report draws the first seed's frames
+        model_values.append(values)
+        blank_values.append(selected_metrics(*run.predict(data, blank_images=True))[1])
     model, blank = _stack(model_values), _stack(blank_values)
     save_frame_metrics(out / FRAME_METRICS_FILE, data.frame_names, {"model": model, "evaluated_blank": blank})
 
     bootstrap = bootstrap_for(targets)
     result = summarize(model, targets, bootstrap)
-    result.update(protocol=TRAINED_BLANK if first.blank_images else WITH_IMAGES, split=config.split,
+    result.update(protocol=TRAINED_BLANK if first.blank_images else WITH_IMAGES, split=config.split, select=config.select,
                   n_frames_without_embeddings=len(targets_all.frame_names) - len(targets.frame_names))
     if members.keys() == {None}:
         result.update(checkpoint=str(first.checkpoint), step=first.step)
@@ -151,7 +160,8 @@ def model_label(result: dict) -> str:
 
 
 def _write_run_report(path: Path, config: ScoreConfig, run, run_dir: Path, result: dict,
-                      targets: ScoringTargets, trajectories: np.ndarray, probabilities: np.ndarray) -> None:
+                      targets: ScoringTargets, trajectories: np.ndarray, probabilities: np.ndarray,
+                      selected: np.ndarray) -> None:
     rows = {model_label(result): result}
     if "images_vs_blank" in result:
         rows[f"the same checkpoint{'s' if 'seeds' in result else ''}, {EVALUATED_BLANK}"] = result["blank_images"]
@@ -165,6 +175,8 @@ def _write_run_report(path: Path, config: ScoreConfig, run, run_dir: Path, resul
         notes.append(f"{len(result['seeds'])} training seeds ({', '.join(map(str, result['seeds']))}): each figure "
                      "is their mean, its interval over seeds and sequences. The frames below are seed "
                      f"{result['seeds'][0]}'s.")
+    if result["select"] != "argmax":
+        notes.append(f"Top-1 is each frame's mode chosen by --select {result['select']}, not its most probable one.")
     notes.extend(result[reason] for reason in ("rfs_unavailable", *WARNINGS) if reason in result)
     sections = html.results_sections(rows)
     if "images_vs_blank" in result:
@@ -175,7 +187,7 @@ def _write_run_report(path: Path, config: ScoreConfig, run, run_dir: Path, resul
         sections.append(("Training", html.image_html(plots.training_curves(log), "training curves")))
     sections.append(("Frames (rated first, worst RFS first)",
                      html.frame_figures(config.cache, targets, trajectories, probabilities,
-                                       config.report_frames)))
+                                       config.report_frames, selected)))
     title = f"{Path(config.run).name} on {config.split} ({Path(run.checkpoint).name}, step {run.step})"
     html.write_report(path, title, notes, sections)
 

@@ -4,7 +4,8 @@ One trajectory per frame (20 x, y waypoints at 4 Hz in the t=0 ego frame, no mod
 frame's context name. Large submissions are split into several serialized shards; the tar.gz holds
 them under one directory, as Waymo's tutorial packs them.
 
-`submit` writes one for a trained run: the top-1 trajectory of each frame listed in
+`submit` writes one for a trained run: the top-1 trajectory (the most probable mode, or the one
+`--select mbr` chooses, model.evaluation.select) of each frame listed in
 `test_sequence_frames_for_submission.json` next to the test shards (found through the cache's
 manifest, or given with --data). The parameter count is the planner's plus the frozen encoders' it
 was trained on; `uses_public_model_pretraining` is true when any of those encoders was pretrained.
@@ -27,7 +28,8 @@ from features import manifest
 from features.dataset import load_split
 from features.device import default_device
 from features.kinematics import read_kinematics
-from model.evaluation.metrics import most_probable
+from model.evaluation.metrics import top1
+from model.evaluation.select import SELECTIONS, select_modes
 from model.predict import load_run
 from pipeline.wod_e2e import schema
 from pipeline.wod_e2e.atomic import atomic_file
@@ -169,6 +171,8 @@ class SubmitConfig:
     checkpoint: str = option("best", "best, last, or a checkpoint file")
     data: Path | None = option(None, "WOD-E2E directory holding the submission frame list (default: from the manifest)")
     allow_partial: bool = option(False, "write even if some listed test frames have no prediction")
+    select: str = option("argmax", "which mode is submitted: the most probable, or mbr, the one with the highest "
+                                   "expected RFS against the predicted modes", choices=tuple(SELECTIONS))
     device: str | None = option(None, "where the model predicts: cpu, cuda, cuda:N (default: cuda when available)")
 
 
@@ -186,7 +190,8 @@ def submit(config: SubmitConfig) -> dict:
     run = load_run(config.run, config.checkpoint, config.device or default_device())
     data = load_split(config.cache, TEST_SPLIT, run.encoders, run.token_encoders)
     trajectories, probabilities = run.predict(data)
-    top1 = most_probable(trajectories, probabilities)  # [N, 20, 2]
+    selected = select_modes(trajectories, probabilities, data.initial_speed.numpy(), config.select)  # [N]
+    submitted = top1(trajectories, probabilities, selected)  # [N, 20, 2]
 
     data_dir = config.data or _data_dir(Path(config.cache), _first_source_file(config.cache))
     expected = load_submission_frames(data_dir)
@@ -201,7 +206,7 @@ def submit(config: SubmitConfig) -> dict:
         uses_public_model_pretraining=run.uses_public_model_pretraining,
         authors=tuple(config.authors), affiliation=config.affiliation, description=config.description,
         method_link=config.method_link, public_model_names=tuple(config.public_model_names or pretrained))
-    summary = write_submission(config.out, list(data.frame_names[keep]), top1[keep], info, expected,
+    summary = write_submission(config.out, list(data.frame_names[keep]), submitted[keep], info, expected,
                                config.allow_partial)
     return summary | {"num_model_parameters": info.num_model_parameters,
                       "uses_public_model_pretraining": info.uses_public_model_pretraining}

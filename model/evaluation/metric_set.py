@@ -109,11 +109,15 @@ class ScoringTargets:
             source_file=self.source_file[index], record_offset=self.record_offset[index])
 
 
-def frame_metrics(trajectories: np.ndarray, probabilities: np.ndarray,
-                  targets: ScoringTargets) -> dict[str, np.ndarray]:
+def frame_metrics(trajectories: np.ndarray, probabilities: np.ndarray, targets: ScoringTargets,
+                  selected: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Each frame's value of every averaged metric, {key: [N] float64}, NaN where a frame has none
     (ADE without a logged future, RFS on an unrated frame): the ADE keys, "rfs" (top-1),
-    "rfs_all_modes" and "trust_region" (1.0 when the top-1 is inside one, else 0.0)."""
+    "rfs_all_modes" and "trust_region" (1.0 when the top-1 is inside one, else 0.0).
+
+    The top-1 is mode `selected[n]` of frame n where `selected` [N] is given
+    (model.evaluation.select), else the most probable; top-k and all-modes figures use the
+    probabilities either way."""
     num_frames = len(targets.frame_names)
     values = {}
 
@@ -124,16 +128,19 @@ def frame_metrics(trajectories: np.ndarray, probabilities: np.ndarray,
 
     logged = np.flatnonzero(targets.has_future)
     if len(logged):
-        ades = metrics.ade_against_log(trajectories[logged], probabilities[logged], targets.future[logged])
+        ades = metrics.ade_against_log(trajectories[logged], probabilities[logged], targets.future[logged],
+                                       None if selected is None else selected[logged])
         values.update({key: spread(logged, ade) for key, ade in ades.items()})
     rated = np.flatnonzero(metrics.rated_frames(targets.rater_scores))
     if len(rated):
         raters = [targets.rater_trajectories[i] for i in rated]
         scores = [targets.rater_scores[i] for i in rated]
         speed = targets.initial_speed[rated]
-        feedback = metrics.top1_rater_feedback(trajectories[rated], probabilities[rated], raters, scores, speed)
+        chosen = None if selected is None else selected[rated]
+        feedback = metrics.top1_rater_feedback(trajectories[rated], probabilities[rated], raters, scores, speed,
+                                               chosen)
         values.update({key: spread(rated, ade) for key, ade in metrics.ade_against_raters(
-            trajectories[rated], probabilities[rated], feedback.raters, feedback.rater_scores).items()})
+            trajectories[rated], probabilities[rated], feedback.raters, feedback.rater_scores, chosen).items()})
         values["rfs"] = spread(rated, feedback.score)
         values["rfs_all_modes"] = spread(rated, metrics.rater_feedback_score(
             trajectories[rated], probabilities[rated], raters, scores, speed))

@@ -136,6 +136,17 @@ def rater_feedback(trajectories: np.ndarray, probabilities: np.ndarray,
     rater_trajectories, rater_scores: ragged, as `pad_raters` takes them; every frame must be rated.
     initial_speed: [B] m/s, the norm of the last past velocity.
     """
+    if len(rater_trajectories) != len(trajectories):
+        raise ValueError(f"{len(trajectories)} frames of trajectories but {len(rater_trajectories)} of raters")
+    raters, scores = pad_raters(rater_trajectories, rater_scores)  # [B, P, T, 2], [B, P]
+    return padded_rater_feedback(trajectories, probabilities, raters, scores, initial_speed)
+
+
+def padded_rater_feedback(trajectories: np.ndarray, probabilities: np.ndarray, raters: np.ndarray,
+                          rater_scores: np.ndarray, initial_speed: np.ndarray) -> RaterFeedback:
+    """`rater_feedback` of raters already padded: raters [B, P, T, 2] and rater_scores [B, P] for any
+    P >= 1 (the official padding, `pad_raters`, gives P = 3; repeating a rater changes nothing, so
+    one rater per frame may be given as P = 1). Other arguments as `rater_feedback`."""
     trajectories = np.asarray(trajectories, dtype=np.float64)
     probabilities = np.asarray(probabilities, dtype=np.float64)
     initial_speed = np.asarray(initial_speed, dtype=np.float64)
@@ -147,9 +158,12 @@ def rater_feedback(trajectories: np.ndarray, probabilities: np.ndarray,
                          f"got {probabilities.shape}")
     if initial_speed.shape != (num_frames,):
         raise ValueError(f"initial_speed must be [B] = ({num_frames},), got {initial_speed.shape}")
-    if len(rater_trajectories) != num_frames:
-        raise ValueError(f"{num_frames} frames of trajectories but {len(rater_trajectories)} of raters")
-    raters, scores = pad_raters(rater_trajectories, rater_scores)  # [B, P, T, 2], [B, P]
+    raters = np.asarray(raters, dtype=np.float64)
+    scores = np.asarray(rater_scores, dtype=np.float64)
+    if raters.ndim != 4 or raters.shape[0] != num_frames or raters.shape[2:] != (FUTURE_STEPS, 2) \
+            or scores.shape != raters.shape[:2]:
+        raise ValueError(f"raters must be [B, P, {FUTURE_STEPS}, 2] with scores [B, P], B = {num_frames}, "
+                         f"got {raters.shape} and {scores.shape}")
 
     # Longitudinal directions at the two checked steps: the last non-zero displacement at or
     # before each one, so that a rater standing still keeps the direction it had when it stopped.
@@ -217,27 +231,28 @@ def average_displacement_error(predictions: np.ndarray, target: np.ndarray, step
     return np.sqrt((offsets * offsets).sum(-1)).mean(-1)
 
 
-def most_probable(trajectories: np.ndarray, probabilities: np.ndarray) -> np.ndarray:
-    """[B, T, 2] the top-1 mode of trajectories [B, I, T, 2]: the one with the highest of the
-    probabilities [B, I] (the first one on ties)."""
-    best = np.argmax(probabilities, axis=1)  # [B]
+def top1(trajectories: np.ndarray, probabilities: np.ndarray, selected: np.ndarray | None = None) -> np.ndarray:
+    """[B, T, 2] the top-1 (submitted) mode of trajectories [B, I, T, 2]: mode `selected[b]` of frame b
+    where `selected` [B] is given (model.evaluation.select chooses it), else the one with the highest
+    of the probabilities [B, I] (the first one on ties)."""
+    best = np.argmax(probabilities, axis=1) if selected is None else np.asarray(selected)  # [B]
     return np.asarray(trajectories)[np.arange(len(best)), best]
 
 
 def top1_rater_feedback(trajectories: np.ndarray, probabilities: np.ndarray,
                         rater_trajectories: Sequence[Sequence[np.ndarray]],
                         rater_scores: Sequence[Sequence[float]],
-                        initial_speed: np.ndarray) -> RaterFeedback:
-    """`rater_feedback` of the top-1 mode alone, scored with probability 1: the leaderboard's RFS."""
-    top1 = most_probable(trajectories, probabilities)[:, None]  # [B, 1, T, 2]
-    return rater_feedback(top1, np.ones((len(top1), 1)), rater_trajectories, rater_scores, initial_speed)
+                        initial_speed: np.ndarray, selected: np.ndarray | None = None) -> RaterFeedback:
+    """`rater_feedback` of the top-1 mode alone (`top1`), scored with probability 1: the leaderboard's RFS."""
+    submitted = top1(trajectories, probabilities, selected)[:, None]  # [B, 1, T, 2]
+    return rater_feedback(submitted, np.ones((len(submitted), 1)), rater_trajectories, rater_scores, initial_speed)
 
 
 def ade_top1(trajectories: np.ndarray, probabilities: np.ndarray, target: np.ndarray,
-             steps: int) -> np.ndarray:
-    """[B] ADE of the most probable mode. trajectories [B, I, T, 2], probabilities [B, I],
+             steps: int, selected: np.ndarray | None = None) -> np.ndarray:
+    """[B] ADE of the top-1 mode (`top1`). trajectories [B, I, T, 2], probabilities [B, I],
     target [B, T, 2] (the logged future)."""
-    return average_displacement_error(most_probable(trajectories, probabilities), target, steps)
+    return average_displacement_error(top1(trajectories, probabilities, selected), target, steps)
 
 
 def ade_top_k(trajectories: np.ndarray, probabilities: np.ndarray, target: np.ndarray,
@@ -251,33 +266,35 @@ def ade_top_k(trajectories: np.ndarray, probabilities: np.ndarray, target: np.nd
 
 
 def ade_rater(trajectories: np.ndarray, probabilities: np.ndarray, raters: np.ndarray,
-              rater_scores: np.ndarray, steps: int) -> np.ndarray:
-    """[B] the leaderboard's ADE: the most probable mode against the highest-rated rater.
+              rater_scores: np.ndarray, steps: int, selected: np.ndarray | None = None) -> np.ndarray:
+    """[B] the leaderboard's ADE: the top-1 mode (`top1`) against the highest-rated rater.
 
     raters [B, P, T, 2] and rater_scores [B, P] as `pad_raters` returns them (the first of equally
     rated raters is taken).
     """
     best = np.argmax(rater_scores, axis=1)  # [B]
     target = np.asarray(raters)[np.arange(len(best)), best]  # [B, T, 2]
-    return ade_top1(trajectories, probabilities, target, steps)
+    return ade_top1(trajectories, probabilities, target, steps, selected)
 
 
-def ade_against_log(trajectories: np.ndarray, probabilities: np.ndarray,
-                    future: np.ndarray) -> dict[str, np.ndarray]:
+def ade_against_log(trajectories: np.ndarray, probabilities: np.ndarray, future: np.ndarray,
+                    selected: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """{'ade_3s_top1', 'ade_5s_top1', 'ade_3s_top5', ..., 'ade_5s_top10'} -> [B], against the log.
 
-    trajectories [B, I, T, 2], probabilities [B, I], future [B, T, 2].
+    trajectories [B, I, T, 2], probabilities [B, I], future [B, T, 2]; top-1 is `top1` (`selected`
+    [B] where given), top-k the k most probable modes.
     """
     result = {}
     for horizon, steps in ADE_HORIZONS.items():
-        result[f"ade_{horizon}_top1"] = ade_top1(trajectories, probabilities, future, steps)
+        result[f"ade_{horizon}_top1"] = ade_top1(trajectories, probabilities, future, steps, selected)
         for k in ADE_TOP_K:
             result[f"ade_{horizon}_top{k}"] = ade_top_k(trajectories, probabilities, future, steps, k)
     return result
 
 
 def ade_against_raters(trajectories: np.ndarray, probabilities: np.ndarray, raters: np.ndarray,
-                       rater_scores: np.ndarray) -> dict[str, np.ndarray]:
-    """{'ade_3s_rater', 'ade_5s_rater'} -> [B]; raters and scores padded as `pad_raters` returns."""
-    return {f"ade_{horizon}_rater": ade_rater(trajectories, probabilities, raters, rater_scores, steps)
+                       rater_scores: np.ndarray, selected: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """{'ade_3s_rater', 'ade_5s_rater'} -> [B]; raters and scores padded as `pad_raters` returns,
+    top-1 as `top1`."""
+    return {f"ade_{horizon}_rater": ade_rater(trajectories, probabilities, raters, rater_scores, steps, selected)
             for horizon, steps in ADE_HORIZONS.items()}

@@ -124,16 +124,18 @@ def _sample(scores: np.ndarray | None, rated: np.ndarray, ade: np.ndarray, count
 
 
 def frame_figures(cache: str | Path, targets: ScoringTargets, trajectories: np.ndarray,
-                  probabilities: np.ndarray, count: int = SAMPLE_FRAMES) -> str:
-    """HTML of the per-frame views of predictions [N, K, 20, 2] / [N, K] aligned with `targets`."""
+                  probabilities: np.ndarray, count: int = SAMPLE_FRAMES, selected: np.ndarray | None = None) -> str:
+    """HTML of the per-frame views of predictions [N, K, 20, 2] / [N, K] aligned with `targets`, the
+    top-1 being mode `selected[n]` (model.evaluation.select) where given, else the most probable."""
     rated = metrics.rated_frames(targets.rater_scores)
     feedback = None
     if rated.any():
         index = np.flatnonzero(rated)
         feedback = metrics.top1_rater_feedback(trajectories[index], probabilities[index],
                                                [targets.rater_trajectories[i] for i in index],
-                                               [targets.rater_scores[i] for i in index], targets.initial_speed[index])
-    top1_all = metrics.most_probable(trajectories, probabilities)  # [N, T, 2]
+                                               [targets.rater_scores[i] for i in index], targets.initial_speed[index],
+                                               None if selected is None else selected[index])
+    top1_all = metrics.top1(trajectories, probabilities, selected)  # [N, T, 2]
     ade = np.where(targets.has_future, metrics.average_displacement_error(
         top1_all, np.nan_to_num(targets.future), trajectories.shape[2]), np.nan)
     parts = []

@@ -101,6 +101,21 @@ def test_top1_rfs_uses_the_most_probable_mode_and_all_modes_weights_them():
     assert result["ade_5s_top5"] == pytest.approx(0.0)
 
 
+def test_the_top1_figures_follow_the_selected_mode_and_the_others_the_probabilities():
+    rater = _straight(10.0)
+    far = _straight(10.0, lateral=50.0)
+    frames = [_frame("a-1", 1, 10.0, rater, [rater], [10.0])]
+    targets = _targets(frames, {"a": "Construction"})
+    predictions = np.stack([far, rater])[None]  # [1, 2 modes, 20, 2]
+    probabilities = np.array([[0.6, 0.4]])
+    values = frame_metrics(predictions, probabilities, targets, selected=np.array([1]))  # the less probable
+    assert values["rfs"] == pytest.approx([10.0]) and values["trust_region"] == pytest.approx([1.0])
+    assert values["ade_5s_top1"] == pytest.approx([0.0]) and values["ade_5s_rater"] == pytest.approx([0.0])
+    assert values["rfs_all_modes"] == pytest.approx([0.6 * 4.0 + 0.4 * 10.0])  # still weighted
+    assert frame_metrics(predictions, probabilities, targets, selected=np.array([0]))["ade_5s_top1"] == \
+        pytest.approx([50.0])
+
+
 def test_split_without_labels_says_why():
     frames = [_frame("t-1", 1, 3.0, None)]
     targets = _targets(frames, {})

@@ -15,6 +15,7 @@ from features.dataset import load_split
 from features.kinematics import read_kinematics
 from features.store import group_path, read_blank_embedding
 from model import score, submission
+from model.evaluation.select import select_modes
 from model.predict import checkpoint_path, load_run
 from model.report import html as report_html
 from model.submission import SubmissionInfo, format_parameter_count, read_submission, write_submission
@@ -144,6 +145,39 @@ def test_the_report_fits_a_browser_window_without_scrolling_sideways(scored, run
     overflow = re.search(r'data-overflow="(-?\d+)"', dom)
     assert overflow is not None, "the page did not finish loading"
     assert int(overflow.group(1)) <= 0, "the page is wider than the window"
+
+
+def test_score_and_submit_follow_the_selection(synthetic_data, synthetic_cache, run_dir, scored, tmp_path):
+    assert scored["select"] == "argmax"
+    result = score.score(score.ScoreConfig(cache=synthetic_cache, run=run_dir, split="val", out=tmp_path / "mbr",
+                                           select="mbr", report=False))
+    assert json.loads((tmp_path / "mbr" / score.METRICS_FILE).read_text())["select"] == "mbr"
+    names, trajectories, probabilities = score.load_predictions(tmp_path / "mbr" / score.PREDICTIONS_FILE)
+    data = load_split(synthetic_cache, "val", load_run(run_dir).encoders)
+    chosen = select_modes(trajectories, probabilities, data.initial_speed.numpy(), "mbr")
+    assert (chosen != probabilities.argmax(1)).any()  # else the selection would not be tested
+    submitted = trajectories[np.arange(len(names)), chosen]
+    assert result["ade_5s_top1"] == pytest.approx(_ade(submitted, data.future.numpy(), 20), rel=1e-6)
+    assert result["ade_5s_top5"] == scored["ade_5s_top5"]  # top-k: the most probable modes either way
+    # The submission of the test split carries the chosen modes.
+    out = tmp_path / "MBR.tar.gz"
+    submission.submit(submission.SubmitConfig(cache=synthetic_cache, run=run_dir, out=out, method_name="m",
+                                              account="a@b.c", select="mbr"))
+    written_names, written, _ = read_submission(out)
+    run = load_run(run_dir)
+    test = load_split(synthetic_cache, "test", run.encoders)
+    predicted, test_probabilities = run.predict(test)
+    test_chosen = select_modes(predicted, test_probabilities, test.initial_speed.numpy(), "mbr")
+    rows = [list(test.frame_names).index(name) for name in written_names]
+    np.testing.assert_allclose(written, predicted[rows, test_chosen[rows]], atol=1e-6)
+    assert (test_chosen[rows] != test_probabilities[rows].argmax(1)).any()
+
+
+def test_a_submission_file_has_one_trajectory_to_select(synthetic_cache, tmp_path, capsys):
+    path = tmp_path / "one.tar.gz"
+    write_submission(path, ["nope-1"], np.zeros((1, 20, 2)), SubmissionInfo("a@b.c", "m", "1K", False))
+    assert cli.main(["score", "--cache", str(synthetic_cache), "--submission", str(path), "--select", "mbr"]) == 2
+    assert "--select mbr chooses among a run's modes" in capsys.readouterr().err
 
 
 def test_a_split_without_labels_gets_the_ade_keys_only_and_says_why(synthetic_cache, run_dir, tmp_path):
