@@ -33,6 +33,7 @@ import pyarrow.compute as pc
 import torch
 import zarr
 
+from features import manifest
 from features.kinematics import KINEMATICS_DIR, read_kinematics
 from features.store import encoder_metadata, read_blank_embedding, read_embeddings, token_groups
 from pipeline.wod_e2e.errors import BadInput, UsageError
@@ -257,6 +258,7 @@ def load_split(cache: str | os.PathLike, split: str, encoders: Sequence[str] = (
     dropped with a warning saying how many. Raises UsageError naming the preprocess command when the
     kinematics or an encoder are absent, BadInput on duplicate frame names or non-finite values.
     """
+    manifest.check_single_dataset(cache)
     table = read_kinematics(cache, split, columns=_KINEMATICS_COLUMNS)
     names = table["frame_name"].combine_chunks()
     _check_unique(names, str(os.path.join(cache, KINEMATICS_DIR)), "frame_name")

@@ -18,6 +18,7 @@ import pyarrow as pa
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
+from features import manifest
 from pipeline.wod_e2e import schema
 from pipeline.wod_e2e.atomic import atomic_file
 from pipeline.wod_e2e.errors import UsageError
@@ -100,10 +101,10 @@ def read_kinematics(cache: str | os.PathLike, split: str | None = None,
     """The kinematics rows of one split (or all), in shard-file then record order."""
     root = Path(cache) / KINEMATICS_DIR
     if not root.is_dir() or not any(root.glob("*.parquet")):
-        raise UsageError(f"no kinematics in {root}: run `cli.py preprocess --cache {cache} --stages kinematics`")
+        raise UsageError(f"no kinematics in {root}: run {manifest.preprocess_hint(cache, '--stages kinematics')}")
     dataset = ds.dataset(root, format="parquet", schema=KINEMATICS_SCHEMA)
     table = dataset.to_table(columns=columns, filter=None if split is None else ds.field("split") == split)
     if split is not None and table.num_rows == 0:
         raise UsageError(f"no kinematics rows for split '{split}' in {root}: run "
-                         f"`cli.py preprocess --cache {cache} --splits {split} --stages kinematics`")
+                         f"{manifest.preprocess_hint(cache, f'--splits {split} --stages kinematics')}")
     return table

@@ -19,9 +19,12 @@ import os
 from pathlib import Path
 
 from pipeline.wod_e2e.atomic import write_json
+from pipeline.wod_e2e.errors import UsageError
 
 MANIFEST_DIR = "manifest"
 CHECKPOINTS_FILE = "checkpoints.json"  # in MANIFEST_DIR: encoder -> the SPEC its arrays were last made with
+DATA_FILE = "data.json"  # in MANIFEST_DIR: the data directory the cache describes, and its shards' sizes
+SHARDS_NAMED = 3  # shards a message names before "..."
 
 
 def config_hash(config: dict) -> str:
@@ -80,6 +83,67 @@ def read_checkpoints(cache: str | os.PathLike) -> dict[str, str]:
 
 def write_checkpoints(cache: str | os.PathLike, checkpoints: dict[str, str]) -> None:
     write_json(Path(cache) / MANIFEST_DIR / CHECKPOINTS_FILE, checkpoints)
+
+
+def read_data(cache: str | os.PathLike) -> dict | None:
+    """The data the cache describes: {"data_dir": resolved path, "shards": {name: size}}; for a cache
+    made before it was recorded, what its entries say; None for an empty cache."""
+    path = Path(cache) / MANIFEST_DIR / DATA_FILE
+    if path.is_file():
+        return json.loads(path.read_text())
+    made = entries(cache)
+    if not made:
+        return None
+    return {"data_dir": str(Path(made[0]["input_path"]).parent),
+            "shards": {entry["input"]["name"]: entry["input"]["size"] for entry in made}}
+
+
+def _named(names) -> str:
+    names = sorted(names)
+    return ", ".join(names[:SHARDS_NAMED]) + (" ..." if len(names) > SHARDS_NAMED else "")
+
+
+def join_data(cache: str | os.PathLike, data_dir: str | os.PathLike, shards: dict[str, int]) -> dict:
+    """The record of what the cache describes once `data_dir` (its shards: name -> size) is
+    preprocessed into it. The same directory (by resolved path), or a copy of it elsewhere (every
+    recorded shard there with the same size), joins; another directory's shards would mix with the
+    cached ones, and are refused."""
+    data_dir = str(Path(data_dir).resolve())
+    record = read_data(cache)
+    if record is None:
+        return {"data_dir": data_dir, "shards": shards}
+    other = [name for name, size in record["shards"].items() if shards.get(name) != size]
+    if record["data_dir"] != data_dir and other:
+        raise UsageError(f"cache {cache} holds the outputs of the shards in {record['data_dir']}, and {data_dir} "
+                         f"lacks {len(other)} of them or holds other versions ({_named(other)}): preprocessing it "
+                         f"here would mix two datasets; give it a --cache of its own")
+    return {"data_dir": data_dir, "shards": record["shards"] | shards}
+
+
+def write_data(cache: str | os.PathLike, record: dict) -> None:
+    write_json(Path(cache) / MANIFEST_DIR / DATA_FILE, record)
+
+
+def check_single_dataset(cache: str | os.PathLike) -> None:
+    """Refuse a cache whose outputs are not all of the shards it describes (another directory's,
+    or an older version of a shard than the one last seen there)."""
+    record = read_data(cache)
+    if record is None:
+        return
+    stale = {entry["input"]["name"] for entry in entries(cache)
+             if record["shards"].get(entry["input"]["name"]) != entry["input"]["size"]}
+    if stale:
+        raise UsageError(f"cache {cache} holds outputs of {len(stale)} shards that are not the shards of its data "
+                         f"directory {record['data_dir']} ({_named(stale)}): rerun `cli.py preprocess --data "
+                         f"{record['data_dir']} --cache {cache}` to remake changed shards; outputs of another "
+                         f"directory's shards must be removed from the cache")
+
+
+def preprocess_hint(cache: str | os.PathLike, options: str) -> str:
+    """The preprocess command that makes what `options` ask for in this cache, with its --data."""
+    record = read_data(cache)
+    data = record["data_dir"] if record is not None else "WOD_E2E_DIR"
+    return f"`cli.py preprocess --data {data} --cache {cache} {options}`"
 
 
 def entries(cache: str | os.PathLike) -> list[dict]:

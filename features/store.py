@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import zarr
 
+from features import manifest
 from pipeline.wod_e2e.atomic import commit, discard, naming, temporary_path
 from pipeline.wod_e2e.errors import UsageError
 
@@ -122,8 +123,9 @@ def token_groups(cache: str | os.PathLike, encoder: str, split: str) -> list[zar
     if not groups or lacking:
         raise UsageError(
             f"no '{encoder}' image tokens for split '{split}'"
-            f"{f' in {lacking[0].store_path}' if lacking else ''}: run `cli.py preprocess --cache {cache} "
-            f"--splits {split} --stages images --encoders {encoder}` (it adds only the tokens)")
+            f"{f' in {lacking[0].store_path}' if lacking else ''}: run "
+            f"{manifest.preprocess_hint(cache, f'--splits {split} --stages images --encoders {encoder}')} "
+            f"(it adds only the tokens)")
     tokens = [group[TOKENS_GROUP] for group in groups]
     layouts = {_layout_key(t.attrs) for t in tokens}
     if len(layouts) > 1:
@@ -152,7 +154,7 @@ def shard_groups(cache: str | os.PathLike, encoder: str, split: str | None = Non
 def _missing(cache, encoder: str, split: str) -> UsageError:
     return UsageError(
         f"no '{encoder}' embeddings for split '{split}' in {Path(cache) / FEATURES_DIR}: run "
-        f"`cli.py preprocess --cache {cache} --splits {split} --stages images --encoders {encoder}`")
+        f"{manifest.preprocess_hint(cache, f'--splits {split} --stages images --encoders {encoder}')}")
 
 
 def encoder_metadata(cache: str | os.PathLike, encoder: str, split: str) -> dict:

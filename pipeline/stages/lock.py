@@ -44,8 +44,10 @@ def cache_lock(cache: str | os.PathLike, part: tuple[int, int] = (0, 1)):
         holder.write(f"pid {os.getpid()} on {socket.gethostname()} since "
                      f"{datetime.datetime.now().isoformat(timespec='seconds')}")
         holder.flush()
-        yield
-        holder.truncate(0)
+        try:
+            yield
+        finally:  # a run that failed holds nothing either
+            holder.truncate(0)
     finally:
         for handle in reversed(handles):
             handle.close()  # closing releases the flock

@@ -377,14 +377,18 @@ def preprocess(config: PreprocessConfig, progress: bool = True) -> dict:
     place = processes()
     part = (config.shard_index * place.world_size + place.rank, config.num_shards * place.world_size)
     shards = partition(find_shards(config.data, config.splits), *part)
+    every_shard = find_shards(config.data)  # the directory's identity: the same for every task of a job
     clusters = load_clusters(config.data)
     clusters_hash = manifest.config_hash(clusters) if clusters else None
     started = time.perf_counter()
 
     with cache_lock(config.cache, part):
         writable = os.access(config.cache, os.W_OK)  # a read-only cache is fine when it is up to date
+        data = manifest.join_data(config.cache, config.data, {s.name: s.identity()["size"] for s in every_shard})
         if writable:
             atomic.remove_stale(config.cache)
+            if data != manifest.read_data(config.cache):
+                manifest.write_data(config.cache, data)
         encoders, device, reused = {}, None, {}
         if "images" in config.stages:
             # Imported here: torch and transformers take seconds that the kinematics stage never needs.

@@ -152,8 +152,8 @@ def test_a_full_disk_stops_preprocess_with_one_line_and_keeps_what_was_committed
     cache = small_filesystem / "cache"
     # Room for about half of this cache (tmpfs holds whole 4 KiB pages): the run fills the disk partway.
     (small_filesystem / "filler").write_bytes(b"\0" * (SMALL_FILESYSTEM_BYTES - 200_000))
-    args = ("preprocess", "--data", synthetic_data, "--cache", cache, "--encoders", "thumbnail", "--workers", "0",
-            "--quiet")
+    args = ("preprocess", "--data", synthetic_data, "--cache", cache, "--encoders", "thumbnail", "--token-grid", "none",
+            "--workers", "0", "--quiet")  # without tokens: the whole cache fits the filesystem once emptied
     status, _, err = _main(capsys, *args)
     assert status == 1 and len(err.splitlines()) == 1, err
     assert err.startswith(f"mtrvp preprocess: error: {cache}/") and err.strip().endswith(": no space left on device")
@@ -256,3 +256,72 @@ def test_weights_that_are_nowhere_fail_at_once_with_one_line_saying_how_to_get_t
     status, _, err = _main(capsys, *args, "mtrvp-tests/not-a-cached-model")
     assert status == 2 and len(err.splitlines()) == 1 and "the Hub cannot be reached" in err
     assert time.monotonic() - started < encoders.HUB_PROBE_S + 20  # loading torch included; no retries for minutes
+
+
+def _val_and_test_shard(synthetic_data, directory: Path) -> Path:
+    """A data directory holding one val and one test shard of the synthetic release."""
+    directory.mkdir()
+    for split in ("val", "test"):
+        shutil.copy(find_shards(synthetic_data, (split,))[0].path, directory)
+    return directory
+
+
+def test_another_data_directory_is_refused_and_a_moved_copy_is_not(synthetic_data, tmp_path, capsys):
+    first = _val_and_test_shard(synthetic_data, tmp_path / "first")
+    other = tmp_path / "other"
+    other.mkdir()
+    shutil.copy(find_shards(synthetic_data, ("val",))[1].path, other)  # another shard: another dataset
+    cache = tmp_path / "cache"
+    args = ("--cache", cache, "--stages", "kinematics", "--workers", "0", "--quiet")
+    assert _main(capsys, "preprocess", "--data", first, *args)[0] == 0
+    before = _files(cache)
+    status, _, err = _main(capsys, "preprocess", "--data", other, *args)
+    assert status == 2 and len(err.splitlines()) == 1
+    assert (f"cache {cache} holds the outputs of the shards in {first}, and {other} lacks 2 of them" in err
+            and "give it a --cache of its own" in err)
+    assert _files(cache) == before
+    moved = tmp_path / "moved"
+    shutil.copytree(first, moved)
+    status, out, _ = _main(capsys, "preprocess", "--data", moved, *args)
+    assert status == 0  # the same shards (names and sizes) elsewhere: the same dataset
+    assert manifest.read_data(cache)["data_dir"] == str(moved)
+
+
+def test_reading_a_cache_whose_outputs_are_of_an_older_shard_is_refused(synthetic_data, tmp_path, capsys):
+    from features.dataset import load_split
+    from pipeline.wod_e2e.errors import UsageError
+
+    data = _val_and_test_shard(synthetic_data, tmp_path / "data")
+    cache = tmp_path / "cache"
+    args = ("--data", data, "--cache", cache, "--stages", "kinematics", "--workers", "0", "--quiet")
+    assert _main(capsys, "preprocess", *args)[0] == 0
+    load_split(cache, "test")
+    val = find_shards(data, ("val",))[0].path
+    _, last, _ = list(index_records(val))[-1]
+    val.write_bytes(val.read_bytes()[:last])  # a new version of the val shard: one frame fewer
+    assert _main(capsys, "preprocess", *args, "--splits", "test")[0] == 0  # the val outputs are now stale
+    with pytest.raises(UsageError) as caught:
+        load_split(cache, "test")
+    assert str(caught.value) == (f"cache {cache} holds outputs of 1 shards that are not the shards of its data "
+                                 f"directory {data} ({val.name}): rerun `cli.py preprocess --data {data} --cache "
+                                 f"{cache}` to remake changed shards; outputs of another directory's shards must "
+                                 f"be removed from the cache")
+    assert _main(capsys, "preprocess", *args)[0] == 0  # the command it names
+    assert len(load_split(cache, "val").frame_names) == len(list(index_records(val)))
+
+
+def test_the_preprocess_command_a_missing_split_suggests_works_as_printed(synthetic_data, tmp_path, capsys):
+    import shlex
+
+    from pipeline.wod_e2e.errors import UsageError
+
+    data = _val_and_test_shard(synthetic_data, tmp_path / "data")
+    cache = tmp_path / "cache"
+    assert _main(capsys, "preprocess", "--data", data, "--cache", cache, "--splits", "val", "--stages", "kinematics",
+                 "--workers", "0", "--quiet")[0] == 0
+    with pytest.raises(UsageError) as caught:
+        read_kinematics(cache, "test")
+    hint = str(caught.value).split("`")[1]
+    assert hint == f"cli.py preprocess --data {data} --cache {cache} --splits test --stages kinematics"
+    assert _main(capsys, *shlex.split(hint)[1:], "--workers", "0", "--quiet")[0] == 0
+    assert read_kinematics(cache, "test").num_rows == len(list(index_records(find_shards(data, ("test",))[0].path)))
