@@ -282,7 +282,7 @@ def test_another_data_directory_is_refused_and_a_moved_copy_is_not(synthetic_dat
     assert _files(cache) == before
     moved = tmp_path / "moved"
     shutil.copytree(first, moved)
-    status, out, _ = _main(capsys, "preprocess", "--data", moved, *args)
+    status, _, _ = _main(capsys, "preprocess", "--data", moved, *args)
     assert status == 0  # the same shards (names and sizes) elsewhere: the same dataset
     assert manifest.read_data(cache)["data_dir"] == str(moved)
 
