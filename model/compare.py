@@ -4,12 +4,15 @@ its interval excludes zero, "no measurable difference" otherwise.
 
 It reads what `score` saved (RUN/score-SPLIT/frame_metrics.npz), so it needs no model and no
 prediction: comparing two configurations is seconds once both are scored. A run trained with
-`--seeds` compares as one row, its seeds resampled with the sequences.
+`--seeds` compares as one row, its seeds resampled with the sequences: independently for runs trained
+apart, together when both sides were scored from the same checkpoints (one run's predictions with and
+without images, or scored twice with different `--select`), as their metrics.json say.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 from model import score
@@ -45,6 +48,18 @@ def frame_metrics_path(run: Path, split: str) -> Path:
                      "first")
 
 
+def scored_checkpoints(run: Path, split: str) -> dict[str, tuple[str, int]] | None:
+    """{seed: (checkpoint, step)} that a run's scores on `split` came from (seed "" for a single run),
+    from the metrics.json beside its frame_metrics.npz; None where that file does not say."""
+    path = frame_metrics_path(run, split).with_name(score.METRICS_FILE)
+    if not path.is_file():
+        return None
+    result = json.loads(path.read_text())
+    if "per_seed" in result:
+        return {seed: (entry["checkpoint"], entry["step"]) for seed, entry in result["per_seed"].items()}
+    return {"": (result["checkpoint"], result["step"])} if "checkpoint" in result else None
+
+
 def compare_scored(cache: str | Path, split: str, a: tuple[Path, str], b: tuple[Path, str],
                    paired_seeds: bool = False) -> dict[str, dict]:
     """model.evaluation.metric_set.compare of the scored predictions a = (run, set) and b, on the frames
@@ -71,13 +86,16 @@ def compare_scored(cache: str | Path, split: str, a: tuple[Path, str], b: tuple[
 
 
 def compare_runs(config: CompareConfig) -> dict:
-    same_checkpoint = Path(config.a).resolve() == Path(config.b).resolve()
-    if same_checkpoint and config.a_predictions == config.b_predictions:
+    same_scores = Path(config.a).resolve() == Path(config.b).resolve()
+    if same_scores and config.a_predictions == config.b_predictions:
         raise UsageError(f"A and B are the same predictions of {config.a}: nothing to compare")
+    checkpoints = scored_checkpoints(config.a, config.split)
+    same_checkpoints = same_scores or (checkpoints is not None
+                                       and checkpoints == scored_checkpoints(config.b, config.split))
     comparison = compare_scored(config.cache, config.split, (config.a, config.a_predictions),
-                                (config.b, config.b_predictions), paired_seeds=same_checkpoint)
+                                (config.b, config.b_predictions), paired_seeds=same_checkpoints)
     result = {"a": f"{config.a} ({config.a_predictions})", "b": f"{config.b} ({config.b_predictions})",
-              "split": config.split, "comparison": comparison}
+              "split": config.split, "paired_seeds": same_checkpoints, "comparison": comparison}
     if config.out is not None:
         write_json(config.out, result)
     return result
@@ -86,6 +104,8 @@ def compare_runs(config: CompareConfig) -> dict:
 def format_comparison(result: dict) -> str:
     """One line per figure: A and B, then A's difference from B in words with its interval."""
     lines = [f"A = {result['a']}", f"B = {result['b']}"]
+    if result["paired_seeds"]:
+        lines.append("(A and B come from the same checkpoints: their seeds are resampled together)")
     for key in COMPARED_KEYS:
         if key not in result["comparison"]:
             continue

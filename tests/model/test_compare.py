@@ -71,3 +71,16 @@ def test_runs_scored_on_different_frames_are_refused(synthetic_cache, scored_run
                              {name: {key: values[:, 1:] for key, values in keys.items()} for name, keys in sets.items()})
     with pytest.raises(UsageError, match="different val frames"):
         compare.compare_scored(synthetic_cache, "val", (scored_runs[0][0], "model"), (fewer, "model"))
+
+
+def test_scores_of_the_same_checkpoints_pair_their_seeds(synthetic_cache, scored_runs, tmp_path):
+    (a, _), (b, _) = scored_runs[0], scored_runs[1]
+    rescored = tmp_path / "mbr"  # the same checkpoint scored again, another mode submitted
+    score.score(score.ScoreConfig(cache=synthetic_cache, run=a, split="val", out=rescored, select="mbr",
+                                  report=False))
+    config = compare.CompareConfig(cache=synthetic_cache, a=rescored, b=a / "score-val")
+    result = compare.compare_runs(config)
+    assert result["paired_seeds"] and "resampled together" in compare.format_comparison(result)
+    assert result["comparison"] == compare.compare_scored(synthetic_cache, "val", (rescored, "model"),
+                                                          (a / "score-val", "model"), paired_seeds=True)
+    assert not compare.compare_runs(compare.CompareConfig(cache=synthetic_cache, a=rescored, b=b))["paired_seeds"]
