@@ -67,7 +67,7 @@ from pipeline.synth.driver import drive
 from pipeline.synth.scenarios import build_world
 from pipeline.synth.world import LEAD_IN_S, SIM_DT_S, DriverStyle, Track, World, rotation
 from pipeline.wod_e2e import schema
-from pipeline.wod_e2e.atomic import atomic_file, discard, temporary_path, write_json
+from pipeline.wod_e2e.atomic import atomic_file, discard, naming, temporary_path, write_json
 from pipeline.wod_e2e.errors import UsageError
 from pipeline.wod_e2e.frames import Calibration, encode_frame, frame_name
 from pipeline.wod_e2e.options import option
@@ -388,7 +388,8 @@ def generate(out_dir: str | os.PathLike, config: SynthConfig = SynthConfig(), pr
     spools = {(split, shard): temporary_path(shard_path(out_dir, split, shard, config.shards(split)))
               for split in schema.SPLITS for shard in range(config.shards(split))}
     tasks = [(split, index) for split in schema.SPLITS for index in range(config.sequences(split))]
-    files = {key: open(path, "wb") for key, path in spools.items()}
+    with naming(out_dir, *spools.values()):  # a read-only --out names itself, not a temporary
+        files = {key: open(path, "wb") for key, path in spools.items()}
     try:
         dealers = {split: np.random.default_rng([config.seed, schema.SPLITS.index(split), 1 << 20])
                    for split in schema.SPLITS}

@@ -325,3 +325,16 @@ def test_the_preprocess_command_a_missing_split_suggests_works_as_printed(synthe
     assert hint == f"cli.py preprocess --data {data} --cache {cache} --splits test --stages kinematics"
     assert _main(capsys, *shlex.split(hint)[1:], "--workers", "0", "--quiet")[0] == 0
     assert read_kinematics(cache, "test").num_rows == len(list(index_records(find_shards(data, ("test",))[0].path)))
+
+
+def test_synth_and_slim_into_a_read_only_folder_are_one_line(synthetic_data, tmp_path, read_only, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    read_only(out)
+    status, _, err = _main(capsys, "synth", "--out", out, "--training-sequences", "2", "--val-sequences", "1",
+                           "--test-sequences", "1", "--image-scale", "0.1", "--workers", "1", "--quiet")
+    assert status == 1 and err.strip() == f"mtrvp synth: error: {out}: read-only file system"
+    status, _, err = _main(capsys, "slim", "--data", synthetic_data, "--out", out, "--workers", "1", "--quiet")
+    first = find_shards(synthetic_data)[0].name
+    assert status == 1 and err.strip() == f"mtrvp slim: error: {out / first}: read-only file system"
+    assert not any(out.iterdir())
