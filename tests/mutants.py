@@ -68,7 +68,7 @@ MUTANTS = [
            'put("rfs", bootstrap.interval(values["rfs"]))', ("tests/model/test_evaluate.py",)),
     # --- the network ---------------------------------------------------------------------------
     Mutant("embedding_normalisation_skipped", "the embedding normalisation is skipped inside the model",
-           "model/mtrvp.py", "return (values.float() - mean) / std", "return values.float()",
+           "model/mtrvp.py", "return (values.float() - mean) / std  # [B, D]", "return values.float()  # [B, D]",
            ("tests/model/test_mtrvp.py",)),
     Mutant("past_normalisation_skipped", "the past-state normalisation is skipped", "model/mtrvp.py",
            "return (past - self.past_mean) / self.past_std", "return past", ("tests/model/test_mtrvp.py",)),

@@ -187,7 +187,12 @@ def test_the_worker_stream_gives_the_cache_of_the_inline_path(synthetic_data, sy
         assert read_kinematics(pooled, split).equals(read_kinematics(synthetic_cache, split))
         for encoder in ENCODERS:
             a, b = read_embeddings(pooled, encoder, split), read_embeddings(synthetic_cache, encoder, split)
-            assert list(a[0]) == list(b[0]) and np.array_equal(a[1], b[1]), (split, encoder)
+            assert list(a[0]) == list(b[0]), (split, encoder)
+            # Equal up to float rounding: a batch of 5 and one of 64 block the encoders' matrix products
+            # differently (and MKL takes fewer threads on a busy machine), which moves the last bits of
+            # a float32 sum; a frame out of place or a missed batch differs by whole units.
+            np.testing.assert_allclose(a[1].astype(np.float32), b[1].astype(np.float32), rtol=1e-2, atol=1e-3,
+                                       err_msg=f"{split} {encoder}")
 
 
 def test_the_pool_keeps_its_window_full_across_a_shard_end(synthetic_data):
