@@ -11,10 +11,13 @@ The three variants of the paper share everything but how the image reaches the d
 With `image_tokens="grid"` the image is not one embedding but an encoder's cached image tokens
 [B, T, C] (patch tokens pooled to a camera-aligned grid, features/token_grid.py), each projected
 to the token width plus learned embeddings of its camera, row and column: `mtrvp` puts the T tokens
-beside the state tokens, [B, T + 16, d]; in `fusion` each state token attends over the T tokens, a
-real choice of keys; `clip_dino` reads the ViT tokens as `mtrvp` does and its query MLP takes,
-instead of the CLIP and DINOv2 embeddings, an attention pooling of each one's tokens with the
-projected intent as the query.
+beside the state tokens and encodes them together, [B, T + 16, d] (appended after the state encoder,
+as the single embedding is, the decoder's one query pools them with one value projection for every
+cell, which loses what is where: on the demo data that did worse than blank images, README "Image
+tokens in the model"); in `fusion` each state token attends over the T tokens, a real choice of
+keys; `clip_dino` reads the ViT tokens as `mtrvp` does and its query MLP takes, instead of the CLIP
+and DINOv2 embeddings, an attention pooling of each one's tokens with the projected intent as the
+query.
 
 The intent is embedded by `nn.Embedding`, a learned vector per value (`intent="embedding"`), or as
 the paper does by a linear layer on the integer itself (`intent="linear"`), which makes it an
@@ -278,12 +281,14 @@ class MTRVP(nn.Module):
         batch = past.shape[0]
 
         states = self.state_in(norm.past(past)) + self.state_position  # [B, P, d]
-        states = self.state_encoder(states)  # [B, P, d]
         image = self.image(embeddings, tokens)  # [B, 1 or T, d]
         if config.variant == "fusion":
-            context, _ = self.fusion_attention(states, image)  # [B, P, d]
+            context, _ = self.fusion_attention(self.state_encoder(states), image)  # [B, P, d]
+        elif config.image_tokens == "grid":
+            # encoded together: a token's content meets its place and the states before the decoder
+            context = self.state_encoder(torch.cat([image, states], dim=1))  # [B, T + P, d]
         else:
-            context = torch.cat([image, states], dim=1)  # [B, 1 or T + P, d]
+            context = torch.cat([image, self.state_encoder(states)], dim=1)  # [B, 1 + P, d]
 
         if config.intent == "embedding":
             query = self.intent(intent)  # [B, d_intent]
