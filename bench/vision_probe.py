@@ -10,12 +10,21 @@ sequences (folds group frames by sequence: a sequence's frames are near-copies o
 
 The image block has its own, much stronger penalty: 2304 noisy pixels against 100 informative state
 values. Both penalties were chosen once on a 200-sequence dataset and are fixed here.
+
+`python -m bench.vision_probe DATA [--grids 6x2 12x4 ...]` (`grid_probe`) asks which image tokens to
+cache: the same ridge, trained on the training split and scored on val, with one forward pass of a
+ViT giving its pooled output, its CLS and its patch tokens pooled to each camera-aligned grid, each
+against the bytes per frame it would cost at ViT-B/16@384; the image penalty is chosen per feature
+on a held-out fifth of the training sequences.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import json
 import os
+import tempfile
 from typing import Iterable
 
 import numpy as np
@@ -103,3 +112,153 @@ def vision_gain(directory: str | os.PathLike, split: str = "training") -> dict:
     images = ridge_ade(data, with_images=True)
     return {"frames": len(data.future), "ade_5s_states": states, "ade_5s_with_images": images,
             "gain": 1 - images / states}
+
+
+# --- Which image tokens to cache: ridge gain against bytes per frame, per token grid. ---
+
+GRIDS = ("3x1", "6x1", "3x2", "6x2", "12x2", "6x4", "12x4")  # camera-aligned, COLUMNSxROWS
+PENALTIES = (1.0, 10.0, 100.0, 1e3, 1e4, 1e5)  # the image block's, chosen on a held-out fifth
+VIT_B_WIDTH = 768  # ViT-B/16@384's token width: what the cache stores per token for the real encoder
+FULL_DATASET_FRAMES = 726_000  # every frame of the release (../shared/WOD-E2E.md)
+
+
+@dataclasses.dataclass
+class EncoderProbeData:
+    states: np.ndarray  # (N, 100) as ProbeData's
+    future: np.ndarray  # (N, 40)
+    sequences: np.ndarray  # (N,)
+    features: dict[str, np.ndarray]  # name -> (N, F): pooler, cls, thumbnail, grid COLUMNSxROWS
+
+
+def encoder_probe_data(frames: Iterable[Frame], encoder, grids: tuple[str, ...]) -> EncoderProbeData:
+    """Per frame: states, future and the image features of one forward pass of a Hugging Face
+    `encoder` (features.encoders.PretrainedEncoder): its pooled output, its CLS token and its patch
+    tokens pooled to each grid (flattened); and the thumbnail."""
+    import torch
+
+    from features.encoders import pool_patches
+    from features.token_grid import TokenGrid
+
+    grids = {spec: TokenGrid.parse(spec) for spec in grids}
+    thumbnail = ThumbnailEncoder()
+    states, future, sequences, batch = [], [], [], []
+    features: dict[str, list[np.ndarray]] = {}
+
+    def flush():
+        if not batch:
+            return
+        panoramas = np.stack(batch)
+        with torch.inference_mode():
+            output = encoder.model(pixel_values=encoder.preprocessing(torch.from_numpy(panoramas)))
+        hidden = output.last_hidden_state.float()  # [B, 1 + h * w, C]
+        found = {"pooler": output.pooler_output, "cls": hidden[:, 0], "thumbnail": thumbnail.encode(panoramas)}
+        found.update({f"grid {spec}": pool_patches(hidden, grid).flatten(1) for spec, grid in grids.items()})
+        for name, values in found.items():
+            features.setdefault(name, []).append(np.asarray(values, dtype=np.float64))
+        batch.clear()
+
+    for frame in frames:
+        intent = np.eye(len(Intent))[frame.intent]
+        states.append(np.concatenate([frame.past_states.ravel(), intent]))
+        future.append(frame.future_states[:FUTURE_STEPS, :2].ravel())
+        sequences.append(frame.sequence_id)
+        batch.append(front_panorama(frame.images))
+        if len(batch) == _PANORAMA_BATCH:
+            flush()
+    flush()
+    return EncoderProbeData(np.asarray(states, dtype=np.float64), np.asarray(future, dtype=np.float64),
+                            np.asarray(sequences), {name: np.concatenate(v) for name, v in features.items()})
+
+
+def _with_turns(states: np.ndarray, image: np.ndarray) -> np.ndarray:
+    """The image block, and it times each turn intent (see the module docstring)."""
+    turns = [states[:, -len(Intent) + int(turn)][:, None] for turn in (Intent.GO_LEFT, Intent.GO_RIGHT)]
+    return np.concatenate([image] + [image * turn for turn in turns], axis=1)
+
+
+def _ade_5s(predicted: np.ndarray, future: np.ndarray) -> float:
+    offsets = (predicted - future).reshape(-1, FUTURE_STEPS, 2)[:, :HORIZON_5S_STEPS]
+    return float(np.linalg.norm(offsets, axis=2).mean())
+
+
+def _ridge_fits(train: np.ndarray, targets: np.ndarray, penalties: list[np.ndarray]) -> list[tuple]:
+    """One Gram matrix, a solve per penalty vector: [(mean, std, weights)] of ridge on standardised
+    features with an unpenalised intercept."""
+    mean, std = train.mean(axis=0), train.std(axis=0) + 1e-6
+    design = np.c_[(train - mean) / std, np.ones(len(train))]
+    gram, moment = design.T @ design, design.T @ targets
+    return [(mean, std, np.linalg.solve(gram + np.diag(np.r_[penalty, 0.0]), moment)) for penalty in penalties]
+
+
+def _predict(fit: tuple, test: np.ndarray) -> np.ndarray:
+    mean, std, weights = fit
+    return np.c_[(test - mean) / std, np.ones(len(test))] @ weights
+
+
+def transfer_ade(train: EncoderProbeData, val: EncoderProbeData, feature: str | None) -> tuple[float, float]:
+    """(val ADE@5s of ridge trained on the training split, the image penalty chosen): states alone
+    (feature None) or states plus the feature (with its turn interactions); the image block's
+    penalty chosen among PENALTIES on a held-out fifth of the training sequences."""
+    def block(data):
+        return data.states if feature is None else np.c_[data.states, _with_turns(data.states, data.features[feature])]
+
+    x_train, x_val = block(train), block(val)
+    width = x_train.shape[1] - train.states.shape[1]
+    penalties = [np.r_[np.full(train.states.shape[1], STATE_PENALTY), np.full(width, p)]
+                 for p in (PENALTIES if width else (0.0,))]
+    ids = np.unique(train.sequences)
+    held = np.isin(train.sequences, np.random.default_rng(0).permutation(ids)[:len(ids) // 5])
+    fits = _ridge_fits(x_train[~held], train.future[~held], penalties)
+    scores = [_ade_5s(_predict(fit, x_train[held]), train.future[held]) for fit in fits]
+    best = int(np.argmin(scores))
+    final = _ridge_fits(x_train, train.future, [penalties[best]])[0]
+    return _ade_5s(_predict(final, x_val), val.future), (PENALTIES[best] if width else 0.0)
+
+
+def grid_probe(directory: str | os.PathLike, encoder, grids: tuple[str, ...] = GRIDS) -> dict:
+    """{features: {name: {tokens, kb_per_frame_vit_b, gb_full_dataset_vit_b, ade_5s, gain, penalty}},
+    ade_5s_states, frames}: each image feature's ridge gain (training -> val) with the bytes the cache
+    would spend on it per frame for ViT-B/16@384 (float16, 768 wide per token)."""
+    def frames(split):
+        return (parse_frame(payload) for shard in find_shards(directory, (split,))
+                for _, payload in read_records(shard.path))
+
+    train, val = (encoder_probe_data(frames(split), encoder, grids) for split in ("training", "val"))
+    states, _ = transfer_ade(train, val, None)
+    results = {}
+    for name in train.features:
+        ade, penalty = transfer_ade(train, val, name)
+        tokens = (int(np.prod([int(n) for n in name.removeprefix("grid ").split("x")])) if name.startswith("grid")
+                  else 1)
+        size = tokens * VIT_B_WIDTH * 2 if name != "thumbnail" else train.features[name].shape[1] * 2
+        results[name] = {"tokens": tokens, "kb_per_frame_vit_b": size / 1e3,
+                         "gb_full_dataset_vit_b": size * FULL_DATASET_FRAMES / 1e9,
+                         "ade_5s": ade, "gain": 1 - ade / states, "penalty": penalty}
+    return {"frames": {"training": len(train.future), "val": len(val.future)}, "ade_5s_states": states,
+            "features": results}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    from features.encoders import load_encoder  # torch and transformers: only for this probe
+
+    parser = argparse.ArgumentParser(prog="python -m bench.vision_probe", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("data", help="a (synthetic) WOD-E2E directory with training and val splits")
+    parser.add_argument("--grids", nargs="+", default=list(GRIDS), help="token grids to compare, COLUMNSxROWS")
+    parser.add_argument("--vit", default="tiny", help="the ViT checkpoint (default: the demo's tiny random one)")
+    parser.add_argument("--backbones", default=None, help="where the tiny checkpoint is saved (default: a temporary dir)")
+    args = parser.parse_args(argv)
+    with tempfile.TemporaryDirectory() as scratch:
+        encoder = load_encoder("vit", args.vit, "cpu", args.backbones or scratch)
+        result = grid_probe(args.data, encoder, tuple(args.grids))
+    print(f"states alone: ADE@5s {result['ade_5s_states']:.3f} m ({result['frames']} frames)")
+    print(f"{'feature':<12}{'tokens':>7}{'KB/frame ViT-B':>16}{'GB 726k':>9}{'ADE@5s':>9}{'gain':>8}")
+    for name, row in result["features"].items():
+        print(f"{name:<12}{row['tokens']:>7}{row['kb_per_frame_vit_b']:>16.1f}{row['gb_full_dataset_vit_b']:>9.1f}"
+              f"{row['ade_5s']:>9.3f}{100 * row['gain']:>7.1f}%")
+    print(json.dumps(result))
+    return result
+
+
+if __name__ == "__main__":
+    main()
