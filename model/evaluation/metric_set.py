@@ -41,6 +41,15 @@ from pipeline.wod_e2e.frames import frame_key
 NO_CLUSTER = "(no cluster)"
 # The figures `compare` gives a difference for: the leaderboard's and the paper's headline figures.
 COMPARED_KEYS = ("ade_3s_top1", "ade_5s_top1", "ade_5s_top5", "ade_5s_top10", "rfs")
+# Each figure in words, with its unit: the reports' column headers and curve labels.
+FIGURE_LABELS = {
+    "ade_3s_top1": "ADE@3s top-1 (m)", "ade_5s_top1": "ADE@5s top-1 (m)",
+    "ade_3s_top5": "ADE@3s best of top-5 (m)", "ade_5s_top5": "ADE@5s best of top-5 (m)",
+    "ade_3s_top10": "ADE@3s best of top-10 (m)", "ade_5s_top10": "ADE@5s best of top-10 (m)",
+    "ade_3s_rater": "ADE@3s top-1 vs best rater (m)", "ade_5s_rater": "ADE@5s top-1 vs best rater (m)",
+    "rfs": "RFS, cluster mean (0‑10)", "rfs_frame_mean": "RFS, frame mean (0‑10)",
+    "rfs_all_modes": "RFS, all modes weighted (0‑10)", "trust_region_rate": "top-1 in a trust region (share)",
+}
 # The kinematics columns the targets are made of (not the past states: predictions are already made).
 TARGET_COLUMNS = ["frame_name", "sequence_id", "future_xy", "initial_speed", "intent", "scenario_cluster",
                   "rater_trajectories", "rater_scores", "source_file", "record_offset"]

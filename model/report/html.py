@@ -21,7 +21,7 @@ import numpy as np
 from features import manifest
 from model.evaluation import metrics
 from model.evaluation.bootstrap import Interval, describe
-from model.evaluation.metric_set import COMPARED_KEYS, ScoringTargets
+from model.evaluation.metric_set import COMPARED_KEYS, FIGURE_LABELS, ScoringTargets
 from model.report import plots
 from pipeline.wod_e2e.atomic import atomic_file
 from pipeline.wod_e2e.errors import BadInput
@@ -31,15 +31,6 @@ from pipeline.wod_e2e.tfrecord import read_record_at
 
 TABLE_KEYS = ("ade_3s_top1", "ade_5s_top1", "ade_3s_top5", "ade_5s_top5", "ade_3s_top10", "ade_5s_top10",
               "ade_5s_rater", "rfs", "rfs_frame_mean", "trust_region_rate")
-# Column headers in words, with units. Keys of the metric set (model.evaluation.metric_set).
-COLUMN_LABELS = {
-    "ade_3s_top1": "ADE@3s top-1 (m)", "ade_5s_top1": "ADE@5s top-1 (m)",
-    "ade_3s_top5": "ADE@3s best of top-5 (m)", "ade_5s_top5": "ADE@5s best of top-5 (m)",
-    "ade_3s_top10": "ADE@3s best of top-10 (m)", "ade_5s_top10": "ADE@5s best of top-10 (m)",
-    "ade_3s_rater": "ADE@3s top-1 vs best rater (m)", "ade_5s_rater": "ADE@5s top-1 vs best rater (m)",
-    "rfs": "RFS, cluster mean (0‑10)", "rfs_frame_mean": "RFS, frame mean (0‑10)",
-    "rfs_all_modes": "RFS, all modes weighted (0‑10)", "trust_region_rate": "top-1 in a trust region (share)",
-}
 SAMPLE_FRAMES = 6
 
 _STYLE = """
@@ -73,7 +64,7 @@ def metrics_table(rows: dict[str, dict], keys: tuple[str, ...] = TABLE_KEYS) -> 
     """An HTML table: one row per named metric set, one column per key present in any of them, each
     value over its 95 % interval where the set has one."""
     keys = [k for k in keys if any(k in r for r in rows.values())]
-    head = "".join(f"<th>{html.escape(COLUMN_LABELS.get(k, k))}</th>" for k in keys)
+    head = "".join(f"<th>{html.escape(FIGURE_LABELS.get(k, k))}</th>" for k in keys)
     body = "".join(f"<tr><td>{html.escape(label)}</td>{''.join(_cell(result, k) for k in keys)}</tr>"
                    for label, result in rows.items())
     caption = "<caption>Each figure over its 95 % interval (a bootstrap over sequences).</caption>"
@@ -97,7 +88,7 @@ def comparisons_table(comparisons: dict[str, dict]) -> str:
     b in each headline figure with its 95 % interval, or "no measurable difference" where the
     interval includes zero."""
     keys = [k for k in COMPARED_KEYS if any(k in c for c in comparisons.values())]
-    head = "".join(f"<th>{html.escape(COLUMN_LABELS[k])}</th>" for k in keys)
+    head = "".join(f"<th>{html.escape(FIGURE_LABELS[k])}</th>" for k in keys)
     body = []
     for label, comparison in comparisons.items():
         cells = []

@@ -16,6 +16,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
 
+from model.evaluation.metric_set import FIGURE_LABELS
 from pipeline.wod_e2e.camera import project_to_image
 from pipeline.wod_e2e.schema import PANORAMA_CAMERAS, CameraName
 
@@ -26,7 +27,7 @@ LOG_COLOR = "black"
 # the score is in the legend.
 RATER_COLORS = ("#e66100", "#5d3a9b", "#1a9850")
 LOSS_KEYS = ("loss", "regression", "classification")  # as model.train logs them
-HEADLINE_CHART_KEYS = {"ade_5s_top1": "ADE@5s top-1 (m)", "rfs": "RFS, cluster mean (0-10)"}
+HEADLINE_CHART_KEYS = {key: FIGURE_LABELS[key] for key in ("ade_5s_top1", "rfs")}
 RFS_COLOR_RANGE = (4.0, 10.0)  # 4.0 is the floor outside every trust region
 HEATMAP_CMAP = "viridis"
 DPI = 90
@@ -108,7 +109,8 @@ def training_curves(rows: list[dict]) -> bytes:
             loss_axis.plot(steps, values, label=key)
     loss_axis.set(xlabel="step", ylabel="training loss", yscale="log")
     for key in sorted({k for r in rows for k in r if k.startswith("holdout_ade")}):
-        ade_axis.plot(*_series(rows, key), marker=".", label=key.removeprefix("holdout_"))
+        figure_key = key.removeprefix("holdout_")
+        ade_axis.plot(*_series(rows, key), marker=".", label=FIGURE_LABELS.get(figure_key, figure_key))
     ade_axis.set(xlabel="step", ylabel="holdout ADE (m)")
     for axis in (loss_axis, ade_axis):
         axis.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))

@@ -106,3 +106,4 @@ def test_a_camera_never_shows_what_is_behind_it(yaw, monkeypatch):
     cameras = {CameraName.FRONT_LEFT: camera, CameraName.FRONT: camera, CameraName.FRONT_RIGHT: camera}
     plots.front_cameras({c: black for c in cameras}, cameras, behind[None], None)
     assert all(len(_lines(figures[0], k)["top-1"]) == 0 for k in range(3))
+

@@ -18,6 +18,7 @@ from model import score, submission
 from model.evaluation.select import select_modes
 from model.predict import checkpoint_path, load_run
 from model.report import html as report_html
+from model.report import plots
 from model.submission import SubmissionInfo, format_parameter_count, read_submission, write_submission
 from model.train import TrainConfig, train, train_seeds
 from pipeline.wod_e2e.errors import BadInput, UsageError
@@ -117,7 +118,7 @@ def test_report_is_self_contained_with_tables_and_figures(scored, run_dir):
     assert "model, trained and evaluated with images" in page and "the same checkpoint, trained with images, " \
         "evaluated blank" in page
     headers = re.findall(r"<th>([^<]+)</th>", page)
-    assert "ADE@5s top-1 (m)" in headers and report_html.COLUMN_LABELS["rfs"] in headers
+    assert "ADE@5s top-1 (m)" in headers and report_html.FIGURE_LABELS["rfs"] in headers
     low, high = scored["intervals"]["ade_5s_top1"]
     assert f'{scored["ade_5s_top1"]:.3f}<span class="interval">{low:.3f}&ndash;{high:.3f}</span>' in page
     figures = re.findall(r'<img alt="([^"]+)" src="data:image/png;base64,', page)
@@ -299,3 +300,14 @@ def test_a_grid_run_is_scored_and_submitted_from_its_tokens(synthetic_cache, tmp
     predicted, probabilities = load_run(out).predict(test)
     rows = [list(test.frame_names).index(name) for name in names]
     np.testing.assert_allclose(submitted, _top1(predicted, probabilities)[rows], atol=1e-3)
+
+
+def test_training_curves_are_labelled_in_words_with_units(monkeypatch):
+    figures = []
+    monkeypatch.setattr(plots, "_png", lambda figure: figures.append(figure) or b"")
+    rows = [{"step": 10, "loss": 2.0, "regression": 1.0, "classification": 1.0},
+            {"step": 20, "holdout_ade_5s_top1": 1.5, "holdout_ade_3s_top5": 0.5}]
+    plots.training_curves(rows)
+    (figure,) = figures
+    labels = [text.get_text() for axis in figure.axes for text in axis.get_legend().get_texts()]
+    assert labels == ["loss", "regression", "classification", "ADE@3s best of top-5 (m)", "ADE@5s top-1 (m)"]
