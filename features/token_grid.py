@@ -6,7 +6,7 @@ The panorama is FRONT_LEFT | FRONT | FRONT_RIGHT side by side, each camera a thi
 camera its own columns: a token never mixes two cameras. The grid is written COLUMNSxROWS over the
 whole panorama ("6x2": each camera 2 columns by 2 rows); tokens are in row-major order.
 
-Without imports, so that parsing options stays quick; features.encoders pools the tokens.
+Without torch, so that parsing options stays quick; features.encoders pools the tokens.
 """
 
 from __future__ import annotations

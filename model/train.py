@@ -67,7 +67,7 @@ BEST_METRIC = "holdout_ade_5s_top1"  # the best checkpoint is the one lowest in 
 DEFAULT_EVAL_BUDGET = 0.05  # evaluation and checkpoints: at most this fraction of the wall time
 # May change between a run and its resumption: the paths are where the cache and the run are now
 # (the data is compared by its fingerprint instead).
-RESUME_FREE_FIELDS = ("resume", "device", "compile", "cache", "out")
+RESUME_FREE_FIELDS = ("resume", "device", "compile", "cache", "out", "token_placement")
 DATA_FINGERPRINT = "data"  # the saved train config's key for `_data_fingerprint`
 MODEL_WIDTH_FIELDS = ("d_model", "n_heads", "n_layers", "d_feedforward", "d_intent", "d_decoder", "decoder_heads")
 MODEL_SIZE_FIELDS = (*MODEL_WIDTH_FIELDS, "dropout")
