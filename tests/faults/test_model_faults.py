@@ -319,3 +319,20 @@ def test_scores_into_a_read_only_folder_are_one_line(synthetic_cache, tmp_path, 
     read_only(out)
     status, errors = _main(capsys, "score", "--cache", synthetic_cache, "--submission", path, "--out", out)
     assert (status, errors) == (1, [f"mtrvp score: error: {out / score.METRICS_FILE}: read-only file system"])
+
+
+def test_submit_into_a_read_only_folder_is_one_line_and_loses_nothing(synthetic_cache, tmp_path, read_only, capsys):
+    run = tmp_path / "run"
+    assert _main(capsys, *_train_args(synthetic_cache, run, "--steps", "10", "--eval-every", "10")) == (0, [])
+    out = tmp_path / "submissions"
+    out.mkdir()
+    earlier = out / "earlier.tar.gz"
+    earlier.write_bytes(b"an earlier submission")
+    run_files = {path: path.read_bytes() for path in run.rglob("*") if path.is_file()}
+    read_only(out)
+    target = out / "m.tar.gz"
+    status, errors = _main(capsys, "submit", "--cache", synthetic_cache, "--run", run, "--out", target,
+                           "--method-name", "m", "--account", "a@b.c", "--device", "cpu")
+    assert (status, errors) == (1, [f"mtrvp submit: error: {target}: read-only file system"])
+    assert list(out.iterdir()) == [earlier] and earlier.read_bytes() == b"an earlier submission"
+    assert {path: path.read_bytes() for path in run.rglob("*") if path.is_file()} == run_files
