@@ -21,6 +21,7 @@ import pytest
 from features import manifest
 from features.kinematics import read_kinematics
 from features.store import TMP_DIR, TOKENS_GROUP, read_embeddings, shard_groups
+from pipeline.stages.lock import LOCK_FILE
 from pipeline.stages.preprocess import PreprocessConfig, preprocess
 from pipeline.wod_e2e.shards import find_shards
 
@@ -29,10 +30,10 @@ PROCESS_WAIT_S = 60  # how long a test waits for processes to appear or to go; n
 
 
 def _children(pid: int) -> list[int]:
-    """The direct children of `pid` (Linux /proc)."""
+    """The direct children of `pid`, started by any of its threads (Linux /proc)."""
     try:
-        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
-    except FileNotFoundError:
+        return [int(p) for task in Path(f"/proc/{pid}/task").iterdir() for p in (task / "children").read_text().split()]
+    except FileNotFoundError:  # it exited, or one of its threads did while being read
         return []
 
 
@@ -52,15 +53,17 @@ def _wait_for(condition, what: str) -> None:
         time.sleep(0.05)
 
 
-def _synth_with_workers(out: Path) -> subprocess.Popen:
-    """`cli.py synth` with two workers, in its own session (as a terminal's foreground job is)."""
-    command = [sys.executable, str(ROOT / "cli.py"), "synth", "--out", str(out), "--quiet", "--workers", "2",
-               "--training-sequences", "40", "--val-sequences", "2", "--test-sequences", "2",
-               "--image-scale", "0.15"]
+def _foreground(arguments: list[str]) -> subprocess.Popen:
+    """`cli.py ARGUMENTS` in its own session (as a terminal's foreground job is)."""
     # SIGINT restored: a shell's background job (and so this test under some runners) ignores it.
-    return subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True,
+    return subprocess.Popen([sys.executable, str(ROOT / "cli.py"), *arguments], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+
+
+def _synth_with_workers(out: Path) -> subprocess.Popen:
+    return _foreground(["synth", "--out", str(out), "--quiet", "--workers", "2", "--training-sequences", "40",
+                        "--val-sequences", "2", "--test-sequences", "2", "--image-scale", "0.15"])
 
 
 def test_workers_die_with_their_parent_on_kill_9(tmp_path):
@@ -137,9 +140,9 @@ KILLED_ENCODERS = ("thumbnail", "vit")  # one computed in the workers, one in th
 OUTPUTS_PER_SHARD = 1 + 2 * len(KILLED_ENCODERS)  # kinematics; embeddings and tokens per encoder
 
 
-def _preprocess_options(data: Path, cache: Path) -> list[str]:
+def _preprocess_options(data: Path, cache: Path, splits: tuple[str, ...] = (KILLED_SPLIT,)) -> list[str]:
     return ["preprocess", "--data", str(data), "--cache", str(cache), "--encoders", *KILLED_ENCODERS,
-            "--vit", "tiny", "--splits", KILLED_SPLIT, "--workers", "2", "--quiet"]
+            "--vit", "tiny", "--splits", *splits, "--workers", "2", "--quiet"]
 
 
 @pytest.mark.parametrize("point, at, entries_left, temporaries_left", [
@@ -188,3 +191,24 @@ def test_preprocess_killed_at_any_point_resumes_to_the_uninterrupted_cache(synth
     again = preprocess(PreprocessConfig(data=synthetic_data, cache=cache, splits=(KILLED_SPLIT,),
                                         encoders=KILLED_ENCODERS, vit="tiny", workers=0), progress=False)
     assert again["outputs_written"] == 0  # the manifest says complete
+
+
+def test_ctrl_c_of_preprocess_keeps_the_finished_outputs_and_a_rerun_does_the_rest(synthetic_data, tmp_path):
+    cache = tmp_path / "cache"
+    splits = ("val", "test")  # three shards: after the first, a second or more of the tiny ViT's work is left
+    process = _foreground(_preprocess_options(synthetic_data, cache, splits))
+    # Once the first shard's outputs are recorded, the workers are busy with the next ones.
+    _wait_for(lambda: manifest.entries(cache) or process.poll() is not None, "the first manifest entry")
+    workers = _children(process.pid)
+    os.killpg(process.pid, signal.SIGINT)
+    _, stderr = process.communicate(timeout=PROCESS_WAIT_S)
+    assert (process.returncode, stderr.splitlines()) == (
+        130, ["mtrvp preprocess: interrupted; finished outputs are kept, rerun to continue"])
+    _wait_for(lambda: not any(_alive(pid) for pid in workers), f"workers {workers} to exit")
+    finished = manifest.entries(cache)
+    assert finished and all((cache / entry["output"]).exists() for entry in finished)
+    assert not list(cache.rglob("*.tmp-*")) and (cache / LOCK_FILE).read_text() == ""
+    resumed = preprocess(PreprocessConfig(data=synthetic_data, cache=cache, splits=splits, encoders=KILLED_ENCODERS,
+                                          vit="tiny", workers=0), progress=False)
+    total = OUTPUTS_PER_SHARD * len(find_shards(synthetic_data, splits))
+    assert (resumed["outputs_written"], resumed["outputs_up_to_date"]) == (total - len(finished), len(finished))
