@@ -277,10 +277,11 @@ def paper_table(results: dict) -> dict[str, dict]:
 
 
 def _vision_table(vision: list[dict]) -> str:
-    head = ("<tr><th>run, trained with images</th><th>ADE@5s top-1 (m)</th><th>trained and evaluated blank (m)"
+    labels = {run.name: _row_label(run) for run in DEMO_RUNS}
+    head = ("<tr><th>trained with images</th><th>ADE@5s top-1 (m)</th><th>trained and evaluated blank (m)"
             f"</th><th>change</th><th>&ge; {100 * VISION_MARGIN:.0f} % lower, interval above zero</th></tr>")
     body = "".join(
-        f"<tr><td>{check['run']}</td><td>{check['ade_5s_top1']:.3f}</td><td>{check['blank_ade_5s_top1']:.3f}</td>"
+        f"<tr><td>{escape(labels[check['run']])}</td><td>{check['ade_5s_top1']:.3f}</td><td>{check['blank_ade_5s_top1']:.3f}</td>"
         f"<td>{check['difference']}</td><td>{check['verdict']}</td></tr>" for check in vision)
     return f"<table>{head}{body}</table>"
 

@@ -47,6 +47,12 @@ def test_every_run_is_scored_and_reported(finished):
                  "MTR-VP, thumbnail feature, trained and evaluated blank (3 seeds)"):
         assert twin in page and twin in rows
     assert html.escape(demo.VISION_CLAIM) in page
+    # The images-against-blank table names each run as the results table does.
+    vision_rows = re.findall(r"<tr><td>([^<]*)</td><td>[0-9.]+</td><td>[0-9.]+</td>", page)
+    runs = {run.name: run for run in demo.DEMO_RUNS}
+    labels = [runs[name].label + (f" ({len(runs[name].seeds)} seeds)" if runs[name].seeds else "")
+              for name, _, _ in demo.VISION_PAIRS]
+    assert vision_rows == [html.escape(label) for label in labels]
     assert (out / "submission.tar.gz").is_file() and summary["submission"]["missing"] == []
 
 
