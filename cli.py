@@ -195,25 +195,26 @@ def os_error_line(error: OSError) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    command = next((a for a in argv if not a.startswith("-")), None)
-    args = build_parser(command).parse_args(argv)
-    spec = COMMANDS[args.command]
+    command = next((a for a in argv if not a.startswith("-")), None)  # args.command once parsed
     try:
+        # Parsing imports the command's modules, which takes seconds: a Ctrl-C meanwhile is one line too.
+        args = build_parser(command).parse_args(argv)
+        spec = COMMANDS[args.command]
         spec.run(*(config_from_args(cls, args) for cls in spec.configs()), progress=not args.quiet)
     except UsageError as error:
-        print(f"mtrvp {args.command}: error: {error}", file=sys.stderr)
+        print(f"mtrvp {command}: error: {error}", file=sys.stderr)
         return 2
     except BadInput as error:
-        print(f"mtrvp {args.command}: bad input: {error}", file=sys.stderr)
+        print(f"mtrvp {command}: bad input: {error}", file=sys.stderr)
         return 1
     except BrokenPipeError:  # the reader went away (`mtrvp inspect ... | head`): not an error of ours
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     except OSError as error:  # the disk, not the data: full, read-only, a file where a folder belongs
-        print(f"mtrvp {args.command}: error: {os_error_line(error)}", file=sys.stderr)
+        print(f"mtrvp {command}: error: {os_error_line(error)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print(f"mtrvp {args.command}: interrupted; finished outputs are kept, rerun to continue", file=sys.stderr)
+        print(f"mtrvp {command}: interrupted; finished outputs are kept, rerun to continue", file=sys.stderr)
         return 130
     return 0
 

@@ -13,11 +13,13 @@ import signal
 import subprocess
 import sys
 import time
+import types
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+import cli
 from features import manifest
 from features.kinematics import read_kinematics
 from features.store import TMP_DIR, TOKENS_GROUP, read_embeddings, shard_groups
@@ -84,6 +86,20 @@ def test_ctrl_c_prints_one_line_and_no_worker_traceback(tmp_path):
     _, stderr = process.communicate(timeout=PROCESS_WAIT_S)
     assert process.returncode == 130, stderr
     assert stderr.splitlines() == ["mtrvp synth: interrupted; finished outputs are kept, rerun to continue"]
+
+
+def test_ctrl_c_while_the_command_loads_is_one_line(monkeypatch, capsys):
+    def interrupted(name):  # Ctrl-C while the command's config module is imported, as a real one lands
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "importlib", types.SimpleNamespace(import_module=interrupted))
+    try:
+        status = cli.main(["preprocess", "--data", "DATA", "--cache", "CACHE"])
+    except KeyboardInterrupt:  # caught here: escaping, it would stop the whole test session
+        pytest.fail("the Ctrl-C escaped cli.main: a traceback")
+    assert status == 130
+    assert capsys.readouterr().err.splitlines() == [
+        "mtrvp preprocess: interrupted; finished outputs are kept, rerun to continue"]
 
 
 # `cli.py preprocess` that SIGKILLs itself, workers and all, the Nth time the run reaches POINT:
