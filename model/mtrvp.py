@@ -23,7 +23,10 @@ The intent is embedded by `nn.Embedding`, a learned vector per value (`intent="e
 the paper does by a linear layer on the integer itself (`intent="linear"`), which makes it an
 ordinal code: GO_LEFT's query lies between GO_STRAIGHT's and GO_RIGHT's. The decoder is one cross-attention block
 whose single query is the (projected) intent and whose keys and values are the scene context; its
-output feeds two linear heads, K x 20 waypoints and K logits.
+output feeds two linear heads, K x 20 waypoints and K logits (`decoder="intent"`, the paper's). With
+`decoder="modes"` (MTR-style) the block has K queries instead, each a learned mode query plus the
+projected intent: each attends to the scene context on its own (the queries do not see each other),
+and the same two heads turn each one's output into that mode's 20 waypoints and its logit.
 
 Inputs are raw cache values: past states in metres, float16 embeddings. The training part's
 `Normalization` is applied here on the device and the waypoint head predicts normalised waypoints
@@ -46,6 +49,7 @@ from pipeline.wod_e2e.schema import FUTURE_STEPS, PAST_COLUMNS, PAST_STEPS, Inte
 VARIANTS = ("mtrvp", "fusion", "clip_dino")
 IMAGE_TOKENS = ("embedding", "grid")  # one cached embedding per encoder, or its grid of image tokens
 INTENT_ENCODINGS = ("embedding", "linear")  # how the intent becomes the decoder's query (module doc)
+DECODERS = ("intent", "modes")  # the decoder's queries: the intent alone, or K mode queries (module doc)
 QUERY_ENCODERS = ("clip", "dino")  # the embeddings clip_dino's decoder query reads, in that order
 DECODER_MLP_RATIO = 4  # hidden width of the decoder block's MLP, as in a standard transformer block
 
@@ -69,6 +73,7 @@ class ModelConfig:
     decoder_heads: int = 8
     modes: int = 20  # K trajectories with probabilities; 1 is the single-trajectory ablation
     intent: str = "embedding"  # embedding | linear (the paper's), see the module docstring
+    decoder: str = "intent"  # intent (the paper's) | modes, see the module docstring
     # Dropout in every attention and MLP. The paper does not give one; 0.1 is the transformer
     # default and matters on the demo's ~1.5 k frames, where the model would otherwise memorise.
     dropout: float = 0.1
@@ -197,6 +202,8 @@ class MTRVP(nn.Module):
             raise ValueError(f"ModelConfig.token_layouts lacks {missing}")
         d, dims = config.d_model, config.embedding_dims
         grid = config.image_tokens == "grid"
+        if config.decoder not in DECODERS:
+            raise ValueError(f"unknown decoder {config.decoder!r}; expected one of {DECODERS}")
         self.normalization = InputNormalization(normalization, config.encoders, config.token_encoders)
 
         # State encoder: each past step -> a token, plus a learned embedding of its position.
@@ -236,8 +243,10 @@ class MTRVP(nn.Module):
             self.query_mlp = nn.Sequential(nn.Linear(query_in, config.d_decoder), nn.GELU(),
                                            nn.Linear(config.d_decoder, config.d_intent))
 
-        # Decoder: one cross-attention block, then the heads.
+        # Decoder: one cross-attention block, then the heads: from its one query all K modes, or
+        # from each of the K mode queries its own mode.
         e = config.d_decoder
+        per_query = 1 if config.decoder == "modes" else config.modes  # modes each query's output makes
         self.query_in = nn.Linear(config.d_intent, e)
         self.context_in = nn.Linear(d, e)
         self.query_norm, self.context_norm = nn.LayerNorm(e), nn.LayerNorm(e)
@@ -247,10 +256,15 @@ class MTRVP(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(e, DECODER_MLP_RATIO * e), nn.GELU(),
                                  nn.Linear(DECODER_MLP_RATIO * e, e), nn.Dropout(config.dropout))
         self.head_norm = nn.LayerNorm(e)
-        self.trajectory_head = nn.Linear(e, config.modes * FUTURE_STEPS * 2)
+        self.trajectory_head = nn.Linear(e, per_query * FUTURE_STEPS * 2)
         # With one mode there is nothing to rank: no logit head, whose weights no loss would reach
         # (DDP refuses parameters that get no gradient).
-        self.logit_head = nn.Linear(e, config.modes) if config.modes > 1 else None
+        self.logit_head = nn.Linear(e, per_query) if config.modes > 1 else None
+        if config.decoder == "modes":
+            # N(0, 1) as nn.Embedding's (and DETR's object queries): the modes start apart, at the
+            # scale of the projected intent they are added to. Created last, so that every other
+            # parameter is initialised as in the intent decoder.
+            self.mode_queries = nn.Parameter(torch.randn(config.modes, e))  # [K, e]
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
@@ -305,18 +319,23 @@ class MTRVP(nn.Module):
             query = self.query_mlp(torch.cat(
                 [query, *(norm.embedding(name, embeddings[name]) for name in QUERY_ENCODERS)], dim=1))
         query = self.query_in(query)[:, None]  # [B, 1, e]
+        if config.decoder == "modes":
+            query = query + self.mode_queries  # [B, K, e]
         context = self.context_norm(self.context_in(context))  # [B, 1 + P or P, e]
+        # Q = 1 or K queries, each attending to the context alone; the MLP acts on each by itself
         attended, _ = self.cross_attention(self.query_norm(query), context, context, need_weights=False)
-        x = query + attended  # [B, 1, e]
-        x = x + self.mlp(self.mlp_norm(x))  # [B, 1, e]
-        x = self.head_norm(x[:, 0])  # [B, e]
+        x = query + attended  # [B, Q, e]
+        x = x + self.mlp(self.mlp_norm(x))  # [B, Q, e]
+        x = self.head_norm(x if config.decoder == "modes" else x[:, 0])  # [B, K, e] or [B, e]
 
         # The heads and the way back to metres run in float32 even under autocast: a bf16 waypoint
         # 50 m out is only good to 0.25 m, coarser than the differences the metrics score.
         with torch.autocast(x.device.type, enabled=False):
             x = x.float()
-            trajectories = self.trajectory_head(x).view(batch, config.modes, FUTURE_STEPS, 2)  # [B, K, T, 2]
-            logits = self.logit_head(x) if self.logit_head is not None else x.new_zeros(batch, 1)  # [B, K]
+            # [B, K * T * 2] from the one query or [B, K, T * 2] from the K: either way [B, K, T, 2]
+            trajectories = self.trajectory_head(x).view(batch, config.modes, FUTURE_STEPS, 2)
+            logits = (self.logit_head(x).view(batch, config.modes) if self.logit_head is not None
+                      else x.new_zeros(batch, 1))  # [B, K]
             return norm.future(trajectories), logits  # metres
 
 

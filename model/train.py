@@ -46,8 +46,8 @@ from features.device import autocast_dtype, rank_device
 from features.device import processes as torchrun_place
 from features.encoder_names import ENCODERS
 from model.evaluation.metrics import ade_against_log
-from model.mtrvp import (IMAGE_TOKENS, INTENT_ENCODINGS, MTRVP, SIZES, VARIANTS, ModelConfig, Normalization,
-                         winner_takes_all_loss)
+from model.mtrvp import (DECODERS, IMAGE_TOKENS, INTENT_ENCODINGS, MTRVP, SIZES, VARIANTS, ModelConfig,
+                         Normalization, winner_takes_all_loss)
 from model.predict import SEED_DIR, checkpoint_path, predict_rows
 from pipeline.wod_e2e.atomic import atomic_file, naming, remove_stale, temporary_path, write_json
 from pipeline.wod_e2e.errors import UsageError
@@ -92,6 +92,10 @@ class TrainConfig:
     intent: str = option("embedding", "how the intent enters the decoder query: embedding (a learned vector "
                                       "per value) or linear (the paper's: a linear layer on the integer)",
                          choices=INTENT_ENCODINGS)
+    decoder: str = option("intent", "the decoder's queries: intent (the paper's: one intent query, whose output "
+                                    "the heads turn into all K modes) or modes (K learned mode queries, each plus "
+                                    "the intent, each attending to the scene and giving one mode and its logit)",
+                          choices=DECODERS)
     blank_images: bool = option(False, "replace every embedding by the encoder's all-black-panorama "
                                         "embedding, in training and evaluation")
     size: str = option("paper", "network size preset: paper (d_model 768, 4 layers) or compact "
@@ -177,7 +181,7 @@ def model_config(config: TrainConfig, data: SplitData | None = None) -> ModelCon
         raise UsageError(f"--variant must be one of {list(VARIANTS)}, got {config.variant!r}")
     overrides = {name: getattr(config, name) for name in MODEL_SIZE_FIELDS if getattr(config, name) is not None}
     result = ModelConfig(variant=config.variant, image_encoder=config.image_encoder, modes=config.modes,
-                         intent=config.intent, image_tokens=config.image_tokens, **{**SIZES[config.size], **overrides})
+                         intent=config.intent, image_tokens=config.image_tokens, decoder=config.decoder, **{**SIZES[config.size], **overrides})
     if data is not None:
         result.embedding_dims = {name: int(data.embeddings[name].shape[1]) for name in result.encoders}
         result.token_layouts = {name: data.tokens[name].layout for name in result.token_encoders}
