@@ -166,6 +166,21 @@ def test_every_variant_trains_and_predicts_on_the_preprocessed_synthetic_cache(s
     assert run.encoder_metadata.keys() == set(run.encoders) and not run.uses_public_model_pretraining
 
 
+@pytest.mark.parametrize("modes", [1, 20])
+def test_the_mode_decoder_is_recorded_and_the_run_predicts_with_it(cache, tmp_path, modes):
+    assert model_config(TrainConfig(cache="", out="", decoder="modes")).decoder == "modes"
+    with one_thread():
+        summary = train(config(cache, tmp_path / "modes", decoder="modes", modes=modes, steps=20))
+    assert np.isfinite(summary["best"]["holdout_ade_5s_top1"])
+    saved = json.loads((tmp_path / "modes" / "config.json").read_text())
+    assert saved["train"]["decoder"] == saved["model"]["decoder"] == "modes"
+    run = load_run(tmp_path / "modes", "last")  # score, predict and submit load it so
+    assert run.model_config.decoder == "modes" and run.model.mode_queries.shape == (modes, 32)
+    trajectories, probabilities = run.predict(load_split(cache, "training", run.encoders))
+    assert trajectories.shape[1:] == (modes, 20, 2) and np.isfinite(trajectories).all()
+    np.testing.assert_allclose(probabilities.sum(1), 1.0, rtol=1e-5)
+
+
 def test_blank_images_replace_the_embeddings_in_training_and_prediction(cache, tmp_path):
     train(config(cache, tmp_path / "blank", blank_images=True, steps=20))
     run = load_run(tmp_path / "blank", "last")
