@@ -48,10 +48,13 @@ def table(results: dict) -> list[tuple[str, str, str, str, bool | None]]:
                                                          "metrics"))
     rates = pre["records_per_s"]
     bare = rates[preprocess.BARE]
-    demo, full = syn["demo"], syn["full_size"]
+    demo, full, cameras = syn["demo"], syn["full_size"], syn["front_cameras"]
     rows = [
         (f"synth: demo dataset ({sum(demo['frames'].values())} frames, scale {syn['config']['image_scale']})",
          f"{demo['seconds']:.0f} s", f"{sum(demo['mb'].values()):.0f} MB", "about 2 minutes on 2 cores", None),
+        ("synth: the three front cameras against all eight (1 core, paired)", f"{cameras['speedup']:.2f}x",
+         f"{cameras['eight_s_per_sequence']:.3f} against {cameras['front_s_per_sequence']:.3f} CPU s a demo sequence",
+         "faster: the demo renders only these", cameras["speedup"] > 1),
         ("synth: full-size frame", f"{full['frame_mb']:.2f} MB, {full['seconds_per_frame']:.2f} s",
          f"real frame {synth.REAL_FRAME_MB} MB", "realistic size: within 10 %",
          abs(full["frame_mb"] / synth.REAL_FRAME_MB - 1) <= 0.1),

@@ -1,7 +1,8 @@
 """What the synthetic WOD-E2E costs and holds: the demo dataset's generation time and bytes per
-split, a full-size (scale 1.0) frame's bytes and time, and the ridge check that its images carry
-what the past states do not (bench.vision_probe) on the demo's training split, and what rendering
-only the three front cameras (`synth --cameras`, as the demo does) saves: a paired ratio on one core.
+split (its three front cameras), a full-size (scale 1.0) frame's bytes and time (eight cameras), the
+ridge check that its images carry what the past states do not (bench.vision_probe) on the demo's
+training split, and what rendering only the three front cameras (`synth --cameras`, as the demo
+does) saves: a paired ratio on one core.
 
     python -m bench.synth [--quick] [--keep DIR]
 
@@ -20,6 +21,7 @@ from pathlib import Path
 
 from bench import vision_probe as synth_probe
 from bench.timing import interleaved, one_core, paired_ratio
+from model.demo import DEMO_SYNTH
 from pipeline.synth import release
 from pipeline.wod_e2e.schema import CAMERA_SIZES, PANORAMA_CAMERAS, CameraName
 
@@ -80,7 +82,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--quick", action="store_true", help="a quarter of the demo dataset")
     parser.add_argument("--keep", type=Path, help="generate into this (empty) directory and keep it")
     args = parser.parse_args(argv)
-    config = release.SynthConfig()
+    config = DEMO_SYNTH  # the demo's dataset: the three front cameras rendered
     if args.quick:
         config = dataclasses.replace(config, training_sequences=config.training_sequences // 4,
                                      val_sequences=config.val_sequences // 4, test_sequences=config.test_sequences // 4)

@@ -7,6 +7,7 @@ PANORAMA = {"front_panorama_ms": 11.0, "naive_ms": 28.0, "entropy_floor_ms": 9.0
 RESULTS = {
     "synth": {"config": {"image_scale": 0.25}, "demo": {"frames": {"training": 9}, "seconds": 60.0, "mb": {"training": 1.0}},
               "full_size": {"frame_mb": 2.3, "seconds_per_frame": 0.2},
+              "front_cameras": {"speedup": 1.5, "eight_s_per_sequence": 0.2, "front_s_per_sequence": 0.13},
               "vision": {"ade_5s_states": 2.9, "ade_5s_with_images": 2.3, "gain": 0.2}},
     "preprocess": {"records_per_s": {preprocess.OURS: 2000.0, preprocess.BARE: 1000.0}, "record_mb": 2.1,
                    "ours_over_bare": 2.0, "stage2_frames_per_s": 1900.0, "stage2_over_bare": 1.9,
