@@ -27,6 +27,8 @@ output feeds two linear heads, K x 20 waypoints and K logits (`decoder="intent"`
 `decoder="modes"` (MTR-style) the block has K queries instead, each a learned mode query plus the
 projected intent: each attends to the scene context on its own (the queries do not see each other),
 and the same two heads turn each one's output into that mode's 20 waypoints and its logit.
+`context_attention` gives the same prediction with where the decoder's (top-1) query looks: its
+attention weights over the context, which only that path asks MultiheadAttention for.
 
 Inputs are raw cache values: past states in metres, float16 embeddings. The training part's
 `Normalization` is applied here on the device and the waypoint head predicts normalised waypoints
@@ -185,6 +187,36 @@ class TokenInput(nn.Module):
         return x
 
 
+@dataclasses.dataclass
+class ContextAttention:
+    """Where the decoder's query looks (`MTRVP.context_attention`), B frames.
+
+    The scene context is the image tokens, then the 16 state tokens (`mtrvp`, `clip_dino`), or the
+    16 fused state tokens (`fusion`, whose image reaches the decoder only through them).
+    """
+
+    trajectories: torch.Tensor  # [B, K, T, 2] metres, as `forward` gives them
+    logits: torch.Tensor  # [B, K]
+    context: torch.Tensor  # [B, L] the (top-1) query's cross-attention over the context, mean over heads; sums to 1
+    image_tokens: int  # the context's first `image_tokens` positions are image tokens (0 for fusion)
+    fusion: torch.Tensor | None  # [B, P, T] fusion: each state token's attention over the image tokens
+
+    @property
+    def image_share(self) -> torch.Tensor | None:
+        """[B] the share of the decoder's attention on image tokens (the rest is on state tokens);
+        None for fusion, whose context holds none."""
+        return None if self.fusion is not None else self.context[:, :self.image_tokens].sum(-1)
+
+    @property
+    def image(self) -> torch.Tensor:
+        """[B, T] the attention each image token gets: the decoder's on it, or for fusion the fusion
+        weights of the state tokens, each weighted by the decoder's attention to it (over the image
+        tokens, this sums to 1)."""
+        if self.fusion is not None:
+            return (self.context[:, :, None] * self.fusion).sum(1)
+        return self.context[:, :self.image_tokens]
+
+
 class MTRVP(nn.Module):
 
     def __init__(self, config: ModelConfig, normalization: Normalization):
@@ -291,13 +323,43 @@ class MTRVP(nn.Module):
 
         Returns (trajectories [B, K, T, 2] metres in the t=0 ego frame, logits [B, K]).
         """
+        trajectories, logits, _ = self._predict(past, intent, embeddings, tokens, need_weights=False)
+        return trajectories, logits
+
+    def context_attention(self, past: torch.Tensor, intent: torch.Tensor, embeddings: dict[str, torch.Tensor],
+                          tokens: dict[str, torch.Tensor] | None = None,
+                          modes: torch.Tensor | None = None) -> ContextAttention:
+        """Where the decoder looks: `forward`'s prediction and its attention weights, for the query
+        of the top-1 mode with `decoder="modes"` (`modes` [B], else the most probable one).
+
+        In eval mode only: in training, dropout drops weights and the rest no longer sum to 1.
+        """
+        if self.training:
+            raise RuntimeError("context_attention reads the attention in eval mode (call .eval()): "
+                               "dropout would drop some of its weights")
+        trajectories, logits, (decoder, fusion) = self._predict(past, intent, embeddings, tokens, need_weights=True)
+        if self.config.decoder == "modes":
+            top1 = logits.argmax(dim=1) if modes is None else modes.to(logits.device)  # [B]
+            decoder = decoder[torch.arange(len(top1), device=top1.device), top1]  # [B, L]
+        else:
+            decoder = decoder[:, 0]  # [B, L]: the one query
+        image_tokens = 0 if self.config.variant == "fusion" else decoder.shape[1] - PAST_STEPS
+        return ContextAttention(trajectories, logits, decoder, image_tokens, fusion)
+
+    def _predict(self, past: torch.Tensor, intent: torch.Tensor, embeddings: dict[str, torch.Tensor],
+                 tokens: dict[str, torch.Tensor] | None,
+                 need_weights: bool) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor | None, torch.Tensor | None]]:
+        """`forward`, and where asked the attention weights averaged over heads: the decoder's
+        [B, Q, L] over the context and Vision Fusion's [B, P, T] (None elsewhere). Without them the
+        attention keeps its fast kernels."""
         config, norm = self.config, self.normalization
         batch = past.shape[0]
 
         states = self.state_in(norm.past(past)) + self.state_position  # [B, P, d]
         image = self.image(embeddings, tokens)  # [B, 1 or T, d]
+        fusion_weights = None
         if config.variant == "fusion":
-            context, _ = self.fusion_attention(self.state_encoder(states), image)  # [B, P, d]
+            context, fusion_weights = self.fusion_attention(self.state_encoder(states), image, need_weights)  # [B, P, d]
         elif config.image_tokens == "grid":
             # encoded together: a token's content meets its place and the states before the decoder
             context = self.state_encoder(torch.cat([image, states], dim=1))  # [B, T + P, d]
@@ -323,7 +385,8 @@ class MTRVP(nn.Module):
             query = query + self.mode_queries  # [B, K, e]
         context = self.context_norm(self.context_in(context))  # [B, 1 + P or P, e]
         # Q = 1 or K queries, each attending to the context alone; the MLP acts on each by itself
-        attended, _ = self.cross_attention(self.query_norm(query), context, context, need_weights=False)
+        attended, decoder_weights = self.cross_attention(self.query_norm(query), context, context,
+                                                         need_weights=need_weights)  # [B, Q, e], [B, Q, L]
         x = query + attended  # [B, Q, e]
         x = x + self.mlp(self.mlp_norm(x))  # [B, Q, e]
         x = self.head_norm(x if config.decoder == "modes" else x[:, 0])  # [B, K, e] or [B, e]
@@ -336,7 +399,7 @@ class MTRVP(nn.Module):
             trajectories = self.trajectory_head(x).view(batch, config.modes, FUTURE_STEPS, 2)
             logits = (self.logit_head(x).view(batch, config.modes) if self.logit_head is not None
                       else x.new_zeros(batch, 1))  # [B, K]
-            return norm.future(trajectories), logits  # metres
+            return norm.future(trajectories), logits, (decoder_weights, fusion_weights)  # metres
 
 
 def winner_takes_all_loss(trajectories: torch.Tensor, logits: torch.Tensor,

@@ -3,6 +3,7 @@
     run = load_run("runs/mtrvp", checkpoint="best", device="cuda")
     data = load_split(cache, "val", run.encoders, run.token_encoders)
     trajectories, probabilities = run.predict(data)  # [N, K, 20, 2] metres, [N, K]
+    attention = run.attention(data, rows)  # where the decoder looks in a few frames (report)
 
 A run trained with `--blank-images` always predicts from the blank-panorama embeddings, whatever
 the caller asks: its model has never seen anything else.
@@ -19,7 +20,7 @@ import numpy as np
 import torch
 
 from features.dataset import SplitData
-from model.mtrvp import MTRVP, ModelConfig, Normalization
+from model.mtrvp import MTRVP, ContextAttention, ModelConfig, Normalization
 from pipeline.wod_e2e.errors import BadInput, UsageError
 
 CHECKPOINTS_DIR = "checkpoints"
@@ -57,6 +58,21 @@ def predict_rows(model: MTRVP, data: SplitData, rows: torch.Tensor | None = None
         probabilities.append(logits.float().softmax(dim=-1).cpu())
     model.train(was_training)
     return torch.cat(trajectories).numpy(), torch.cat(probabilities).numpy()
+
+
+@torch.no_grad()
+def attention_rows(model: MTRVP, data: SplitData, rows: torch.Tensor,
+                   modes: torch.Tensor | None = None) -> ContextAttention:
+    """`MTRVP.context_attention` of the frames at `rows` [M] in one batch (the report's few frames),
+    on the CPU, in eval mode whatever the model was in; `modes` [M] the top-1 mode of each."""
+    was_training = model.training
+    model.eval()
+    device = next(model.parameters()).device
+    batch = data.batch(rows.to(data.past.device), model.config.encoders, model.config.token_encoders).to(device)
+    attention = model.context_attention(batch.past, batch.intent, batch.embeddings, batch.tokens, modes)
+    model.train(was_training)
+    return dataclasses.replace(attention, **{name: value.float().cpu() for name, value in vars(attention).items()
+                                             if isinstance(value, torch.Tensor)})
 
 
 @dataclasses.dataclass
@@ -97,6 +113,16 @@ class TrainedRun:
     def predict(self, data: SplitData, blank_images: bool = False,
                 batch_size: int = PREDICT_BATCH_SIZE) -> tuple[np.ndarray, np.ndarray]:
         """(trajectories [N, K, 20, 2] float32 metres in the t=0 ego frame, probabilities [N, K])."""
+        return predict_rows(self.model, self._input(data, blank_images), batch_size=batch_size)
+
+    def attention(self, data: SplitData, rows, modes=None, blank_images: bool = False) -> ContextAttention:
+        """Where the decoder looks in the frames at `rows` (`attention_rows`), whose top-1 modes are
+        `modes` [M] (model.evaluation.select) where given, else the most probable."""
+        return attention_rows(self.model, self._input(data, blank_images), torch.as_tensor(rows),
+                              None if modes is None else torch.as_tensor(modes))
+
+    def _input(self, data: SplitData, blank_images: bool) -> SplitData:
+        """`data` checked against what the model was trained on; blank where asked or trained so."""
         for name in self.encoders:
             if name not in data.embeddings:
                 raise UsageError(f"{self.checkpoint} needs '{name}' embeddings: load the split with "
@@ -113,9 +139,7 @@ class TrainedRun:
             if data.tokens[name].layout != layout:
                 raise UsageError(f"the cache's '{name}' tokens (grid {data.tokens[name].layout.get('grid')}) are not "
                                  f"the ones {self.checkpoint} was trained on (grid {layout.get('grid')})")
-        if blank_images or self.blank_images:
-            data = data.with_blank_images()
-        return predict_rows(self.model, data, batch_size=batch_size)
+        return data.with_blank_images() if blank_images or self.blank_images else data
 
 
 def load_run(run_dir: str | os.PathLike, checkpoint: str | os.PathLike = "best",

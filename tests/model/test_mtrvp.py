@@ -348,3 +348,92 @@ def test_one_mode_query(variant):
     assert trajectories.shape == (3, 1, 20, 2) and torch.equal(logits, torch.zeros(3, 1))
     winner_takes_all_loss(trajectories, logits, torch.zeros(3, 20, 2))[0].backward()
     assert all(p.grad is not None for p in model.parameters())
+
+
+# Where the decoder looks (`context_attention`).
+
+def _attention_by_hand(module: torch.nn.MultiheadAttention, query: torch.Tensor, keys: torch.Tensor) -> torch.Tensor:
+    """softmax(q k^T / sqrt(head width)) of the module's own projections, the mean over its heads:
+    [B, Q, e], [B, L, e] -> [B, Q, L]."""
+    e, heads = module.embed_dim, module.num_heads
+    weight, bias = module.in_proj_weight, module.in_proj_bias
+    q = (query @ weight[:e].T + bias[:e]).unflatten(-1, (heads, e // heads)).transpose(1, 2)  # [B, H, Q, e/H]
+    k = (keys @ weight[e:2 * e].T + bias[e:2 * e]).unflatten(-1, (heads, e // heads)).transpose(1, 2)  # [B, H, L, e/H]
+    return (q @ k.transpose(-1, -2) / math.sqrt(e // heads)).softmax(-1).mean(1)
+
+
+def _attention_inputs(module: torch.nn.Module, run) -> list[dict]:
+    """What each call of `module` got during run(): its query and keys, and whether weights were asked for."""
+    calls = []
+    hook = module.register_forward_pre_hook(
+        lambda _, args, kwargs: calls.append({"query": args[0], "keys": args[1],
+                                              "need_weights": kwargs.get("need_weights")}), with_kwargs=True)
+    try:
+        run()
+    finally:
+        hook.remove()
+    return calls
+
+
+@pytest.mark.parametrize("decoder", ["intent", "modes"])
+@pytest.mark.parametrize("image_tokens", ["embedding", "grid"])
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_the_attention_is_the_softmax_of_the_decoders_own_projections_and_sums_to_one(variant, image_tokens,
+                                                                                       decoder):
+    options = {"decoder": decoder, "modes": 4}
+    model = (grid_model(variant, **options) if image_tokens == "grid" else
+             MTRVP(ModelConfig(variant=variant, embedding_dims=DIMS, **TINY, **options), normalization())).eval()
+    past, intent, embeddings = inputs()
+    tokens = grid_tokens() if image_tokens == "grid" else None
+    with torch.no_grad():
+        found = []
+        calls = _attention_inputs(model.cross_attention,
+                                  lambda: found.append(model.context_attention(past, intent, embeddings, tokens)))
+        (attention,) = found
+        by_hand = _attention_by_hand(model.cross_attention, calls[0]["query"], calls[0]["keys"])  # [B, Q, L]
+        top1 = attention.logits.argmax(1) if decoder == "modes" else torch.zeros(3, dtype=torch.long)
+        torch.testing.assert_close(attention.context, by_hand[torch.arange(3), top1])
+        context_length = 16 + (0 if variant == "fusion" else 12 if image_tokens == "grid" else 1)
+        assert attention.context.shape == (3, context_length)
+        torch.testing.assert_close(attention.context.sum(-1), torch.ones(3))
+        image = attention.image
+        assert image.shape == (3, 12 if image_tokens == "grid" else 1)
+        if variant == "fusion":
+            assert attention.image_share is None and attention.image_tokens == 0
+            (fusion,) = _attention_inputs(model.fusion, lambda: model.context_attention(past, intent, embeddings, tokens))
+            torch.testing.assert_close(attention.fusion, _attention_by_hand(model.fusion, fusion["query"], fusion["keys"]))
+            torch.testing.assert_close(image.sum(-1), torch.ones(3))  # through the fused states: all of it
+        else:
+            assert attention.fusion is None
+            torch.testing.assert_close(attention.image_share, by_hand[torch.arange(3), top1, :image.shape[1]].sum(-1))
+            assert ((attention.image_share > 0) & (attention.image_share < 1)).all()
+        # the prediction is forward's
+        trajectories, logits = model(past, intent, embeddings, tokens)
+        torch.testing.assert_close(attention.trajectories, trajectories)
+        torch.testing.assert_close(attention.logits, logits)
+
+
+def test_the_attention_of_a_given_mode_is_that_modes_query():
+    model = grid_model("mtrvp", decoder="modes", modes=4).eval()
+    past, intent, embeddings = inputs()
+    tokens = grid_tokens()
+    chosen = torch.tensor([3, 0, 2])
+    with torch.no_grad():
+        calls = _attention_inputs(model.cross_attention, lambda: model(past, intent, embeddings, tokens))
+        by_hand = _attention_by_hand(model.cross_attention, calls[0]["query"], calls[0]["keys"])  # [B, K, L]
+        attention = model.context_attention(past, intent, embeddings, tokens, modes=chosen)
+    torch.testing.assert_close(attention.context, by_hand[torch.arange(3), chosen])
+    assert not torch.allclose(by_hand[:, 0], by_hand[:, 3])  # the modes look at different places
+
+
+@pytest.mark.parametrize("variant", ["mtrvp", "fusion"])
+def test_the_default_forward_asks_for_no_weights_and_the_attention_only_in_eval_mode(variant):
+    model = grid_model(variant).eval()
+    past, intent, embeddings = inputs()
+    tokens = grid_tokens()
+    for module in (model.cross_attention, getattr(model, "fusion", model.cross_attention)):
+        calls = _attention_inputs(module, lambda: model(past, intent, embeddings, tokens))
+        assert [call["need_weights"] for call in calls] == [False]
+    model.train()
+    with pytest.raises(RuntimeError, match="eval mode"):
+        model.context_attention(past, intent, embeddings, tokens)
