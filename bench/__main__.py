@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from bench import baselines, encoders, gpu, metrics, panorama, preprocess, slim, synth, train
+from bench import baselines, encoders, gpu, metrics, panorama, preprocess, slim, synth, token_cost, train
 from pipeline.wod_e2e.options import add_options, config_from_args, option
 
 
@@ -31,6 +31,7 @@ def run_all(quick: bool) -> dict:
     return {
         "synth": synth.main(["--quick"] if quick else []),
         "preprocess": preprocess.main(["--records", "48" if quick else "120", "--repeats", "3" if quick else "5"]),
+        "token_cost": token_cost.main(["--records", "24" if quick else "48", "--repeats", "2" if quick else "3"]),
         "panorama": panorama.main(["--frames", "3" if quick else "6", "--repeats", "3" if quick else "7"]),
         "encoders": encoders.main([]),
         "train": train.main(["--steps", "50" if quick else "100", "--repeats", "2" if quick else "5",
@@ -77,6 +78,11 @@ def table(results: dict) -> list[tuple[str, str, str, str, bool | None]]:
                      f"naive {p['naive_ms']:.1f} ms (floor {p['entropy_floor_ms']:.1f})", target, meets))
     for name, rate in pre["stage1_frames_per_s"].items():
         rows.append((f"stage 1 {name} (tiny), decode worker + encoder", f"{rate:.1f} frames/s", "", "", None))
+    tok = results["token_cost"]
+    rows.append((f"stage 1 storing {tok['grid']} tokens, {len(tok['encoders'])} tiny encoders (1 core)",
+                 f"{tok['frames_per_s']['tokens']:.1f} frames/s, +{tok['extra_bytes_per_frame']:,.0f} B/frame",
+                 f"without tokens {tok['frames_per_s']['none']:.1f} frames/s",
+                 f"near zero cost, >= {token_cost.TARGET}x: {tok['ratio']:.2f}x", tok["ratio"] >= token_cost.TARGET))
     for name, row in enc["encoders"].items():
         rows.append((f"encoder {name} ({enc['size']}) alone", f"{row['frames_per_s']:.0f} frames/s", "", "", None))
     memory = pre["peak_rss_mb"]
@@ -87,6 +93,12 @@ def table(results: dict) -> list[tuple[str, str, str, str, bool | None]]:
     rows.append((f"training loop ({tr['size']}, batch {tr['batch_size']}, {tr['device']})",
                  f"{tr['loop_samples_per_second']:.0f} samples/s", f"bare step {tr['bare_samples_per_second']:.0f}",
                  f">= 0.9x: {tr['ratio']:.2f}x", tr["ratio"] >= 0.9))
+    if "image_tokens" in tr:
+        it = tr["image_tokens"]
+        figure = f"training step, {it['grid']} grid tokens ({tr['size']}, batch {tr['batch_size']}, 1 core, resident)"
+        rows.append((figure, f"{it['samples_per_second']['grid']:.0f} samples/s",
+                     f"single embedding {it['samples_per_second']['embedding']:.0f}",
+                     f"no target: {it['ratio']:.2f}x (median of paired rounds)", None))
     if "memory" in tr:
         m = tr["memory"]
         rows.append((f"{m['frames']:,} frames in memory, 3 encoders", f"{m['peak_rss'] / 1e9:.2f} GB peak RSS",

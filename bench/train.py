@@ -3,17 +3,25 @@ bare forward + backward + clip + optimiser step on one pre-built batch of the sa
 process, alternated so that both see the same machine load; and the peak memory of loading a
 simulated 400 k-frame cache with three encoders into a SplitData.
 
+And what reading the image as grid tokens costs training: samples/s of the training step (a batch
+gathered, its tokens too, forward, loss, backward, clip, optimiser step) with `--image-tokens grid`
+(6x2 tokens of 768 values, resident on the device) against `embedding`, one thread, timed as
+bench/timing.py says (one pinned core, the two interleaved, CPU time, median of paired ratios).
+
     python -m bench.train [--size compact] [--batch-size 64] [--steps 100] [--repeats 5]
                           [--frames-in-memory 400000] [--device cpu]
 
 The target is loop / bare >= 0.9: batch gathering, the schedule, logging and the progress bar
 together cost under 10 %. `--frames-in-memory 0` skips the memory part (it writes ~2 GB to a
-temporary directory and takes a minute or two).
+temporary directory and takes a minute or two). The grid against the embedding has no target: it
+is what the 12 more tokens cost. It runs with `--device cpu` only (CPU time on one pinned core
+times a CPU).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import statistics
@@ -21,16 +29,19 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from features.dataset import holdout_split, load_split
+from bench.timing import interleaved, one_core, paired_ratio
+from features.dataset import Batch, SplitData, holdout_split, load_split
 from features.device import default_device
 from features.kinematics import kinematics_table, write_kinematics
-from features.store import write_embeddings
-from model.mtrvp import MTRVP, winner_takes_all_loss
+from features.store import write_embeddings, write_tokens
+from features.token_grid import DEFAULT_TOKEN_GRID, TokenGrid
+from model.mtrvp import IMAGE_TOKENS, MTRVP, winner_takes_all_loss
 from model.train import TrainConfig, _optimizer, compute_normalization, model_config, train
 from pipeline.wod_e2e.frames import Frame
 from pipeline.wod_e2e.schema import FUTURE_STEPS, PAST_STEPS, Intent
@@ -45,8 +56,10 @@ FRAMES_PER_SHARD = 10_000
 FRAMES_PER_SEQUENCE = 200  # 20 s at 10 Hz, as WOD-E2E's sequences
 
 
-def write_simulated_cache(cache: Path, frames: int, dims: dict[str, int], seed: int = SEED) -> None:
-    """A training split of `frames` random frames, through the real writers, in shards."""
+def write_simulated_cache(cache: Path, frames: int, dims: dict[str, int], seed: int = SEED,
+                          grid: TokenGrid | None = None) -> None:
+    """A training split of `frames` random frames, through the real writers, in shards; with `grid`,
+    each encoder's random image tokens too (dims[encoder] values a token)."""
     rng = np.random.default_rng(seed)
     for shard, first in enumerate(range(0, frames, FRAMES_PER_SHARD)):
         count = min(FRAMES_PER_SHARD, frames - first)
@@ -64,10 +77,60 @@ def write_simulated_cache(cache: Path, frames: int, dims: dict[str, int], seed: 
             values = rng.standard_normal((count, dim), dtype=np.float32).astype(np.float16)
             write_embeddings(cache, name, source, "training", [f.name for f in rows], values,
                              np.zeros(dim), {"identity": f"bench-{name}", "dimension": dim})
+            if grid is not None:
+                tokens = rng.standard_normal((count, grid.tokens, dim), dtype=np.float32).astype(np.float16)
+                write_tokens(cache, name, source, [f.name for f in rows], tokens, np.zeros((grid.tokens, dim)),
+                             {"grid": grid.spec, "dimension": dim, **grid.layout()})
 
 
 def loop_samples_per_second(config: TrainConfig) -> float:
     return train(config)["samples_per_second"]
+
+
+@dataclasses.dataclass
+class Training:
+    """What a training step works on: the split on the device, the training rows in a random
+    order, the model and its optimiser."""
+
+    config: TrainConfig
+    data: SplitData
+    order: torch.Tensor  # [N_train] rows
+    model: MTRVP
+    optimizer: torch.optim.Optimizer
+
+    @classmethod
+    def prepare(cls, config: TrainConfig) -> Training:
+        network = model_config(config)
+        data = load_split(config.cache, config.split, network.encoders, network.token_encoders)
+        train_rows, _ = holdout_split(data, config.holdout, config.seed)
+        device = torch.device(config.device)
+        data = data.to(device, config.token_placement)
+        torch.manual_seed(config.seed)
+        model = MTRVP(model_config(config, data), compute_normalization(data, train_rows)).to(device)
+        return cls(config, data, train_rows[torch.randperm(len(train_rows))].to(device), model,
+                   _optimizer(model, config))
+
+    def batches(self) -> int:
+        return len(self.order) // self.config.batch_size
+
+    def batch(self, i: int) -> Batch:
+        """The i-th batch of the order (with the tokens a grid model reads)."""
+        network, size = self.model.config, self.config.batch_size
+        return self.data.batch(self.order[i * size:(i + 1) * size], network.encoders, network.token_encoders)
+
+    def step(self, batch: Batch) -> None:
+        trajectories, logits = self.model(batch.past, batch.intent, batch.embeddings, batch.tokens)
+        loss, _ = winner_takes_all_loss(trajectories, logits, batch.future)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip)
+        self.optimizer.step()
+
+    def run(self) -> None:
+        """`config.steps` steps, each gathering its batch as the loop does; the model trains on
+        from call to call."""
+        for step in range(self.config.steps):
+            self.step(self.batch(step % self.batches()))
 
 
 def bare_samples_per_second(config: TrainConfig) -> float:
@@ -75,27 +138,40 @@ def bare_samples_per_second(config: TrainConfig) -> float:
 
     The batches differ as the loop's do (one repeated batch is soon fitted, and its vanishing
     gradients turn into denormal floats that slow a CPU several-fold)."""
-    data = load_split(config.cache, config.split, model_config(config).encoders)
-    train_rows, _ = holdout_split(data, config.holdout, config.seed)
-    device = torch.device(config.device)
-    torch.manual_seed(config.seed)
-    model = MTRVP(model_config(config, data), compute_normalization(data, train_rows)).to(device)
-    optimizer = _optimizer(model, config)
-    order = train_rows[torch.randperm(len(train_rows))]
-    batches = [data.batch(order[i * config.batch_size:(i + 1) * config.batch_size]).to(device)
-               for i in range(len(train_rows) // config.batch_size)]
+    training = Training.prepare(config)
+    batches = [training.batch(i) for i in range(training.batches())]
     start = time.perf_counter()
     for step in range(config.steps):
-        batch = batches[step % len(batches)]
-        trajectories, logits = model(batch.past, batch.intent, batch.embeddings)
-        loss, _ = winner_takes_all_loss(trajectories, logits, batch.future)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-        optimizer.step()
-    if device.type == "cuda":
+        training.step(batches[step % len(batches)])
+    if torch.device(config.device).type == "cuda":
         torch.cuda.synchronize()
     return config.steps * config.batch_size / (time.perf_counter() - start)
+
+
+@contextlib.contextmanager
+def one_thread() -> Iterator[None]:
+    """torch on one thread for the block (two threads on one pinned core would spin against each other)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def image_tokens_cost(cache: Path, config: TrainConfig, repeats: int) -> dict:
+    """Samples/s of the training step with the embedding and with grid tokens (resident), paired;
+    `cache` holds both."""
+    cases: dict[str, Callable[[], None]] = {
+        kind: Training.prepare(dataclasses.replace(config, cache=str(cache), image_tokens=kind,
+                                                   token_placement="device")).run
+        for kind in IMAGE_TOKENS}
+    with one_core(), one_thread():
+        seconds = interleaved(cases, repeats)
+    samples = config.steps * config.batch_size
+    return {"samples_per_second": {kind: samples / statistics.median(values) for kind, values in seconds.items()},
+            "ratio": paired_ratio(seconds["embedding"], seconds["grid"]), "grid": DEFAULT_TOKEN_GRID,
+            "cpu_seconds": seconds}
 
 
 # Run in a fresh process each, so that ru_maxrss (KiB on Linux) is this load's peak alone.
@@ -140,7 +216,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     with tempfile.TemporaryDirectory() as work:
         cache = Path(work) / "cache"
-        write_simulated_cache(cache, THROUGHPUT_FRAMES, {"vit": SIMULATED_DIMS["vit"]})
+        write_simulated_cache(cache, THROUGHPUT_FRAMES, {"vit": SIMULATED_DIMS["vit"]},
+                              grid=TokenGrid.parse(DEFAULT_TOKEN_GRID))
         config = TrainConfig(cache=str(cache), out="", size=args.size, variant=args.variant,
                              batch_size=args.batch_size, steps=args.steps, holdout=0.0,
                              eval_every=args.steps, device=args.device)
@@ -152,6 +229,7 @@ def main(argv: list[str] | None = None) -> dict:
         for repeat in range(args.repeats):
             bare.append(bare_samples_per_second(config))
             loop.append(loop_samples_per_second(dataclasses.replace(config, out=str(Path(work) / f"run{repeat}"))))
+        tokens = image_tokens_cost(cache, config, args.repeats) if torch.device(args.device).type == "cpu" else None
     ratios = [a / b for a, b in zip(loop, bare)]
     result = {"size": args.size, "variant": args.variant, "batch_size": args.batch_size,
               "device": args.device, "threads": torch.get_num_threads(),
@@ -164,6 +242,15 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"{'whole training loop':>28}{max(loop):>16,.0f}  " + " ".join(f"{v:,.0f}" for v in loop))
     print(f"{'loop / bare':>28}{result['ratio']:>16.3f}  median of the pairs' ratios "
           f"({' '.join(f'{r:.2f}' for r in ratios)}); best / best {result['ratio_of_best']:.3f}; target >= 0.9")
+    if tokens is not None:
+        result["image_tokens"] = tokens
+        rates = tokens["samples_per_second"]
+        print(f"training step, one pinned core, 1 thread, {args.repeats} interleaved rounds of {args.steps} steps:")
+        for kind, rate in rates.items():
+            print(f"{f'--image-tokens {kind}':>28}{rate:>16,.0f}  CPU s: "
+                  + " ".join(f"{v:.2f}" for v in tokens["cpu_seconds"][kind]))
+        print(f"{'grid / embedding':>28}{tokens['ratio']:>16.3f}  median of the rounds' ratios "
+              f"({tokens['grid']} tokens of {SIMULATED_DIMS['vit']}, resident)")
     if args.frames_in_memory:
         memory = load_memory(args.frames_in_memory)
         result["memory"] = memory
