@@ -50,16 +50,10 @@ class ProbeData:
     sequences: np.ndarray  # (N,) sequence ids
 
 
-def probe_data(frames: Iterable[Frame]) -> ProbeData:
-    """The features of parsed frames that have a future (val and training)."""
-    encoder = ThumbnailEncoder()
-    states, thumbnails, future, sequences, batch = [], [], [], [], []
-
-    def flush():
-        if batch:
-            thumbnails.append(encoder.encode(np.stack(batch)))
-            batch.clear()
-
+def _states_and_futures(frames: Iterable[Frame], encode_panoramas) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(states (N, 100), future (N, 40), sequence ids (N,)) of frames that have a future, handing their
+    front panoramas to `encode_panoramas` (P, H, W, 3) uint8 _PANORAMA_BATCH at a time, in frame order."""
+    states, future, sequences, batch = [], [], [], []
     for frame in frames:
         intent = np.eye(len(Intent))[frame.intent]
         states.append(np.concatenate([frame.past_states.ravel(), intent]))
@@ -67,13 +61,23 @@ def probe_data(frames: Iterable[Frame]) -> ProbeData:
         sequences.append(frame.sequence_id)
         batch.append(front_panorama(frame.images))
         if len(batch) == _PANORAMA_BATCH:
-            flush()
-    flush()
-    states = np.asarray(states, dtype=np.float64)
+            encode_panoramas(np.stack(batch))
+            batch.clear()
+    if batch:
+        encode_panoramas(np.stack(batch))
+    return np.asarray(states, dtype=np.float64), np.asarray(future, dtype=np.float64), np.asarray(sequences)
+
+
+def probe_data(frames: Iterable[Frame]) -> ProbeData:
+    """The features of parsed frames that have a future (val and training)."""
+    encoder = ThumbnailEncoder()
+    thumbnails = []
+    states, future, sequences = _states_and_futures(frames, lambda panoramas: thumbnails.append(
+        encoder.encode(panoramas)))
     thumbnail = np.concatenate(thumbnails).astype(np.float64)
     turns = [states[:, -len(Intent) + int(turn)][:, None] for turn in (Intent.GO_LEFT, Intent.GO_RIGHT)]
     images = np.concatenate([thumbnail] + [thumbnail * turn for turn in turns], axis=1)
-    return ProbeData(states, images, np.asarray(future, dtype=np.float64), np.asarray(sequences))
+    return ProbeData(states, images, future, sequences)
 
 
 def _fit_predict(train: np.ndarray, test: np.ndarray, targets: np.ndarray, penalty: np.ndarray) -> np.ndarray:
@@ -141,13 +145,9 @@ def encoder_probe_data(frames: Iterable[Frame], encoder, grids: tuple[str, ...])
 
     grids = {spec: TokenGrid.parse(spec) for spec in grids}
     thumbnail = ThumbnailEncoder()
-    states, future, sequences, batch = [], [], [], []
     features: dict[str, list[np.ndarray]] = {}
 
-    def flush():
-        if not batch:
-            return
-        panoramas = np.stack(batch)
+    def encode(panoramas: np.ndarray) -> None:
         with torch.inference_mode():
             output = encoder.model(pixel_values=encoder.preprocessing(torch.from_numpy(panoramas)))
         hidden = output.last_hidden_state.float()  # [B, 1 + h * w, C]
@@ -155,19 +155,9 @@ def encoder_probe_data(frames: Iterable[Frame], encoder, grids: tuple[str, ...])
         found.update({f"grid {spec}": pool_patches(hidden, grid).flatten(1) for spec, grid in grids.items()})
         for name, values in found.items():
             features.setdefault(name, []).append(np.asarray(values, dtype=np.float64))
-        batch.clear()
 
-    for frame in frames:
-        intent = np.eye(len(Intent))[frame.intent]
-        states.append(np.concatenate([frame.past_states.ravel(), intent]))
-        future.append(frame.future_states[:FUTURE_STEPS, :2].ravel())
-        sequences.append(frame.sequence_id)
-        batch.append(front_panorama(frame.images))
-        if len(batch) == _PANORAMA_BATCH:
-            flush()
-    flush()
-    return EncoderProbeData(np.asarray(states, dtype=np.float64), np.asarray(future, dtype=np.float64),
-                            np.asarray(sequences), {name: np.concatenate(v) for name, v in features.items()})
+    states, future, sequences = _states_and_futures(frames, encode)
+    return EncoderProbeData(states, future, sequences, {name: np.concatenate(v) for name, v in features.items()})
 
 
 def _with_turns(states: np.ndarray, image: np.ndarray) -> np.ndarray:
@@ -246,7 +236,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("data", help="a (synthetic) WOD-E2E directory with training and val splits")
     parser.add_argument("--grids", nargs="+", default=list(GRIDS), help="token grids to compare, COLUMNSxROWS")
     parser.add_argument("--vit", default="tiny", help="the ViT checkpoint (default: the demo's tiny random one)")
-    parser.add_argument("--backbones", default=None, help="where the tiny checkpoint is saved (default: a temporary dir)")
+    parser.add_argument("--backbones", default=None,
+                        help="where the tiny checkpoint is saved (default: a temporary dir)")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as scratch:
         encoder = load_encoder("vit", args.vit, "cpu", args.backbones or scratch)
