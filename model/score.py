@@ -149,7 +149,8 @@ def score(config: ScoreConfig) -> dict:
                            for name, baseline in BASELINES.items()}
     write_json(out / METRICS_FILE, result)
     if config.report:
-        _write_run_report(out / REPORT_FILE, config, first, next(iter(members.values())), result, targets, *shown)
+        _write_run_report(out / REPORT_FILE, config, first, next(iter(members.values())), result, data, targets,
+                          *shown)
     return result
 
 
@@ -159,7 +160,7 @@ def model_label(result: dict) -> str:
     return f"model, {result['protocol']}" + (f" ({len(seeds)} seeds)" if seeds else "")
 
 
-def _write_run_report(path: Path, config: ScoreConfig, run, run_dir: Path, result: dict,
+def _write_run_report(path: Path, config: ScoreConfig, run, run_dir: Path, result: dict, data,
                       targets: ScoringTargets, trajectories: np.ndarray, probabilities: np.ndarray,
                       selected: np.ndarray) -> None:
     rows = {model_label(result): result}
@@ -185,9 +186,14 @@ def _write_run_report(path: Path, config: ScoreConfig, run, run_dir: Path, resul
     log = html.read_training_log(run_dir)
     if log:
         sections.append(("Training", html.image_html(plots.training_curves(log), "training curves")))
+    model_config = run.model_config
+    attention = html.AttentionSource(
+        of_rows=lambda rows: run.attention(data, rows, selected[rows]),  # the drawn top-1's query
+        layout=model_config.token_layouts[model_config.image_encoder] if model_config.image_tokens == "grid" else None,
+        mode_queries=model_config.decoder == "modes", blank_images=run.blank_images)
     sections.append(("Frames (rated first, worst RFS first)",
                      html.frame_figures(config.cache, targets, trajectories, probabilities,
-                                       config.report_frames, selected)))
+                                       config.report_frames, selected, attention)))
     title = f"{Path(config.run).name} on {config.split} ({Path(run.checkpoint).name}, step {run.step})"
     html.write_report(path, title, notes, sections)
 

@@ -4,16 +4,20 @@ The pieces a report is assembled from: tables whose headers say what and in whic
 cells carry each figure's 95 % interval, the headline chart and the per-cluster heat map (plots),
 and for a sample of frames (rated ones first, worst RFS first) one section each: a title, then the
 frame's views side by side in fixed places (a bird's-eye view with the rater trust regions; the
-three front cameras with the trajectories projected through the frame's own calibration). Camera
-images are read back from the source shard at the record offset the kinematics table stores.
+three front cameras with the trajectories projected through the frame's own calibration, and below
+them, where the run's attention is given, where the decoder looks: over grid tokens a heat map of
+each token's attention on the cameras, over one embedding a line with its share). Camera images are
+read back from the source shard at the record offset the kinematics table stores.
 Tables fit the page: wide ones are for the heat map, not for more columns.
 """
 
 from __future__ import annotations
 
 import base64
+import dataclasses
 import html
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +49,7 @@ img { max-width: 100%; }
 .frame { border-top: 1px solid #ddd; margin-top: 1.5em; }
 .frame-views { display: grid; grid-template-columns: 4fr 11fr; gap: 0.5em; align-items: start; }
 .frame-views img { width: 100%; }
+.caption { font-size: 0.85em; color: #444; margin: 0.2em 0 0.8em; }
 """
 
 
@@ -114,10 +119,22 @@ def _sample(scores: np.ndarray | None, rated: np.ndarray, ade: np.ndarray, count
     return [int(i) for i in np.concatenate([first, rest])[:count]]
 
 
+@dataclasses.dataclass
+class AttentionSource:
+    """What the frame views need to draw where a run's decoder looks."""
+
+    of_rows: Callable  # rows [M] -> model.mtrvp.ContextAttention of those frames (TrainedRun.attention)
+    layout: dict | None  # the image tokens' (their "row" and "column" lists), None for one embedding
+    mode_queries: bool  # --decoder modes: the attention is the top-1 mode's query's
+    blank_images: bool  # the run sees blank images whatever the cameras show
+
+
 def frame_figures(cache: str | Path, targets: ScoringTargets, trajectories: np.ndarray,
-                  probabilities: np.ndarray, count: int = SAMPLE_FRAMES, selected: np.ndarray | None = None) -> str:
+                  probabilities: np.ndarray, count: int = SAMPLE_FRAMES, selected: np.ndarray | None = None,
+                  attention: AttentionSource | None = None) -> str:
     """HTML of the per-frame views of predictions [N, K, 20, 2] / [N, K] aligned with `targets`, the
-    top-1 being mode `selected[n]` (model.evaluation.select) where given, else the most probable."""
+    top-1 being mode `selected[n]` (model.evaluation.select) where given, else the most probable;
+    with `attention`, where the decoder looks in each."""
     rated = metrics.rated_frames(targets.rater_scores)
     feedback = None
     if rated.any():
@@ -131,7 +148,10 @@ def frame_figures(cache: str | Path, targets: ScoringTargets, trajectories: np.n
         top1_all, np.nan_to_num(targets.future), trajectories.shape[2]), np.nan)
     parts = []
     rated_position = {int(i): k for k, i in enumerate(np.flatnonzero(rated))}
-    for i in _sample(None if feedback is None else feedback.score, rated, ade, count):
+    sample = _sample(None if feedback is None else feedback.score, rated, ade, count)
+    looks = attention.of_rows(sample) if attention is not None and sample else None
+    peak = float(looks.image.max()) if looks is not None else None  # one colour scale for every frame
+    for position, i in enumerate(sample):
         name = targets.frame_names[i]
         future = targets.future[i] if targets.has_future[i] else None
         if i in rated_position:
@@ -144,8 +164,12 @@ def frame_figures(cache: str | Path, targets: ScoringTargets, trajectories: np.n
             title = f"{name}: ADE@5s {ade[i]:.2f} m" if future is not None else name
             geometry = (np.zeros((0, 20, 2)), np.zeros(0), np.zeros((0, 2, 2)), np.zeros((0, 2)),
                         np.zeros(2), np.zeros(2))
+        frame = _read_frame(cache, targets.source_file[i], int(targets.record_offset[i]))
+        cameras = _camera_view(frame, top1_all[i], future)
+        if looks is not None:
+            cameras += _attention_view(frame, attention, looks, position, peak)
         views = [image_html(plots.birds_eye(trajectories[i], probabilities[i], future, *geometry), "birds-eye view"),
-                 _camera_view(cache, targets.source_file[i], int(targets.record_offset[i]), top1_all[i], future)]
+                 cameras]
         parts.append(frame_section(title, views))
     return "\n".join(parts)
 
@@ -156,16 +180,21 @@ def frame_section(title: str, views: list[str]) -> str:
     return f'<section class="frame"><h3>{html.escape(title)}</h3><div class="frame-views">{cells}</div></section>'
 
 
-def _camera_view(cache, source_file: str, offset: int, predicted_xy: np.ndarray,
-                 logged_xy: np.ndarray | None) -> str:
+def _read_frame(cache, source_file: str, offset: int):
+    """The frame as its source shard holds it, or a paragraph saying why its images are unavailable."""
     path = manifest.input_path(cache, source_file)
     if path is None or not path.is_file():
         return f"<p>Camera images unavailable: the source shard {html.escape(source_file)} is not where " \
                f"preprocessing read it ({html.escape(str(path))}).</p>"
     try:
-        frame = parse_frame(read_record_at(path, offset))
+        return parse_frame(read_record_at(path, offset))
     except BadInput as error:
         return f"<p>Camera images unavailable: {html.escape(str(error))}</p>"
+
+
+def _camera_view(frame, predicted_xy: np.ndarray, logged_xy: np.ndarray | None) -> str:
+    if isinstance(frame, str):
+        return frame
     # Predictions are (x, y); they are drawn at the height of the logged future where there is one
     # (the road under the car), else at z = 0.
     heights = frame.future_states[:, 2] if frame.future_states is not None else np.zeros(len(predicted_xy))
@@ -173,6 +202,41 @@ def _camera_view(cache, source_file: str, offset: int, predicted_xy: np.ndarray,
     logged = None if logged_xy is None else frame.future_states
     png = plots.front_cameras(frame.images, frame.calibrations, predicted, logged)
     return image_html(png, "front cameras")
+
+
+def _percent(share: float) -> str:
+    return f"{100 * share:.1f} %"
+
+
+def _attention_view(frame, source: AttentionSource, looks, position: int, peak: float) -> str:
+    """Where the decoder looks in one frame (row `position` of `looks`, a ContextAttention): the heat
+    map over grid tokens (colours from 0 to `peak`) with its caption, or for one embedding a line."""
+    context = np.asarray(looks.context[position])  # [L]
+    image = np.asarray(looks.image[position])  # [T]
+    states = len(context) - looks.image_tokens
+    query = "the top-1 mode's query" if source.mode_queries else "the decoder's query"
+    fusion = looks.fusion is not None
+    if fusion and source.layout is None:
+        text = (f"Vision Fusion over one image token: {query} attends only to the {states} fused state tokens, "
+                "each holding the same projection of the image; there is no attention over the image to draw.")
+    elif fusion:
+        text = (f"Vision Fusion: {query} attends only to the {states} fused state tokens; drawn is each image "
+                f"token's weight in their attention over the {len(image)} image tokens, each state token's weighted "
+                "by the decoder's attention to it (100 % over the image tokens).")
+    else:
+        share = float(context[:looks.image_tokens].sum())
+        tokens = "the image token" if source.layout is None else f"the {len(image)} image tokens"
+        text = (f"Where {query} looks: {_percent(share)} of its attention on {tokens}, {_percent(1 - share)} on the "
+                f"{states} state tokens" + ("." if source.layout is None else
+                                           "; each token's share drawn over the part of the cameras it covers, on one colour scale for all "
+                                           "frames."))
+    if source.blank_images:
+        text += " This run saw only blank images; the cameras are the frame's own."
+    caption = f'<p class="caption">{html.escape(text)}</p>'
+    if source.layout is None or isinstance(frame, str):
+        return caption
+    label = "share of the image attention" if fusion else "share of the decoder's attention"
+    return image_html(plots.attention_cameras(frame.images, source.layout, image, label, peak), "decoder attention") + caption
 
 
 def write_report(path: str | Path, title: str, notes: list[str], sections: list[tuple[str, str]]) -> Path:

@@ -1,7 +1,8 @@
 """Figures of the report: the headline figures with their intervals, RFS per cluster as a heat map,
 training curves, and per-frame views of the prediction (a bird's-eye plot with the rater trust
-regions, and the three front cameras with the trajectories projected through the frame's own
-calibration, as in the paper's qualitative figure).
+regions, the three front cameras with the trajectories projected through the frame's own
+calibration, as in the paper's qualitative figure, and the same cameras under the decoder's
+attention over the image tokens).
 
 Every function draws into a new matplotlib figure and returns it as PNG bytes. Figures carry no
 title where the page gives one, and legends sit outside the axes so that they hide no curve.
@@ -13,8 +14,12 @@ import io
 
 import cv2
 import numpy as np
+from matplotlib import patheffects
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
+from matplotlib.ticker import MaxNLocator, PercentFormatter
 
 from model.evaluation.metric_set import FIGURE_LABELS
 from pipeline.wod_e2e.camera import project_to_image
@@ -30,6 +35,13 @@ LOSS_KEYS = ("loss", "regression", "classification")  # as model.train logs them
 HEADLINE_CHART_KEYS = {key: FIGURE_LABELS[key] for key in ("ade_5s_top1", "rfs")}
 RFS_COLOR_RANGE = (4.0, 10.0)  # 4.0 is the floor outside every trust region
 HEATMAP_CMAP = "viridis"
+ATTENTION_CMAP = "inferno"
+# Opacity of the attention over the image: from the least attended token's to the most attended
+# one's, so that what the model ignores stays visible beneath.
+ATTENTION_ALPHA = (0.15, 0.7)
+# Up to this many tokens (the ViT grids) each cell is labelled with its share; the thumbnail's 256
+# cells would be too small for their labels.
+LABELLED_TOKENS = 48
 DPI = 90
 
 
@@ -179,4 +191,63 @@ def front_cameras(images: dict, calibrations: dict, predicted: np.ndarray, logge
         axis.set_title(CameraName(camera).name, fontsize=9)
         axis.set_axis_off()
     figure.legend(fontsize=8, loc="outside lower center", ncols=2)
+    return _png(figure)
+
+
+
+def token_cells(layout: dict, widths: list[int], heights: list[int]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """For each camera, the grid row of each of its pixel rows [height] and the grid column of each
+    of its pixel columns [width]: the image token over a pixel is the one at that row and column.
+
+    A token covers its row and column of the panorama (features/token_grid.py), whose cameras sit
+    side by side in proportion to their widths and span its full height (features/panorama.py); a
+    grid not aligned with the cameras (the thumbnail's) has cells that reach into two of them.
+    """
+    rows, columns = max(layout["row"]) + 1, max(layout["column"]) + 1
+    starts = np.cumsum([0, *widths]) / sum(widths)  # each camera's left edge, a fraction of the panorama
+    cells = []
+    for k, (width, height) in enumerate(zip(widths, heights)):
+        # pixel centres as fractions of the panorama's width and height, then the cell they fall in
+        across = starts[k] + (np.arange(width) + 0.5) / width * (starts[k + 1] - starts[k])
+        down = (np.arange(height) + 0.5) / height
+        cells.append((np.minimum((down * rows).astype(int), rows - 1),
+                      np.minimum((across * columns).astype(int), columns - 1)))
+    return cells
+
+
+def attention_cameras(images: dict, layout: dict, weights: np.ndarray, label: str, peak: float | None = None) -> bytes:
+    """FRONT_LEFT | FRONT | FRONT_RIGHT under a translucent heat map of the attention each image
+    token gets (weights [T], in the order of the layout's "row" and "column" lists), over the region
+    of the panorama it covers; one colour scale for the three from 0 to `peak` (default the largest
+    weight; the report gives all its frames one), labelled `label`, and each cell's share written in
+    it where the grid is coarse enough."""
+    decoded = [cv2.cvtColor(cv2.imdecode(np.frombuffer(images[camera], np.uint8), cv2.IMREAD_COLOR),
+                            cv2.COLOR_BGR2RGB) for camera in PANORAMA_CAMERAS]
+    cells = token_cells(layout, [image.shape[1] for image in decoded], [image.shape[0] for image in decoded])
+    grid = np.zeros((max(layout["row"]) + 1, max(layout["column"]) + 1))
+    grid[layout["row"], layout["column"]] = weights
+    scale = Normalize(0.0, max(float(weights.max() if peak is None else peak), 1e-12))
+    low, high = ATTENTION_ALPHA
+    outline = [patheffects.withStroke(linewidth=2, foreground="black")]
+    # taller than front_cameras' by the colour bar, so that the cameras are drawn as large
+    figure = Figure(figsize=(11, 5.0), layout="constrained")
+    axes = figure.subplots(1, len(PANORAMA_CAMERAS))
+    for axis, camera, image, (pixel_rows, pixel_columns) in zip(axes, PANORAMA_CAMERAS, decoded, cells):
+        height, width = image.shape[:2]
+        heat = grid[pixel_rows[:, None], pixel_columns[None, :]]  # [height, width]
+        axis.imshow(image)
+        axis.imshow(heat, cmap=ATTENTION_CMAP, norm=scale, alpha=low + (high - low) * scale(heat),
+                    interpolation="nearest")
+        if len(weights) <= LABELLED_TOKENS:
+            for row, column, weight in zip(layout["row"], layout["column"], weights):
+                down, across = np.flatnonzero(pixel_rows == row), np.flatnonzero(pixel_columns == column)
+                if len(down) and len(across):  # the token reaches this camera: its share at its centre
+                    axis.text(across.mean(), down.mean(), f"{100 * weight:.1f} %", ha="center", va="center",
+                              fontsize=8, color="white", path_effects=outline)
+        axis.set(xlim=(0, width), ylim=(height, 0))
+        axis.set_title(CameraName(camera).name, fontsize=9)
+        axis.set_axis_off()
+    bar = figure.colorbar(ScalarMappable(scale, ATTENTION_CMAP), ax=axes, orientation="horizontal", fraction=0.05,
+                          pad=0.02, label=label, ticks=MaxNLocator(5), format=PercentFormatter(xmax=1.0, symbol=" %"))
+    bar.ax.tick_params(labelsize=7)
     return _png(figure)

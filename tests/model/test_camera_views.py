@@ -4,7 +4,9 @@ import cv2
 import numpy as np
 import pytest
 
+from features.token_grid import TokenGrid
 from model.evaluation.metric_set import ScoringTargets
+from model.mtrvp import ContextAttention
 from model.report import html, plots
 from pipeline.wod_e2e.frames import Calibration, parse_frame
 from pipeline.wod_e2e.schema import CameraName
@@ -107,3 +109,82 @@ def test_a_camera_never_shows_what_is_behind_it(yaw, monkeypatch):
     plots.front_cameras({c: black for c in cameras}, cameras, behind[None], None)
     assert all(len(_lines(figures[0], k)["top-1"]) == 0 for k in range(3))
 
+
+
+# Where the decoder looks: the attention over the image tokens on the cameras.
+
+def _attention_figure(monkeypatch, layout: dict, weights: np.ndarray, peak: float | None = None):
+    figures = []
+    monkeypatch.setattr(plots, "_png", lambda figure: figures.append(figure) or b"")
+    black = cv2.imencode(".jpg", np.zeros((HEIGHT, WIDTH, 3), np.uint8))[1].tobytes()
+    cameras = (CameraName.FRONT_LEFT, CameraName.FRONT, CameraName.FRONT_RIGHT)
+    plots.attention_cameras({camera: black for camera in cameras}, layout, weights, "share", peak)
+    (figure,) = figures
+    panels = [axis for axis in figure.axes if axis.get_title()]  # the cameras, not the colour bar
+    assert [axis.get_title() for axis in panels] == ["FRONT_LEFT", "FRONT", "FRONT_RIGHT"]
+    return panels
+
+
+def test_the_heat_map_is_hottest_over_the_most_attended_token_and_holds_each_tokens_weight(monkeypatch):
+    layout = TokenGrid.parse("6x2").layout()  # each camera 2 columns by 2 rows
+    weights = np.linspace(0.01, 0.05, 12)
+    weights[9] = 0.4  # row 1, column 3: FRONT's bottom right quarter
+    panels = _attention_figure(monkeypatch, layout, weights)
+    heats = [np.asarray(axis.images[1].get_array()) for axis in panels]  # [HEIGHT, WIDTH] over the camera image
+    assert all(heat.shape == (HEIGHT, WIDTH) for heat in heats)
+    camera, row, column = np.unravel_index(np.argmax(np.stack(heats)), (3, HEIGHT, WIDTH))
+    assert camera == 1 and row >= HEIGHT / 2 and column >= WIDTH / 2
+    for token, weight in enumerate(weights):  # every token fills exactly its quarter of its camera
+        k, r, c = layout["camera"][token], layout["row"][token], layout["column"][token] % 2
+        quarter = heats[k][r * HEIGHT // 2:(r + 1) * HEIGHT // 2, c * WIDTH // 2:(c + 1) * WIDTH // 2]
+        np.testing.assert_array_equal(quarter, np.full_like(quarter, weight))
+    alpha = np.asarray(panels[1].images[1].get_alpha())  # the most attended token the least see-through
+    assert alpha[HEIGHT - 1, WIDTH - 1] == alpha.max() > alpha[0, 0]
+    labels = {text.get_text(): text.get_position() for text in panels[1].texts}
+    np.testing.assert_allclose(labels["40.0 %"], (0.75 * WIDTH - 0.5, 0.75 * HEIGHT - 0.5))  # its cell's centre
+
+
+def test_a_token_of_a_grid_across_the_cameras_reaches_into_both(monkeypatch):
+    # 4 columns over 3 cameras: column 1 covers a quarter to a half of the panorama, the right
+    # quarter of FRONT_LEFT and the left half of FRONT.
+    layout = {"row": [0, 0, 0, 0], "column": [0, 1, 2, 3]}
+    weights = np.array([0.1, 0.6, 0.2, 0.1])
+    panels = _attention_figure(monkeypatch, layout, weights, peak=0.8)
+    left, front = (np.asarray(axis.images[1].get_array()) for axis in panels[:2])
+    np.testing.assert_array_equal(left[:, :75], 0.1)
+    np.testing.assert_array_equal(left[:, 75:], 0.6)
+    np.testing.assert_array_equal(front[:, :50], 0.6)
+    np.testing.assert_array_equal(front[:, 50:], 0.2)
+    assert panels[0].images[1].norm.vmax == 0.8  # the colour scale the caller gives
+
+
+def test_the_report_draws_each_frames_attention_over_its_tokens_and_says_the_image_share(synthetic_cache,
+                                                                                       monkeypatch):
+    drawn = []
+    monkeypatch.setattr(plots, "attention_cameras",
+                        lambda images, layout, weights, label, peak: drawn.append((weights, peak)) or b"")
+    targets = ScoringTargets.read(synthetic_cache, "val")
+    n = len(targets.frame_names)
+    trajectories = np.random.default_rng(0).normal(0, 5, (n, 3, 20, 2))
+    probabilities = np.tile([0.2, 0.7, 0.1], (n, 1))
+    asked = []
+    context = np.random.default_rng(1).dirichlet(np.ones(2 + 16), size=n)  # 2 image tokens, 16 state tokens
+
+    def of_rows(rows):
+        asked.append(list(rows))
+        return ContextAttention(None, None, context[rows], 2, None)
+
+    layout = {"row": [0, 0], "column": [0, 1]}
+    for source_layout in (layout, None):
+        drawn.clear()
+        source = html.AttentionSource(of_rows, source_layout, mode_queries=False, blank_images=False)
+        page = html.frame_figures(synthetic_cache, targets, trajectories, probabilities, count=3, attention=source)
+        rows = asked[-1]
+        assert len(rows) == 3 and page.count("<section") == 3
+        for row in rows:
+            assert f"{100 * context[row, :2].sum():.1f} % of its attention on" in page
+        if source_layout is None:
+            assert drawn == [] and "on the image token," in page
+        else:
+            np.testing.assert_array_equal(np.stack([weights for weights, _ in drawn]), context[rows, :2])
+            assert all(peak == context[rows, :2].max() for _, peak in drawn)  # one scale for all frames

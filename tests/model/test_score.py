@@ -127,6 +127,9 @@ def test_report_is_self_contained_with_tables_and_figures(scored, run_dir):
     frames = re.findall(r'<section class="frame">(.*?)</section>', page)
     assert frames and all(f.count("<h3>") == 1 for f in frames)
     assert all(re.findall(r'alt="([^"]+)"', f) == ["birds-eye view", "front cameras"] for f in frames)
+    # one embedding: where the decoder looks is one line per frame, no heat map
+    shares = [re.findall(r"its attention on the image token, ([\d.]+) % on the 16 state tokens", f) for f in frames]
+    assert all(len(share) == 1 and 0 < float(share[0]) < 100 for share in shares)
     assert "no measurable difference" in page or " %" in page.split("Does the model use the cameras?")[1]
     assert "not pretrained" in page
     assert not re.search(r'src="(?!data:)', page), "the report must not link external files"
@@ -287,7 +290,11 @@ def test_a_grid_run_is_scored_and_submitted_from_its_tokens(synthetic_cache, tmp
     train(TrainConfig(cache=str(synthetic_cache), out=str(out), size="compact", d_model=32, n_layers=1,
                       d_feedforward=64, d_decoder=32, d_intent=16, modes=6, steps=6, batch_size=16,
                       warmup_steps=2, eval_every=6, device="cpu", variant="fusion", image_tokens="grid"))
-    result = score.score(score.ScoreConfig(cache=synthetic_cache, run=out, split="val", report=False))
+    result = score.score(score.ScoreConfig(cache=synthetic_cache, run=out, split="val", report_frames=2))
+    frames = re.findall(r'<section class="frame">(.*?)</section>', (out / "score-val" / score.REPORT_FILE).read_text())
+    assert len(frames) == 2
+    assert all(re.findall(r'alt="([^"]+)"', f) == ["birds-eye view", "front cameras", "decoder attention"]
+               and "attention over the 12 image tokens" in f for f in frames)
     data = load_split(synthetic_cache, "val", ("vit",), ("vit",))
     trajectories, probabilities = load_run(out).predict(data)
     _, saved, _ = score.load_predictions(out / "score-val" / score.PREDICTIONS_FILE)
