@@ -1,6 +1,5 @@
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import math
@@ -17,6 +16,7 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from torch.optim.optimizer import register_optimizer_step_pre_hook
 
+from bench.train import one_thread
 from features.dataset import holdout_split, load_split
 from model.evaluation.baselines import BASELINES
 from model.evaluation.metrics import average_displacement_error
@@ -280,17 +280,6 @@ if "WORLD_SIZE" in os.environ:  # under torchrun: one process group for all the 
 for argument in sys.argv[1:]:
     train(TrainConfig(**json.loads(argument)))
 """
-
-
-@contextlib.contextmanager
-def one_thread():
-    """Train in this process as a subprocess under SUBPROCESS_ENV does: one thread, the same sums."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
