@@ -16,6 +16,11 @@ They are `ImageTokens`: read from the cache's Zarr arrays a batch of frames at a
 its own chunk: a read of T x C x 2 bytes), or, where they fit the device (`SplitData.to`), copied to
 it shard by shard, never whole in host memory.
 
+Past frames (`SplitData.with_image_history`): a frame's images some seconds earlier are those of
+the frame of the same sequence whose index is that many FRAME_HZ steps lower; `history` [N, H]
+holds its row per offset, -1 where the split has no such frame, and a batch gathers their
+embeddings (or tokens) beside the frame's own.
+
 Also here: the holdout split by sequence (`holdout_split`), which decides the training part.
 """
 
@@ -23,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import os
 import sys
 from typing import Sequence
@@ -37,7 +43,7 @@ from features import manifest
 from features.kinematics import KINEMATICS_DIR, read_kinematics
 from features.store import encoder_metadata, read_blank_embedding, read_embeddings, token_groups
 from pipeline.wod_e2e.errors import BadInput, UsageError
-from pipeline.wod_e2e.schema import FUTURE_STEPS, PAST_COLUMNS, PAST_STEPS
+from pipeline.wod_e2e.schema import FRAME_HZ, FUTURE_STEPS, PAST_COLUMNS, PAST_STEPS
 
 CHUNK_ROWS = 65536  # whole-split scans (statistics, finite checks) go this many rows at a time
 TOKEN_CHUNK_ROWS = 4096  # the same for image tokens, [T, C] each
@@ -46,7 +52,7 @@ RESIDENT_FRACTION = 0.5  # auto: tokens go to the device when they take at most 
 DUPLICATE_FRAME = "duplicate frame"
 NON_FINITE = "non-finite value"
 
-_KINEMATICS_COLUMNS = ["frame_name", "sequence_id", "source_file", "record_offset", "intent",
+_KINEMATICS_COLUMNS = ["frame_name", "sequence_id", "frame_index", "source_file", "record_offset", "intent",
                        "past_states", "future_xy", "initial_speed", "rater_trajectories",
                        "rater_scores", "scenario_cluster"]
 
@@ -62,12 +68,17 @@ class Batch:
     future: torch.Tensor  # [B, 20, 2] float32 logged waypoints (zeros where there is none)
     embeddings: dict[str, torch.Tensor]  # encoder -> [B, D] float16
     tokens: dict[str, torch.Tensor] = dataclasses.field(default_factory=dict)  # encoder -> [B, T, C] float16
+    # one encoder's images of the H past frames: [B, H, D] embeddings or [B, H, T, C] tokens, float16,
+    # and which past frames exist [B, H] bool (where not, the values are meaningless)
+    history: torch.Tensor | None = None
+    history_present: torch.Tensor | None = None
 
     def to(self, device: torch.device | str) -> Batch:
-        return Batch(self.past.to(device, non_blocking=True), self.intent.to(device, non_blocking=True),
-                     self.future.to(device, non_blocking=True),
-                     {name: e.to(device, non_blocking=True) for name, e in self.embeddings.items()},
-                     {name: t.to(device, non_blocking=True) for name, t in self.tokens.items()})
+        def move(value: torch.Tensor | None) -> torch.Tensor | None:
+            return None if value is None else value.to(device, non_blocking=True)
+        return Batch(move(self.past), move(self.intent), move(self.future),
+                     {name: move(e) for name, e in self.embeddings.items()},
+                     {name: move(t) for name, t in self.tokens.items()}, move(self.history), move(self.history_present))
 
 
 def _available_bytes(device: torch.device) -> int:
@@ -162,6 +173,7 @@ class SplitData:
     frame_names: np.ndarray  # [N] object (str), '<sequence id>-<frame index>'
     sequence_ids: np.ndarray  # [S] object (str), sorted
     sequence_codes: torch.Tensor  # [N] int64 index into sequence_ids
+    frame_index: torch.Tensor  # [N] int64, the frame's index in its sequence (FRAME_HZ per second)
     past: torch.Tensor  # [N, 16, 6] float32
     intent: torch.Tensor  # [N] int64
     future: torch.Tensor  # [N, 20, 2] float32, zeros where has_future is False
@@ -174,19 +186,54 @@ class SplitData:
     rater_trajectories: pa.ChunkedArray  # [N] list<list<float32>> flattened [x0, y0, x1, y1, ...]
     rater_scores: pa.ChunkedArray  # [N] list<float32>, in the same order
     tokens: dict[str, ImageTokens] = dataclasses.field(default_factory=dict)  # encoder -> [N, T, C]
+    history_offsets: tuple[float, ...] = ()  # seconds, those of `history`'s columns
+    history: torch.Tensor | None = None  # [N, H] int64 row of the frame that many seconds earlier, or -1
 
     def __len__(self) -> int:
         return len(self.frame_names)
 
     def batch(self, index: torch.Tensor, encoders: Sequence[str] | None = None,
-              tokens: Sequence[str] = ()) -> Batch:
+              tokens: Sequence[str] = (), history_encoder: str | None = None) -> Batch:
         """The frames at `index` [B] int64 (on the tensors' device), with the given embeddings (all
-        without a list) and the given encoders' tokens."""
+        without a list) and the given encoders' tokens; with `history_encoder`, that encoder's
+        images (its tokens where they are asked for, else its embeddings) of the past frames."""
         names = self.embeddings if encoders is None else encoders
+        history = present = None
+        if history_encoder is not None:
+            if self.history is None:
+                raise UsageError("past-frame images asked for without SplitData.with_image_history")
+            rows = self.history.index_select(0, index)  # [B, H]
+            present = rows >= 0
+            safe = rows.clamp(min=0).flatten()  # a missing frame gathers row 0, which its mask hides
+            values = (self.tokens[history_encoder].gather(safe) if history_encoder in tokens
+                      else self.embeddings[history_encoder].index_select(0, safe))
+            history = values.view(*rows.shape, *values.shape[1:])  # [B, H, D] or [B, H, T, C]
         return Batch(self.past.index_select(0, index), self.intent.index_select(0, index),
                      self.future.index_select(0, index),
                      {name: self.embeddings[name].index_select(0, index) for name in names},
-                     {name: self.tokens[name].gather(index) for name in tokens})
+                     {name: self.tokens[name].gather(index) for name in tokens}, history, present)
+
+    def with_image_history(self, offsets: Sequence[float]) -> SplitData:
+        """The same frames with `history` [N, H]: for each offset (seconds), the row of the frame of
+        the same sequence that many seconds earlier (offset x FRAME_HZ frame indices), -1 where the
+        split holds none (the clip's start, or a frame left out)."""
+        offsets = tuple(float(offset) for offset in offsets)
+        if offsets == self.history_offsets:
+            return self
+        if not offsets:
+            return dataclasses.replace(self, history_offsets=(), history=None)
+        codes, index = self.sequence_codes.cpu().numpy(), self.frame_index.cpu().numpy()
+        keys = codes * (int(index.max(initial=0)) + 1) + index  # unique: frame names are
+        order = np.argsort(keys, kind="stable")
+        columns = []
+        for offset in offsets:
+            earlier = keys - history_steps(offset)
+            found = np.searchsorted(keys, earlier, sorter=order).clip(max=len(keys) - 1)
+            candidate = order[found]
+            match = (keys[candidate] == earlier) & (index >= history_steps(offset))  # not the sequence before
+            columns.append(np.where(match, candidate, -1))
+        history = torch.from_numpy(np.stack(columns, axis=1).astype(np.int64).reshape(len(self), len(offsets)))
+        return dataclasses.replace(self, history_offsets=offsets, history=history.to(self.past.device))
 
     def with_blank_images(self) -> SplitData:
         """The same frames, every embedding and token replaced by its encoder's blank-panorama one.
@@ -209,7 +256,7 @@ class SplitData:
 
     def nbytes(self) -> int:
         """Bytes held: tensors (an expanded view counts once), Arrow columns and the Python strs."""
-        tensors = [self.sequence_codes, self.past, self.intent, self.future, self.has_future,
+        tensors = [self.sequence_codes, self.frame_index, self.past, self.intent, self.future, self.has_future,
                    self.initial_speed, *self.embeddings.values(), *self.blank_embeddings.values(),
                    *(t.values for t in self.tokens.values() if t.values is not None)]
         storages = {t.untyped_storage().data_ptr(): t.untyped_storage().nbytes() for t in tensors}
@@ -314,6 +361,7 @@ def load_split(cache: str | os.PathLike, split: str, encoders: Sequence[str] = (
         frame_names=np.asarray(table["frame_name"].to_pylist(), dtype=object),
         sequence_ids=dictionary[order],
         sequence_codes=torch.from_numpy(codes.astype(np.int64)),
+        frame_index=torch.from_numpy(table["frame_index"].to_numpy().astype(np.int64)),
         past=torch.from_numpy(past),
         intent=torch.from_numpy(table["intent"].to_numpy().astype(np.int64)),
         future=torch.from_numpy(future),
@@ -338,6 +386,15 @@ def _image_tokens(cache, encoder: str, split: str, positions: np.ndarray) -> Ima
     layout = {key: value for key, value in groups[0].attrs.items() if key != "rows"}
     return ImageTokens(layout, torch.from_numpy(groups[0]["blank"][:]), arrays=arrays, shard=shard.astype(np.int64),
                        local=(positions - starts[shard]).astype(np.int64))
+
+
+def history_steps(offset: float) -> int:
+    """The frame indices `offset` seconds span; UsageError unless a positive whole number of them."""
+    steps = round(offset * FRAME_HZ) if math.isfinite(offset) else 0
+    if not (steps > 0 and math.isclose(steps, offset * FRAME_HZ, abs_tol=1e-6)):
+        raise UsageError(f"a past-frame offset is a positive multiple of {1 / FRAME_HZ:g} s (the frames are "
+                         f"{FRAME_HZ} Hz), got {offset}")
+    return steps
 
 
 def holdout_split(data: SplitData, fraction: float, seed: int) -> tuple[torch.Tensor, torch.Tensor]:

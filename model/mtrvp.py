@@ -19,6 +19,13 @@ keys; `clip_dino` reads the ViT tokens as `mtrvp` does and its query MLP takes, 
 and DINOv2 embeddings, an attention pooling of each one's tokens with the projected intent as the
 query.
 
+With `image_history` (offsets in seconds, H of them) the image encoder's images of the same
+sequence's frames that much earlier join the current one's: each projected as the current image
+is (one token, or T grid tokens), a past frame the split lacks replaced by a learned 'missing'
+token of its offset, and each offset's tokens plus a learned time embedding. They follow the
+current image's tokens wherever those go: `mtrvp` and `clip_dino` (its ViT part) [B, (1 + H) T + 16, d]
+in the context, `fusion` among the keys the state tokens attend over. Without it nothing changes.
+
 The intent is embedded by `nn.Embedding`, a learned vector per value (`intent="embedding"`), or as
 the paper does by a linear layer on the integer itself (`intent="linear"`), which makes it an
 ordinal code: GO_LEFT's query lies between GO_STRAIGHT's and GO_RIGHT's. The decoder is one cross-attention block
@@ -76,6 +83,7 @@ class ModelConfig:
     modes: int = 20  # K trajectories with probabilities; 1 is the single-trajectory ablation
     intent: str = "embedding"  # embedding | linear (the paper's), see the module docstring
     decoder: str = "intent"  # intent (the paper's) | modes, see the module docstring
+    image_history: tuple[float, ...] = ()  # seconds before the frame of each past frame's images, see the module docstring
     # Dropout in every attention and MLP. The paper does not give one; 0.1 is the transformer
     # default and matters on the demo's ~1.5 k frames, where the model would otherwise memorise.
     dropout: float = 0.1
@@ -90,6 +98,11 @@ class ModelConfig:
     def token_encoders(self) -> tuple[str, ...]:
         """The encoders whose cached image tokens this model reads (none with single embeddings)."""
         return self.encoders if self.image_tokens == "grid" else ()
+
+    @property
+    def history_encoder(self) -> str | None:
+        """The encoder whose past frames' images this model reads, if it reads any."""
+        return self.image_encoder if self.image_history else None
 
 
 # Named sizes for `--size`. The compact one is small enough for the CPU demo to train all its runs
@@ -200,6 +213,7 @@ class ContextAttention:
     context: torch.Tensor  # [B, L] the (top-1) query's cross-attention over the context, mean over heads; sums to 1
     image_tokens: int  # the context's first `image_tokens` positions are image tokens (0 for fusion)
     fusion: torch.Tensor | None  # [B, P, T] fusion: each state token's attention over the image tokens
+    frames: int = 1  # the image tokens are the current frame's, then as many of each past frame's
 
     @property
     def image_share(self) -> torch.Tensor | None:
@@ -209,12 +223,13 @@ class ContextAttention:
 
     @property
     def image(self) -> torch.Tensor:
-        """[B, T] the attention each image token gets: the decoder's on it, or for fusion the fusion
-        weights of the state tokens, each weighted by the decoder's attention to it (over the image
-        tokens, this sums to 1)."""
+        """[B, T] the attention each of the current frame's image tokens gets: the decoder's on it, or
+        for fusion the fusion weights of the state tokens, each weighted by the decoder's attention to
+        it (over all image tokens, past frames' too, this sums to 1)."""
         if self.fusion is not None:
-            return (self.context[:, :, None] * self.fusion).sum(1)
-        return self.context[:, :self.image_tokens]
+            current = self.fusion.shape[-1] // self.frames
+            return (self.context[:, :, None] * self.fusion[..., :current]).sum(1)
+        return self.context[:, :self.image_tokens // self.frames]
 
 
 class MTRVP(nn.Module):
@@ -297,6 +312,11 @@ class MTRVP(nn.Module):
             # scale of the projected intent they are added to. Created last, so that every other
             # parameter is initialised as in the intent decoder.
             self.mode_queries = nn.Parameter(torch.randn(config.modes, e))  # [K, e]
+        if config.image_history:
+            # per offset: its time embedding, and the token standing for a past frame the split lacks
+            # (created after everything else, so that the rest initialises as without history)
+            self.history_time = nn.Parameter(torch.randn(len(config.image_history), d) * 0.02)  # [H, d]
+            self.history_missing = nn.Parameter(torch.randn(len(config.image_history), d) * 0.02)  # [H, d]
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
@@ -308,6 +328,19 @@ class MTRVP(nn.Module):
             return self.image_in(self.normalization.tokens(name, tokens[name]))  # [B, T, d]
         return self.image_in(self.normalization.embedding(name, embeddings[name]))[:, None]  # [B, 1, d]
 
+    def past_images(self, history: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
+        """The past frames' image tokens [B, H t, d] (t = 1 or T per frame) from their embeddings
+        [B, H, D] or tokens [B, H, T, C] and which exist [B, H]: projected as the current image,
+        a missing frame's replaced by its offset's 'missing' token, each plus its offset's time embedding."""
+        name = self.config.image_encoder
+        if self.config.image_tokens == "grid":
+            images = self.image_in(self.normalization.tokens(name, history))  # [B, H, T, d]
+        else:
+            images = self.image_in(self.normalization.embedding(name, history))[:, :, None]  # [B, H, 1, d]
+        images = torch.where(present[:, :, None, None], images, self.history_missing[:, None].to(images.dtype))
+        images = images + self.history_time[:, None]  # [B, H, t, d]
+        return images.flatten(1, 2)
+
     def fusion_attention(self, states: torch.Tensor, image: torch.Tensor,
                          need_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Vision Fusion: each state token [B, P, d] attends over the image tokens [B, T, d];
@@ -317,18 +350,22 @@ class MTRVP(nn.Module):
         return states + fused, weights
 
     def forward(self, past: torch.Tensor, intent: torch.Tensor, embeddings: dict[str, torch.Tensor],
-                tokens: dict[str, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                tokens: dict[str, torch.Tensor] | None = None, history: torch.Tensor | None = None,
+                history_present: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """past [B, 16, 6] metres, intent [B] int64, embeddings encoder -> [B, D] float16, and for a
-        grid model tokens encoder -> [B, T, C] float16.
+        grid model tokens encoder -> [B, T, C] float16; with image_history the image encoder's past
+        frames [B, H, D] (grid: [B, H, T, C]) float16 and which of them exist [B, H] bool.
 
         Returns (trajectories [B, K, T, 2] metres in the t=0 ego frame, logits [B, K]).
         """
-        trajectories, logits, _ = self._predict(past, intent, embeddings, tokens, need_weights=False)
+        trajectories, logits, _ = self._predict(past, intent, embeddings, tokens, history, history_present,
+                                                need_weights=False)
         return trajectories, logits
 
     def context_attention(self, past: torch.Tensor, intent: torch.Tensor, embeddings: dict[str, torch.Tensor],
                           tokens: dict[str, torch.Tensor] | None = None,
-                          modes: torch.Tensor | None = None) -> ContextAttention:
+                          modes: torch.Tensor | None = None, history: torch.Tensor | None = None,
+                          history_present: torch.Tensor | None = None) -> ContextAttention:
         """Where the decoder looks: `forward`'s prediction and its attention weights, for the query
         of the top-1 mode with `decoder="modes"` (`modes` [B], else the most probable one).
 
@@ -337,18 +374,19 @@ class MTRVP(nn.Module):
         if self.training:
             raise RuntimeError("context_attention reads the attention in eval mode (call .eval()): "
                                "dropout would drop some of its weights")
-        trajectories, logits, (decoder, fusion) = self._predict(past, intent, embeddings, tokens, need_weights=True)
+        trajectories, logits, (decoder, fusion) = self._predict(past, intent, embeddings, tokens, history,
+                                                                history_present, need_weights=True)
         if self.config.decoder == "modes":
             top1 = logits.argmax(dim=1) if modes is None else modes.to(logits.device)  # [B]
             decoder = decoder[torch.arange(len(top1), device=top1.device), top1]  # [B, L]
         else:
             decoder = decoder[:, 0]  # [B, L]: the one query
         image_tokens = 0 if self.config.variant == "fusion" else decoder.shape[1] - PAST_STEPS
-        return ContextAttention(trajectories, logits, decoder, image_tokens, fusion)
+        return ContextAttention(trajectories, logits, decoder, image_tokens, fusion, 1 + len(self.config.image_history))
 
     def _predict(self, past: torch.Tensor, intent: torch.Tensor, embeddings: dict[str, torch.Tensor],
-                 tokens: dict[str, torch.Tensor] | None,
-                 need_weights: bool) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor | None, torch.Tensor | None]]:
+                 tokens: dict[str, torch.Tensor] | None, history: torch.Tensor | None,
+                 history_present: torch.Tensor | None, need_weights: bool) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor | None, torch.Tensor | None]]:
         """`forward`, and where asked the attention weights averaged over heads: the decoder's
         [B, Q, L] over the context and Vision Fusion's [B, P, T] (None elsewhere). Without them the
         attention keeps its fast kernels."""
@@ -357,6 +395,8 @@ class MTRVP(nn.Module):
 
         states = self.state_in(norm.past(past)) + self.state_position  # [B, P, d]
         image = self.image(embeddings, tokens)  # [B, 1 or T, d]
+        if config.image_history:
+            image = torch.cat([image, self.past_images(history, history_present)], dim=1)  # [B, (1 + H) t, d]
         fusion_weights = None
         if config.variant == "fusion":
             context, fusion_weights = self.fusion_attention(self.state_encoder(states), image, need_weights)  # [B, P, d]

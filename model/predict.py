@@ -52,8 +52,10 @@ def predict_rows(model: MTRVP, data: SplitData, rows: torch.Tensor | None = None
     rows = torch.arange(len(data)) if rows is None else rows
     trajectories, probabilities = [], []
     for chunk in rows.split(batch_size):
-        batch = data.batch(chunk.to(data.past.device), model.config.encoders, model.config.token_encoders).to(device)
-        predicted, logits = model(batch.past, batch.intent, batch.embeddings, batch.tokens)  # [b, K, T, 2], [b, K]
+        batch = data.batch(chunk.to(data.past.device), model.config.encoders, model.config.token_encoders,
+                           model.config.history_encoder).to(device)
+        predicted, logits = model(batch.past, batch.intent, batch.embeddings, batch.tokens, batch.history,
+                                  batch.history_present)  # [b, K, T, 2], [b, K]
         trajectories.append(predicted.float().cpu())
         probabilities.append(logits.float().softmax(dim=-1).cpu())
     model.train(was_training)
@@ -68,8 +70,10 @@ def attention_rows(model: MTRVP, data: SplitData, rows: torch.Tensor,
     was_training = model.training
     model.eval()
     device = next(model.parameters()).device
-    batch = data.batch(rows.to(data.past.device), model.config.encoders, model.config.token_encoders).to(device)
-    attention = model.context_attention(batch.past, batch.intent, batch.embeddings, batch.tokens, modes)
+    batch = data.batch(rows.to(data.past.device), model.config.encoders, model.config.token_encoders,
+                       model.config.history_encoder).to(device)
+    attention = model.context_attention(batch.past, batch.intent, batch.embeddings, batch.tokens, modes, batch.history,
+                                        batch.history_present)
     model.train(was_training)
     return dataclasses.replace(attention, **{name: value.float().cpu() for name, value in vars(attention).items()
                                              if isinstance(value, torch.Tensor)})
@@ -139,6 +143,7 @@ class TrainedRun:
             if data.tokens[name].layout != layout:
                 raise UsageError(f"the cache's '{name}' tokens (grid {data.tokens[name].layout.get('grid')}) are not "
                                  f"the ones {self.checkpoint} was trained on (grid {layout.get('grid')})")
+        data = data.with_image_history(self.model_config.image_history)  # the frames' own past frames, joined here
         return data.with_blank_images() if blank_images or self.blank_images else data
 
 

@@ -40,8 +40,8 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
-from features.dataset import (CHUNK_ROWS, TOKEN_CHUNK_ROWS, TOKEN_PLACEMENTS, ImageTokens, SplitData, holdout_split,
-                              load_split)
+from features.dataset import (CHUNK_ROWS, TOKEN_CHUNK_ROWS, TOKEN_PLACEMENTS, ImageTokens, SplitData, history_steps,
+                              holdout_split, load_split)
 from features.device import autocast_dtype, rank_device
 from features.device import processes as torchrun_place
 from features.encoder_names import ENCODERS
@@ -96,6 +96,10 @@ class TrainConfig:
                                     "the heads turn into all K modes) or modes (K learned mode queries, each plus "
                                     "the intent, each attending to the scene and giving one mode and its logit)",
                           choices=DECODERS)
+    image_history: tuple[float, ...] = option((), "seconds: the model also reads the image encoder's images (with "
+                                                  "--image-tokens grid its tokens) of the same sequence's frames that "
+                                                  "much earlier, each with a learned time embedding, a learned "
+                                                  "'missing' token where the split lacks the frame (e.g. 1,2)")
     blank_images: bool = option(False, "replace every embedding by the encoder's all-black-panorama "
                                         "embedding, in training and evaluation")
     size: str = option("paper", "network size preset: paper (d_model 768, 4 layers) or compact "
@@ -159,6 +163,10 @@ class TrainConfig:
             raise UsageError(f"--holdout is a fraction in [0, 1), got {self.holdout}")
         if not 0 < self.eval_budget < 1:
             raise UsageError(f"--eval-budget is a fraction of the wall time, between 0 and 1; got {self.eval_budget}")
+        for offset in self.image_history:
+            history_steps(offset)
+        if len(set(self.image_history)) != len(self.image_history):
+            raise UsageError(f"--image-history repeats an offset: {self.image_history}")
         if len(set(self.seeds)) != len(self.seeds):
             raise UsageError(f"--seeds repeats a seed: {self.seeds}")
         network = model_config(self)
@@ -181,7 +189,8 @@ def model_config(config: TrainConfig, data: SplitData | None = None) -> ModelCon
         raise UsageError(f"--variant must be one of {list(VARIANTS)}, got {config.variant!r}")
     overrides = {name: getattr(config, name) for name in MODEL_SIZE_FIELDS if getattr(config, name) is not None}
     result = ModelConfig(variant=config.variant, image_encoder=config.image_encoder, modes=config.modes,
-                         intent=config.intent, image_tokens=config.image_tokens, decoder=config.decoder, **{**SIZES[config.size], **overrides})
+                         intent=config.intent, image_tokens=config.image_tokens, decoder=config.decoder,
+                         image_history=tuple(config.image_history), **{**SIZES[config.size], **overrides})
     if data is not None:
         result.embedding_dims = {name: int(data.embeddings[name].shape[1]) for name in result.encoders}
         result.token_layouts = {name: data.tokens[name].layout for name in result.token_encoders}
@@ -289,13 +298,14 @@ def _data_fingerprint(data: SplitData, encoders: tuple[str, ...], *parts: torch.
     """sha256 of what the run learns from and selects by: the names and the contents (past, intent,
     future, embeddings) of the frames of each part (training rows, holdout rows), in order. Where
     the cache lives or how its path was typed does not enter: a run resumes from anywhere, on the
-    same data only."""
+    same data only. With past frames, their rows (`SplitData.history`) of each part's frames too."""
     digest = hashlib.sha256()
     for rows in parts:
         digest.update("\0".join(data.frame_names[rows.cpu().numpy()]).encode() + b"\1")
         for chunk in rows.split(CHUNK_ROWS):
             batch = data.batch(chunk.to(data.past.device), encoders)
-            for values in (batch.past, batch.intent, batch.future, *batch.embeddings.values()):
+            history = () if data.history is None else (data.history[chunk.to(data.history.device)],)
+            for values in (batch.past, batch.intent, batch.future, *batch.embeddings.values(), *history):
                 digest.update(values.cpu().numpy().tobytes())
     return digest.hexdigest()[:16]
 
@@ -393,7 +403,7 @@ def _load_data(config: TrainConfig, device: torch.device
     train_rows, holdout_rows = holdout_split(data, config.holdout, config.seed)  # [N_train], [N_holdout]
     if len(train_rows) < config.batch_size:
         raise UsageError(f"--batch-size {config.batch_size} exceeds the {len(train_rows)} training frames")
-    data = data.to(device, config.token_placement)
+    data = data.to(device, config.token_placement).with_image_history(config.image_history)
     if config.blank_images:  # after the move: a blank view stays one row on the device
         data = data.with_blank_images()
     normalization = compute_normalization(data, train_rows)  # training part only
@@ -610,9 +620,11 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
             group["lr"] = lr
 
         first = (step % steps_per_epoch) * config.batch_size + processes.rank * rank_batch
-        batch = data.batch(order[first:first + rank_batch], network.encoders, network.token_encoders)  # this rank's share
+        batch = data.batch(order[first:first + rank_batch], network.encoders, network.token_encoders,
+                           network.history_encoder)  # this rank's share
         with autocast:
-            trajectories, logits = model(batch.past, batch.intent, batch.embeddings, batch.tokens)  # float32 metres
+            trajectories, logits = model(batch.past, batch.intent, batch.embeddings, batch.tokens, batch.history,
+                                         batch.history_present)  # float32 metres
         loss, parts = winner_takes_all_loss(trajectories, logits, batch.future)
         optimizer.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()

@@ -142,3 +142,48 @@ def test_holdout_groups_by_sequence_and_is_deterministic(toy):
     assert len(holdout_split(data, 0.0, seed=1)[1]) == 0
     with pytest.raises(UsageError, match="--holdout"):
         holdout_split(data, 1.0, seed=1)
+
+
+# Past frames (`SplitData.with_image_history`): joined by sequence id and frame index.
+
+def test_each_frame_gets_its_sequences_frame_that_many_seconds_earlier_or_minus_one(toy):
+    # toy frames are 0.1 s apart (indices 0..7): 0.5 s is 5 indices back, 0.2 s two
+    data = load_split(toy.path, "training", ["vit"]).with_image_history((0.5, 0.2))
+    assert data.history.shape == (80, 2) and data.history.dtype == torch.int64
+    assert data.history_offsets == (0.5, 0.2)
+    for i, name in enumerate(data.frame_names):
+        sequence, index = name.rsplit("-", 1)
+        for column, steps in enumerate((5, 2)):
+            row = int(data.history[i, column])
+            if int(index) < steps:  # the clip's start: -1, not the previous sequence's last frames
+                assert row == -1, (name, steps)
+            else:
+                assert data.frame_names[row] == f"{sequence}-{int(index) - steps:03d}", (name, steps)
+    assert (data.history[:, 0] >= 0).sum() == 10 * 3 and (data.history[:, 1] >= 0).sum() == 10 * 6
+    assert data.with_image_history((0.5, 0.2)) is data and data.with_image_history(()).history is None
+
+
+def test_a_past_frame_left_out_or_in_another_sequence_is_minus_one(tmp_path):
+    frames = ([toy_frame("seqa", i, 8.0, 0.01, with_future=True) for i in (0, 10, 20)]
+              + [toy_frame("seqb", i, 8.0, 0.01, with_future=True) for i in (10, 20)])
+    source = "training_x.tfrecord-00000-of-00001"
+    write_kinematics(tmp_path, source, kinematics_table(frames, list(range(5)), "training", source, {}))
+    kept = [f.name for f in frames if f.name != "seqa-010"]  # seqa-010's JPEG was bad
+    write_embeddings(tmp_path, "vit", source, "training", kept, np.eye(4, 4), np.zeros(4), {"identity": "x"})
+    data = load_split(tmp_path, "training", ["vit"]).with_image_history((1, 2))
+    rows = {name: i for i, name in enumerate(data.frame_names)}
+    history = {name: data.history[i].tolist() for name, i in rows.items()}
+    assert history == {"seqa-000": [-1, -1], "seqa-020": [-1, rows["seqa-000"]],
+                       "seqb-010": [-1, -1], "seqb-020": [rows["seqb-010"], -1]}
+    batch = data.batch(torch.tensor([rows["seqb-020"], rows["seqa-020"]]), ["vit"], history_encoder="vit")
+    assert batch.history.shape == (2, 2, 4) and batch.history.dtype == torch.float16
+    torch.testing.assert_close(batch.history_present, torch.tensor([[True, False], [False, True]]))
+    torch.testing.assert_close(batch.history[0, 0], data.embeddings["vit"][rows["seqb-010"]])
+    torch.testing.assert_close(batch.history[1, 1], data.embeddings["vit"][rows["seqa-000"]])
+    assert data.batch(torch.tensor([0]), ["vit"]).history is None
+
+
+@pytest.mark.parametrize("offset", [0.05, 0, -1, float("nan")])
+def test_an_offset_that_is_no_whole_number_of_frames_is_refused(toy, offset):
+    with pytest.raises(UsageError, match="past-frame offset is a positive multiple of 0.1 s"):
+        load_split(toy.path, "training", ["vit"]).with_image_history((offset,))

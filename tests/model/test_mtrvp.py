@@ -437,3 +437,75 @@ def test_the_default_forward_asks_for_no_weights_and_the_attention_only_in_eval_
     model.train()
     with pytest.raises(RuntimeError, match="eval mode"):
         model.context_attention(past, intent, embeddings, tokens)
+
+
+# Past-frame images (`image_history`).
+
+def history_model(variant: str = "mtrvp", image_tokens: str = "embedding", **options) -> MTRVP:
+    if image_tokens == "grid":
+        return grid_model(variant, image_history=(1.0, 2.0), **options)
+    return MTRVP(ModelConfig(variant=variant, embedding_dims=DIMS, image_history=(1.0, 2.0), **TINY, **options),
+                 normalization())
+
+
+def past_frames(image_tokens: str, batch: int = 3) -> torch.Tensor:
+    torch.manual_seed(2)
+    shape = (batch, 2, 12, GRID_LAYOUTS["vit"]["dimension"]) if image_tokens == "grid" else (batch, 2, DIMS["vit"])
+    return torch.randn(shape).half()
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("image_tokens", ["embedding", "grid"])
+def test_a_missing_past_frame_changes_nothing_and_a_present_one_does(variant, image_tokens):
+    model = history_model(variant, image_tokens).eval()
+    past, intent, embeddings = inputs()
+    tokens = grid_tokens() if image_tokens == "grid" else None
+    history = past_frames(image_tokens)
+    present = torch.tensor([[True, False], [False, False], [True, True]])
+    reference = model(past, intent, embeddings, tokens, history, present)
+    perturbed = history.clone()
+    perturbed[~present] = torch.randn_like(perturbed[~present]) * 100  # the row a missing frame would point at
+    for output, same in zip(model(past, intent, embeddings, tokens, perturbed, present), reference):
+        assert torch.equal(output, same)
+    for frame, offset in ((0, 0), (2, 0), (2, 1)):  # each present past frame is read
+        changed = history.clone()
+        changed[frame, offset] = -changed[frame, offset]
+        moved = model(past, intent, embeddings, tokens, changed, present)[0]
+        assert not torch.allclose(moved[frame], reference[0][frame]), (frame, offset)
+        others = [b for b in range(3) if b != frame]
+        torch.testing.assert_close(moved[others], reference[0][others])  # and only by its own frame
+
+
+def test_the_offsets_are_told_apart_by_their_time_embeddings():
+    model = history_model().eval()
+    past, intent, embeddings = inputs()
+    history = past_frames("embedding")
+    present = torch.ones(3, 2, dtype=torch.bool)
+    swapped = model(past, intent, embeddings, None, history.flip(1), present)[0]
+    assert not torch.allclose(swapped, model(past, intent, embeddings, None, history, present)[0])
+
+
+@pytest.mark.parametrize("image_tokens", ["embedding", "grid"])
+def test_without_history_the_model_is_as_before_and_history_adds_only_its_own_parameters(image_tokens):
+    build = (lambda **o: grid_model("mtrvp", **o)) if image_tokens == "grid" else (
+        lambda **o: MTRVP(ModelConfig(embedding_dims=DIMS, **TINY, **o), normalization()))
+    torch.manual_seed(0)
+    default = build().eval()
+    torch.manual_seed(0)
+    empty = build(image_history=()).eval()
+    torch.manual_seed(0)
+    history = build(image_history=(1.0, 2.0)).eval()
+    assert ModelConfig().image_history == () and default.config.history_encoder is None
+    assert list(default.state_dict()) == list(empty.state_dict())
+    assert sorted(history.state_dict()) == sorted([*default.state_dict(), "history_time", "history_missing"])
+    for name, value in default.state_dict().items():
+        assert torch.equal(history.state_dict()[name], value), name  # created last: the rest initialises alike
+    past, intent, embeddings = inputs()
+    tokens = grid_tokens() if image_tokens == "grid" else None
+    for output, same in zip(default(past, intent, embeddings, tokens), empty(past, intent, embeddings, tokens)):
+        assert torch.equal(output, same)
+    attention = history.context_attention(past, intent, embeddings, tokens, None, past_frames(image_tokens),
+                                          torch.ones(3, 2, dtype=torch.bool))
+    current = 12 if image_tokens == "grid" else 1
+    assert attention.image_tokens == 3 * current and attention.frames == 3
+    assert attention.image.shape == (3, current)  # the report draws the current frame's

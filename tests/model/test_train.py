@@ -522,3 +522,29 @@ def test_compile_trains_the_model_it_checkpoints(cache, tmp_path, monkeypatch):
     expected, _ = load_run(tmp_path / "eager", "last").predict(data)
     actual, _ = load_run(tmp_path / "compiled", "last").predict(data)  # loads into an uncompiled model
     np.testing.assert_allclose(actual, expected, rtol=0, atol=1e-4)
+
+
+def test_past_frames_are_recorded_fingerprinted_and_read_when_predicting(cache, tmp_path):
+    with one_thread():
+        train(config(cache, tmp_path / "history", image_history=(0.2, 0.5), steps=20))
+        train(config(cache, tmp_path / "now", steps=20))
+    saved = {name: json.loads((tmp_path / name / "config.json").read_text()) for name in ("history", "now")}
+    assert saved["history"]["train"]["image_history"] == saved["history"]["model"]["image_history"] == [0.2, 0.5]
+    assert saved["history"]["train"]["data"] != saved["now"]["train"]["data"]  # the history index enters it
+    run = load_run(tmp_path / "history", "last")  # score, predict and submit load it so
+    assert run.model_config.history_encoder == "vit"
+    data = load_split(cache, "training", run.encoders)  # no history: the run joins its own
+    trajectories, _ = run.predict(data)
+    history = data.with_image_history((0.2, 0.5)).history
+    starts = torch.nonzero((history < 0).all(dim=1)).flatten()  # frames with neither past frame
+    later = torch.nonzero((history >= 0).all(dim=1)).flatten()
+    changed = data.embeddings["vit"].clone()
+    changed[starts] = -changed[starts]  # the images of frames only their own prediction reads
+    again, _ = run.predict(dataclasses.replace(data, embeddings={"vit": changed}))
+    readers = torch.unique(torch.cat([torch.nonzero(torch.isin(history[:, h], starts)).flatten() for h in range(2)]))
+    untouched = np.setdiff1d(np.arange(len(data)), np.union1d(starts.numpy(), readers.numpy()))
+    np.testing.assert_array_equal(again[untouched], trajectories[untouched])
+    assert not np.allclose(again[readers.numpy()], trajectories[readers.numpy()])  # later frames read them
+    assert len(later) and len(readers)
+    with pytest.raises(UsageError, match="positive multiple of 0.1 s"):
+        TrainConfig(cache="c", out="o", image_history=(0.25,)).validate()
