@@ -107,7 +107,7 @@ MUTANTS = [
            (f"{TRAIN}::test_blank_images_replace_the_embeddings_in_training_and_prediction",)),
     Mutant("resume_without_rng", "a resumed run does not restore the RNG state", "model/train.py",
            'torch.set_rng_state(rng["cpu"])', "torch.get_rng_state()",
-           (f"{TRAIN}::test_a_killed_and_resumed_run_ends_bit_exact_like_an_uninterrupted_one",)),
+           (f"{TRAIN}::test_a_run_killed_at_a_random_point_and_resumed_ends_bit_exact_like_an_uninterrupted_one",)),
     Mutant("ddp_same_share", "every DDP rank trains on the same share of the batch", "model/train.py",
            "+ processes.rank * rank_batch", "+ 0 * rank_batch",
            (f"{TRAIN}::test_ddp_on_two_cpu_processes_matches_one_process",)),
@@ -185,8 +185,11 @@ def check_snippets(root: Path = ROOT) -> list[str]:
             problems.append(f"{mutant.name}: {mutant.path} holds its snippet {count} times, not once: "
                             f"update tests/mutants.py to the code ({mutant.original!r})")
         for test in mutant.tests:
-            if not (root / test.split("::")[0]).is_file():
-                problems.append(f"{mutant.name}: no test file {test.split('::')[0]}")
+            file, _, name = test.partition("::")
+            if not (root / file).is_file():
+                problems.append(f"{mutant.name}: no test file {file}")
+            elif name and f"def {name}(" not in (root / file).read_text():
+                problems.append(f"{mutant.name}: {file} has no test {name}")
     return problems
 
 
