@@ -103,7 +103,8 @@ class TrainConfig:
     blank_images: bool = option(False, "replace every embedding by the encoder's all-black-panorama "
                                         "embedding, in training and evaluation")
     size: str = option("paper", "network size preset: paper (d_model 768, 4 layers) or compact "
-                                 "(d_model 128, 2 layers, for CPUs); the options below override it", choices=tuple(SIZES))
+                                 "(d_model 128, 2 layers, for CPUs); the options below override it",
+                       choices=tuple(SIZES))
     d_model: int | None = option(None, "state and image token width")
     n_heads: int | None = option(None, "attention heads of the state encoder and the fusion")
     n_layers: int | None = option(None, "state encoder layers")
@@ -573,10 +574,10 @@ def _evaluate_and_checkpoint(step: int, model: MTRVP, optimizer: torch.optim.Opt
 
 
 def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
-    """Train one run (with a progress bar on rank 0 where `show_progress`). Under torchrun every process calls it; rank 0 returns {run_dir, steps,
-    best_step, best (holdout metrics), seconds, samples_per_second (training steps only, not
-    evaluation), evaluation_seconds (evaluations and checkpoints), num_parameters}, the other ranks
-    None."""
+    """Train one run (with a progress bar on rank 0 where `show_progress`). Under torchrun every
+    process calls it; rank 0 returns {run_dir, steps, best_step, best (holdout metrics), seconds,
+    samples_per_second (training steps only, not evaluation), evaluation_seconds (evaluations and
+    checkpoints), num_parameters}, the other ranks None."""
     started = time.perf_counter()
     _check_options(config)
     processes = _start_processes(config)

@@ -224,19 +224,21 @@ def _attention_view(frame, source: AttentionSource, looks, position: int, peak: 
                 f"token's weight in their attention over the {len(image)} image tokens, each state token's weighted "
                 "by the decoder's attention to it (100 % over the image tokens).")
     else:
-        share = float(context[:looks.image_tokens].sum())
+        share = float(looks.image_share[position])
         tokens = "the image token" if source.layout is None else f"the {len(image)} image tokens"
-        text = (f"Where {query} looks: {_percent(share)} of its attention on {tokens}, {_percent(1 - share)} on the "
-                f"{states} state tokens" + ("." if source.layout is None else
-                                           "; each token's share drawn over the part of the cameras it covers, on one colour scale for all "
-                                           "frames."))
+        drawn = ("." if source.layout is None else
+                 "; each token's share drawn over the part of the cameras it covers, on one colour scale for "
+                 "all frames.")
+        text = (f"Where {query} looks: {_percent(share)} of its attention on {tokens}, {_percent(1 - share)} on "
+                f"the {states} state tokens{drawn}")
     if source.blank_images:
         text += " This run saw only blank images; the cameras are the frame's own."
     caption = f'<p class="caption">{html.escape(text)}</p>'
     if source.layout is None or isinstance(frame, str):
         return caption
     label = "share of the image attention" if fusion else "share of the decoder's attention"
-    return image_html(plots.attention_cameras(frame.images, source.layout, image, label, peak), "decoder attention") + caption
+    heat_map = plots.attention_cameras(frame.images, source.layout, image, label, peak)
+    return image_html(heat_map, "decoder attention") + caption
 
 
 def write_report(path: str | Path, title: str, notes: list[str], sections: list[tuple[str, str]]) -> Path:

@@ -124,6 +124,16 @@ class _Output:
     path: Path
     config: dict
 
+    @property
+    def kind(self) -> str:
+        """"kinematics", "images" or "tokens"."""
+        return self.stage.split("/", 1)[0]
+
+    @property
+    def encoder(self) -> str | None:
+        """The encoder of an images or tokens output."""
+        return self.stage.split("/", 1)[1] if "/" in self.stage else None
+
 
 @dataclasses.dataclass
 class StageTally:
@@ -159,9 +169,9 @@ def _plan(shard: Shard, config: PreprocessConfig, encoders: dict,
     current = {o.stage: manifest.current_entry(config.cache, o.stage, identity, o.config, o.path)
                for o in wanted if not config.force}
     # Rewriting an embeddings group removes the tokens inside it: they are rewritten too.
-    rewritten = {o.stage.split("/", 1)[1] for o in wanted if o.stage.startswith("images/") and current.get(o.stage) is None}
+    rewritten = {o.encoder for o in wanted if o.kind == "images" and current.get(o.stage) is None}
     for o in wanted:
-        if o.stage.startswith("tokens/") and o.stage.split("/", 1)[1] in rewritten:
+        if o.kind == "tokens" and o.encoder in rewritten:
             current[o.stage] = None
     return [o for o in wanted if current.get(o.stage) is None], [e for e in current.values() if e is not None]
 
@@ -190,11 +200,11 @@ class _ShardRun:
 
     @property
     def image_outputs(self) -> dict[str, _Output]:
-        return {o.stage.split("/", 1)[1]: o for o in self.outputs if o.stage.startswith("images/")}
+        return {o.encoder: o for o in self.outputs if o.kind == "images"}
 
     @property
     def token_outputs(self) -> dict[str, _Output]:
-        return {o.stage.split("/", 1)[1]: o for o in self.outputs if o.stage.startswith("tokens/")}
+        return {o.encoder: o for o in self.outputs if o.kind == "tokens"}
 
     @property
     def encoders_needed(self) -> set[str]:
@@ -217,13 +227,13 @@ def _encoder_batches(outputs: list[_Output], encoders: dict, batch_size: int, de
                      grid: TokenGrid | None) -> EncoderBatches | None:
     """The batches of the encoders that run in this process (all but IN_WORKERS), for the shard's
     outputs that need them; with the grid for those whose tokens it writes."""
-    names = {o.stage.split("/", 1)[1] for o in outputs if o.stage.startswith(("images/", "tokens/"))}
+    names = {o.encoder for o in outputs if o.encoder is not None}
     in_process = {name: encoders[name] for name in sorted(names) if name != IN_WORKERS}
     if not in_process:
         return None
     from features.encoders import EncoderBatches  # loaded with the encoders already
 
-    tokens = {o.stage.split("/", 1)[1] for o in outputs if o.stage.startswith("tokens/")}
+    tokens = {o.encoder for o in outputs if o.kind == "tokens"}
     return EncoderBatches(in_process, batch_size, device, {name: grid for name in tokens if name in in_process})
 
 
@@ -419,7 +429,8 @@ def preprocess(config: PreprocessConfig, progress: bool = True) -> dict:
         workers = config.workers if config.workers is not None else cores_per_rank(place)
         if plans:
             # encoder -> (the blank panorama's embedding, and its tokens when tokens are stored)
-            blanks = {name: (encoder.blank_embedding(), None if config.grid is None else encoder.blank_tokens(config.grid))
+            blanks = {name: (encoder.blank_embedding(),
+                             None if config.grid is None else encoder.blank_tokens(config.grid))
                       for name, encoder in encoders.items()}
             processing = time.perf_counter()
             with (WorkerPool(workers) as pool,
