@@ -87,7 +87,7 @@ def read_chunk(chunk: Chunk) -> ChunkResult:
     for offset, payload in records:
         location = dict(file=chunk.path, record=record_index[offset], offset=offset)
         try:
-            frame = parse_frame(payload)
+            frame = parse_frame(payload, images=images)
         except BadInput as error:
             bad(error.located(**location))
             continue
@@ -100,7 +100,7 @@ def read_chunk(chunk: Chunk) -> ChunkResult:
         if chunk.kinematics:
             # Without its images the frame no longer holds the record's payload (megabytes of JPEGs):
             # the reader can reuse that memory for the next record instead of faulting in fresh pages.
-            frames.append(dataclasses.replace(frame, images={}))
+            frames.append(dataclasses.replace(frame, images={}) if images else frame)
             frame_offsets.append(offset)
     return ChunkResult(
         kinematics=(kinematics_table(frames, frame_offsets, chunk.split, Path(chunk.path).name, chunk.clusters)

@@ -133,6 +133,8 @@ def _wire_error(where: str, detail: str) -> BadInput:
 
 
 def _varint(buf: memoryview, pos: int, where: str) -> tuple[int, int]:
+    if pos < len(buf) and buf[pos] < 0x80:  # one byte: every key and length but the images' lengths
+        return buf[pos], pos + 1
     result, shift = 0, 0
     while True:
         if pos >= len(buf):
@@ -226,19 +228,22 @@ def _message(message_class, chunks: list[memoryview], where: str):
 
 def _states(name: str, field: str, message, columns: tuple[str, ...], steps: int) -> np.ndarray:
     """(steps, len(columns)) float32 from the named repeated fields, each of exactly `steps` values."""
-    out = np.empty((steps, len(columns)), dtype=np.float32)
-    for j, column in enumerate(columns):
-        values = getattr(message, column)
-        if len(values) != steps:
-            raise _bad(name, f"{field}.{column}", f"expected {steps} values, got {len(values)}")
-        out[:, j] = values
+    # list() converts a repeated field in C; numpy would read it one element at a time (twice as slow)
+    values = [list(getattr(message, column)) for column in columns]
+    for column, column_values in zip(columns, values):
+        if len(column_values) != steps:
+            raise _bad(name, f"{field}.{column}", f"expected {steps} values, got {len(column_values)}")
+    out = np.ascontiguousarray(np.array(values, dtype=np.float32).T)  # (steps, len(columns))
     if not np.isfinite(out).all():
         raise _bad(name, field, "non-finite values")
     return out
 
 
-def parse_frame(payload: bytes) -> Frame:
-    """Parse and validate one E2EDFrame record; raises `BadInput` naming the frame and field."""
+def parse_frame(payload: bytes, images: bool = True) -> Frame:
+    """Parse and validate one E2EDFrame record; raises `BadInput` naming the frame and field.
+
+    With `images=False` the camera images are not looked into, and the frame's `images` is empty:
+    stage 2 reads none, and walking the eight images' fields was most of its parsing time."""
     buf = memoryview(payload)
     frame_chunks, future_chunks, past_chunks, preference_chunks = [], [], [], []
     intent = 0
@@ -255,14 +260,14 @@ def parse_frame(payload: bytes) -> Frame:
         elif wire_type == _VARINT and number == _E2ED_INTENT:
             intent = value - (1 << 64) if value >= 1 << 63 else value
 
-    context_chunks, images = [], {}
+    context_chunks, jpegs = [], {}
     for chunk in frame_chunks:
         for number, wire_type, value, _, _ in _walk(chunk, "frame"):
             if wire_type != _LENGTH_DELIMITED:
                 continue
             if number == _FRAME_CONTEXT:
                 context_chunks.append(value)
-            elif number == _FRAME_IMAGES:
+            elif number == _FRAME_IMAGES and images:
                 camera, jpeg = None, None
                 for image_number, image_wire, image_value, _, _ in _walk(value, "frame.images"):
                     if image_number == _IMAGE_NAME and image_wire == _VARINT:
@@ -270,7 +275,7 @@ def parse_frame(payload: bytes) -> Frame:
                     elif image_number == _IMAGE_BYTES and image_wire == _LENGTH_DELIMITED:
                         jpeg = image_value
                 if camera is not None and jpeg is not None:
-                    images[camera] = jpeg
+                    jpegs[camera] = jpeg
 
     if not context_chunks:
         raise _bad(None, "frame.context", f"missing: the record holds no frame context ({NOT_A_FRAME}?)")
@@ -307,8 +312,7 @@ def parse_frame(payload: bytes) -> Frame:
         if n == 0 or len(rated.pos_y) != n:
             raise _bad(name, field, f"pos_x and pos_y must have the same non-zero length, got "
                        f"{n} and {len(rated.pos_y)}")
-        trajectory = np.stack([np.asarray(rated.pos_x, dtype=np.float32),
-                               np.asarray(rated.pos_y, dtype=np.float32)], axis=1)
+        trajectory = np.ascontiguousarray(np.array([list(rated.pos_x), list(rated.pos_y)], dtype=np.float32).T)
         if not np.isfinite(trajectory).all():
             raise _bad(name, field, "non-finite positions")
         rater_trajectories.append(trajectory)
@@ -317,7 +321,7 @@ def parse_frame(payload: bytes) -> Frame:
     return Frame(
         name=name, sequence_id=key[0], frame_index=key[1], intent=intent,
         past_states=past, future_states=future, rater_trajectories=rater_trajectories,
-        rater_scores=np.asarray(rater_scores, dtype=np.float32), images=images, _context=context)
+        rater_scores=np.asarray(rater_scores, dtype=np.float32), images=jpegs, _context=context)
 
 
 def _key_and_length(number: int, length: int) -> bytes:

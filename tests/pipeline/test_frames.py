@@ -59,6 +59,19 @@ def test_round_trip_of_every_field():
     assert frame.initial_speed == pytest.approx(np.hypot(PAST[-1, 2], PAST[-1, 3]))
 
 
+def test_without_images_a_frame_is_the_same_but_for_its_images():
+    # stage 2 parses so: it reads no JPEG, and the images' fields are not even walked
+    full, bare = parse_frame(_payload()), parse_frame(_payload(), images=False)
+    assert bare.images == {} and len(full.images) == len(IMAGES)
+    assert (bare.name, bare.intent, bare.frame_index) == (full.name, full.intent, full.frame_index)
+    for name in ("past_states", "future_states", "rater_scores"):
+        np.testing.assert_array_equal(getattr(bare, name), getattr(full, name))
+        assert getattr(bare, name).flags.c_contiguous
+    for got, expected in zip(bare.rater_trajectories, full.rater_trajectories, strict=True):
+        np.testing.assert_array_equal(got, expected)
+    assert bare.calibrations.keys() == full.calibrations.keys()
+
+
 def test_images_are_views_into_the_payload_not_copies():
     payload = _payload()
     frame = parse_frame(payload)
