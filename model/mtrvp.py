@@ -19,6 +19,13 @@ keys; `clip_dino` reads the ViT tokens as `mtrvp` does and its query MLP takes, 
 and DINOv2 embeddings, an attention pooling of each one's tokens with the projected intent as the
 query.
 
+With `image_tokens="cells"` the same cached tokens become one image token: flattened, [B, T C], and
+projected by one linear map, so each cell has its own weights and what it shows combines with where
+it is, the linear map over all of them that the ridge probe fits (README "Image tokens in the
+model"). That token then goes where the single embedding goes (`mtrvp`, and the ViT part of
+`clip_dino`, whose query MLP pools the CLIP and DINOv2 tokens as with `grid`); `fusion` refuses it:
+with one key its attention would again be a constant.
+
 With `image_history` (offsets in seconds, H of them) the image encoder's images of the same
 sequence's frames that much earlier join the current one's: each projected as the current image
 is (one token, or T grid tokens), a past frame the split lacks replaced by a learned 'missing'
@@ -56,7 +63,8 @@ import torch.nn.functional as F
 from pipeline.wod_e2e.schema import FUTURE_STEPS, PAST_COLUMNS, PAST_STEPS, Intent
 
 VARIANTS = ("mtrvp", "fusion", "clip_dino")
-IMAGE_TOKENS = ("embedding", "grid")  # one cached embedding per encoder, or its grid of image tokens
+# one cached embedding per encoder, its grid of image tokens, or those tokens as one (module doc)
+IMAGE_TOKENS = ("embedding", "grid", "cells")
 INTENT_ENCODINGS = ("embedding", "linear")  # how the intent becomes the decoder's query (module doc)
 DECODERS = ("intent", "modes")  # the decoder's queries: the intent alone, or K mode queries (module doc)
 QUERY_ENCODERS = ("clip", "dino")  # the embeddings clip_dino's decoder query reads, in that order
@@ -70,7 +78,7 @@ class ModelConfig:
     variant: str = "mtrvp"  # mtrvp | fusion | clip_dino
     image_encoder: str = "vit"  # the cached embedding that becomes the image token
     embedding_dims: dict[str, int] = dataclasses.field(default_factory=dict)  # encoder -> D
-    image_tokens: str = "embedding"  # embedding | grid, see the module docstring
+    image_tokens: str = "embedding"  # embedding | grid | cells, see the module docstring
     # encoder -> its tokens' layout as the cache stores it: dimension C, and per token camera, row, column
     token_layouts: dict[str, dict] = dataclasses.field(default_factory=dict)
     d_model: int = 768  # state and image tokens
@@ -97,7 +105,7 @@ class ModelConfig:
     @property
     def token_encoders(self) -> tuple[str, ...]:
         """The encoders whose cached image tokens this model reads (none with single embeddings)."""
-        return self.encoders if self.image_tokens == "grid" else ()
+        return self.encoders if self.image_tokens != "embedding" else ()
 
     @property
     def history_encoder(self) -> str | None:
@@ -200,6 +208,18 @@ class TokenInput(nn.Module):
         return x
 
 
+class CellsInput(nn.Module):
+    """Normalised image tokens [..., T, C] -> one token [..., width]: every cell's values through
+    one linear map, each cell with its own weights (module docstring)."""
+
+    def __init__(self, layout: dict, width: int):
+        super().__init__()
+        self.project = nn.Linear(len(layout["camera"]) * layout["dimension"], width)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        return self.project(tokens.flatten(-2))  # [..., T C] -> [..., width]
+
+
 @dataclasses.dataclass
 class ContextAttention:
     """Where the decoder's query looks (`MTRVP.context_attention`), B frames.
@@ -249,6 +269,9 @@ class MTRVP(nn.Module):
             raise ValueError(f"ModelConfig.token_layouts lacks {missing}")
         d, dims = config.d_model, config.embedding_dims
         grid = config.image_tokens == "grid"
+        if config.image_tokens == "cells" and config.variant == "fusion":
+            raise ValueError("image tokens 'cells' make one image token, over which Vision Fusion's attention "
+                             "is a constant: use 'grid' with fusion")
         if config.decoder not in DECODERS:
             raise ValueError(f"unknown decoder {config.decoder!r}; expected one of {DECODERS}")
         self.normalization = InputNormalization(normalization, config.encoders, config.token_encoders)
@@ -262,6 +285,8 @@ class MTRVP(nn.Module):
                                                    enable_nested_tensor=False)
         if grid:
             self.image_in = TokenInput(config.token_layouts[config.image_encoder], d)
+        elif config.image_tokens == "cells":
+            self.image_in = CellsInput(config.token_layouts[config.image_encoder], d)
         else:
             self.image_in = nn.Linear(dims[config.image_encoder], d)
         if config.variant == "fusion":
@@ -276,7 +301,7 @@ class MTRVP(nn.Module):
             raise ValueError(f"unknown intent encoding {config.intent!r}; expected one of {INTENT_ENCODINGS}")
         self.intent = (nn.Embedding(len(Intent), config.d_intent) if config.intent == "embedding"
                        else nn.Linear(1, config.d_intent))
-        if config.variant == "clip_dino" and grid:
+        if config.variant == "clip_dino" and config.token_encoders:
             # each encoder's tokens pooled by attention, the projected intent as the one query
             self.pool_query = nn.Linear(config.d_intent, config.d_decoder)
             self.pool_tokens = nn.ModuleDict({name: TokenInput(config.token_layouts[name], config.d_decoder)
@@ -285,7 +310,7 @@ class MTRVP(nn.Module):
                                                                    dropout=config.dropout, batch_first=True)
                                        for name in QUERY_ENCODERS})
         if config.variant == "clip_dino":
-            query_in = config.d_intent + (len(QUERY_ENCODERS) * config.d_decoder if grid
+            query_in = config.d_intent + (len(QUERY_ENCODERS) * config.d_decoder if config.token_encoders
                                           else sum(dims[name] for name in QUERY_ENCODERS))
             self.query_mlp = nn.Sequential(nn.Linear(query_in, config.d_decoder), nn.GELU(),
                                            nn.Linear(config.d_decoder, config.d_intent))
@@ -322,10 +347,13 @@ class MTRVP(nn.Module):
         return sum(p.numel() for p in self.parameters())
 
     def image(self, embeddings: dict[str, torch.Tensor], tokens: dict[str, torch.Tensor] | None) -> torch.Tensor:
-        """The image tokens of the scene context: [B, 1, d] from the embedding, or [B, T, d] from the grid."""
+        """The image tokens of the scene context: [B, 1, d] from the embedding or the cells, or [B, T, d]
+        from the grid."""
         name = self.config.image_encoder
         if self.config.image_tokens == "grid":
             return self.image_in(self.normalization.tokens(name, tokens[name]))  # [B, T, d]
+        if self.config.image_tokens == "cells":
+            return self.image_in(self.normalization.tokens(name, tokens[name]))[:, None]  # [B, 1, d]
         return self.image_in(self.normalization.embedding(name, embeddings[name]))[:, None]  # [B, 1, d]
 
     def past_images(self, history: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
@@ -335,6 +363,8 @@ class MTRVP(nn.Module):
         name = self.config.image_encoder
         if self.config.image_tokens == "grid":
             images = self.image_in(self.normalization.tokens(name, history))  # [B, H, T, d]
+        elif self.config.image_tokens == "cells":
+            images = self.image_in(self.normalization.tokens(name, history))[:, :, None]  # [B, H, 1, d]
         else:
             images = self.image_in(self.normalization.embedding(name, history))[:, :, None]  # [B, H, 1, d]
         images = torch.where(present[:, :, None, None], images, self.history_missing[:, None].to(images.dtype))
@@ -410,7 +440,7 @@ class MTRVP(nn.Module):
             query = self.intent(intent)  # [B, d_intent]
         else:
             query = self.intent(intent[:, None].float())  # [B, d_intent], affine in the integer
-        if config.variant == "clip_dino" and config.image_tokens == "grid":
+        if config.variant == "clip_dino" and config.token_encoders:
             pool_query = self.pool_query(query)[:, None]  # [B, 1, e]
             pooled = []
             for name in QUERY_ENCODERS:

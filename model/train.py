@@ -82,10 +82,12 @@ class TrainConfig:
     variant: str = option("mtrvp", "network variant: mtrvp, fusion or clip_dino", choices=VARIANTS)
     image_encoder: str = option("vit", "cached embedding for the image token", choices=ENCODERS)
     image_tokens: str = option("embedding", "what of the image the model reads: embedding (one cached vector per "
-                                            "encoder, the paper's) or grid (the encoder's cached grid of image "
-                                            "tokens, with learned camera, row and column embeddings)",
+                                            "encoder, the paper's), grid (the encoder's cached grid of image "
+                                            "tokens, with learned camera, row and column embeddings) or cells "
+                                            "(those tokens through one linear map into one image token; not "
+                                            "with fusion)",
                                choices=IMAGE_TOKENS)
-    token_placement: str = option("auto", "with --image-tokens grid, where the tokens live: device (copied to it), "
+    token_placement: str = option("auto", "with --image-tokens grid or cells, where the tokens live: device (copied to it), "
                                           "stream (read from the cache per batch) or auto (device when they take at "
                                           "most half its free memory)", choices=TOKEN_PLACEMENTS)
     modes: int = option(20, "K predicted trajectories; 1 is the single-trajectory ablation")
@@ -164,6 +166,9 @@ class TrainConfig:
             raise UsageError(f"--holdout is a fraction in [0, 1), got {self.holdout}")
         if not 0 < self.eval_budget < 1:
             raise UsageError(f"--eval-budget is a fraction of the wall time, between 0 and 1; got {self.eval_budget}")
+        if self.image_tokens == "cells" and self.variant == "fusion":
+            raise UsageError("--image-tokens cells makes one image token, over which Vision Fusion's attention "
+                             "is a constant: use --image-tokens grid with --variant fusion")
         for offset in self.image_history:
             history_steps(offset)
         if len(set(self.image_history)) != len(self.image_history):

@@ -177,11 +177,11 @@ GRID_LAYOUTS = {name: {"grid": "6x2", "dimension": d + 2, "camera": [0, 0, 1, 1,
                        "row": [0] * 6 + [1] * 6, "column": list(range(6)) * 2} for name, d in DIMS.items()}
 
 
-def grid_model(variant: str, **options) -> MTRVP:
+def grid_model(variant: str, image_tokens: str = "grid", **options) -> MTRVP:
     stats = normalization()
     stats.token_mean = {k: torch.zeros(12, layout["dimension"]) for k, layout in GRID_LAYOUTS.items()}
     stats.token_std = {k: torch.ones(12, layout["dimension"]) for k, layout in GRID_LAYOUTS.items()}
-    config = ModelConfig(variant=variant, embedding_dims=DIMS, image_tokens="grid", token_layouts=GRID_LAYOUTS,
+    config = ModelConfig(variant=variant, embedding_dims=DIMS, image_tokens=image_tokens, token_layouts=GRID_LAYOUTS,
                          **TINY, **options)
     return MTRVP(config, stats)
 
@@ -215,6 +215,30 @@ def test_the_same_tokens_in_other_cells_give_another_output():
     tokens = grid_tokens()
     swapped = {**tokens, "vit": tokens["vit"].flip(1)}
     assert not torch.allclose(model(past, intent, embeddings, swapped)[0], model(past, intent, embeddings, tokens)[0])
+
+
+@pytest.mark.parametrize("variant", ["mtrvp", "clip_dino"])
+def test_cells_make_one_image_token_in_which_every_cell_has_its_own_weights(variant):
+    model = grid_model(variant, image_tokens="cells").eval()
+    past, intent, embeddings = inputs()
+    tokens = grid_tokens()
+    reference, _ = model(past, intent, embeddings, tokens)
+    assert model.image(embeddings, tokens).shape == (3, 1, model.config.d_model)
+    torch.testing.assert_close(model(past, intent, {k: -v for k, v in embeddings.items()}, tokens)[0], reference)
+    for token in (0, 11):
+        changed = {**tokens, "vit": tokens["vit"].clone()}
+        changed["vit"][:, token] = -changed["vit"][:, token]
+        assert not torch.allclose(model(past, intent, embeddings, changed)[0], reference), token
+    # the same values in other cells are another image: each cell has its own weights
+    swapped = {**tokens, "vit": tokens["vit"].flip(1)}
+    assert not torch.allclose(model(past, intent, embeddings, swapped)[0], reference)
+    looks = model.context_attention(past, intent, embeddings, tokens)
+    assert looks.context.shape == (3, 17) and looks.image_tokens == 1
+
+
+def test_fusion_refuses_cells_whose_one_token_it_could_not_choose_among():
+    with pytest.raises(ValueError, match="use 'grid' with fusion"):
+        grid_model("fusion", image_tokens="cells")
 
 
 def test_fusion_over_grid_tokens_is_an_attention_that_chooses_and_learns_where():
@@ -442,24 +466,26 @@ def test_the_default_forward_asks_for_no_weights_and_the_attention_only_in_eval_
 # Past-frame images (`image_history`).
 
 def history_model(variant: str = "mtrvp", image_tokens: str = "embedding", **options) -> MTRVP:
-    if image_tokens == "grid":
-        return grid_model(variant, image_history=(1.0, 2.0), **options)
+    if image_tokens != "embedding":
+        return grid_model(variant, image_tokens, image_history=(1.0, 2.0), **options)
     return MTRVP(ModelConfig(variant=variant, embedding_dims=DIMS, image_history=(1.0, 2.0), **TINY, **options),
                  normalization())
 
 
 def past_frames(image_tokens: str, batch: int = 3) -> torch.Tensor:
     torch.manual_seed(2)
-    shape = (batch, 2, 12, GRID_LAYOUTS["vit"]["dimension"]) if image_tokens == "grid" else (batch, 2, DIMS["vit"])
+    shape = ((batch, 2, 12, GRID_LAYOUTS["vit"]["dimension"]) if image_tokens != "embedding"
+             else (batch, 2, DIMS["vit"]))
     return torch.randn(shape).half()
 
 
-@pytest.mark.parametrize("variant", VARIANTS)
-@pytest.mark.parametrize("image_tokens", ["embedding", "grid"])
+@pytest.mark.parametrize("variant, image_tokens", [(variant, image_tokens) for variant in VARIANTS
+                                                  for image_tokens in ("embedding", "grid", "cells")
+                                                  if (variant, image_tokens) != ("fusion", "cells")])
 def test_a_missing_past_frame_changes_nothing_and_a_present_one_does(variant, image_tokens):
     model = history_model(variant, image_tokens).eval()
     past, intent, embeddings = inputs()
-    tokens = grid_tokens() if image_tokens == "grid" else None
+    tokens = grid_tokens() if image_tokens != "embedding" else None
     history = past_frames(image_tokens)
     present = torch.tensor([[True, False], [False, False], [True, True]])
     reference = model(past, intent, embeddings, tokens, history, present)

@@ -92,6 +92,8 @@ def test_by_default_evaluation_follows_the_time_budget(cache, tmp_path):
     assert summary["evaluation_seconds"] > 0 and checkpoint_path(tmp_path / "run", "best").is_file()
     with pytest.raises(UsageError, match="--eval-budget"):
         train(config(cache, tmp_path / "bad", eval_budget=1.5))
+    with pytest.raises(UsageError, match="use --image-tokens grid with --variant fusion"):
+        train(config(cache, tmp_path / "bad", variant="fusion", image_tokens="cells"))
 
 
 def test_fp16_trains_with_a_scaled_loss(cache, tmp_path, monkeypatch):
@@ -148,8 +150,9 @@ def test_training_drives_the_loss_down_and_beats_constant_velocity(cache, tmp_pa
     assert saved["train_frames"] + saved["holdout_frames"] == len(data)
 
 
-@pytest.mark.parametrize("image_tokens", ["embedding", "grid"])
-@pytest.mark.parametrize("variant", ["mtrvp", "fusion", "clip_dino"])
+@pytest.mark.parametrize("variant, image_tokens", [(variant, image_tokens) for image_tokens in ("embedding", "grid")
+                                                  for variant in ("mtrvp", "fusion", "clip_dino")]
+                         + [("mtrvp", "cells")])
 def test_every_variant_trains_and_predicts_on_the_preprocessed_synthetic_cache(synthetic_cache, tmp_path, variant,
                                                                                image_tokens):
     # The real path end to end: generator -> preprocess (tiny encoders) -> train -> predict on val.
@@ -159,7 +162,7 @@ def test_every_variant_trains_and_predicts_on_the_preprocessed_synthetic_cache(s
     assert np.isfinite(summary["best"]["holdout_ade_5s_top1"])
     run = load_run(tmp_path / variant, "best")
     assert run.train_config["image_tokens"] == image_tokens
-    assert run.token_encoders == (run.encoders if image_tokens == "grid" else ())
+    assert run.token_encoders == (run.encoders if image_tokens != "embedding" else ())
     val = load_split(synthetic_cache, "val", run.encoders, run.token_encoders)
     trajectories, probabilities = run.predict(val)
     assert trajectories.shape == (len(val), 20, 20, 2) and np.isfinite(trajectories).all()
