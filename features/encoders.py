@@ -23,7 +23,8 @@ Each model sees the panorama through its own checkpoint's preprocessing (resize,
 rescale, normalise), read from the checkpoint's image processor and applied here in torch, batched
 on the device: on a GPU the model takes a few milliseconds a frame, less than the processors' PIL
 path on a CPU core. The resize runs as PIL does, horizontal pass then vertical, each rounded to
-uint8, which reproduces the PIL processor to one grey level.
+uint8, which reproduces the PIL processor to one grey level: on a CPU by torch's uint8 kernel (a
+port of Pillow-SIMD's), elsewhere by two float passes, each rounded.
 
 `google/vit-base-patch16-384` is an ImageNet classification checkpoint (`ViTForImageClassification`,
 which has no pooler), so it holds no `pooler.dense` weights and `ViTModel.from_pretrained` would
@@ -269,17 +270,29 @@ class Preprocessing:
             return (edge, scaled) if height <= width else (scaled, edge)
         return self.resize["height"], self.resize["width"]
 
-    def __call__(self, panoramas: torch.Tensor) -> torch.Tensor:
-        """uint8 [B, S, S, 3] on the device -> float32 pixel values [B, 3, H, W]."""
-        x = panoramas.permute(0, 3, 1, 2).float()  # [B, 3, S, S], 0..255
-        height, width = self.resized_shape(x.shape[2], x.shape[3])
-        # PIL resizes horizontally, then vertically, rounding each pass to uint8; so do we.
+    def float_resize(self, x: torch.Tensor, height: int, width: int) -> torch.Tensor:
+        """float32 [B, 3, S, S] 0..255 -> [B, 3, height, width]: PIL's resize in float, a horizontal
+        pass, then a vertical one, each rounded to uint8 as PIL rounds them."""
         if width != x.shape[3]:
             x = F.interpolate(x, size=(x.shape[2], width), mode=self.resample, antialias=True)
             x = x.clamp_(0, 255).round_()
         if height != x.shape[2]:
             x = F.interpolate(x, size=(height, width), mode=self.resample, antialias=True)
             x = x.clamp_(0, 255).round_()
+        return x
+
+    def __call__(self, panoramas: torch.Tensor) -> torch.Tensor:
+        """uint8 [B, S, S, 3] on the device -> float32 pixel values [B, 3, H, W]."""
+        x = panoramas.permute(0, 3, 1, 2)  # [B, 3, S, S] uint8, channels last in memory
+        height, width = self.resized_shape(x.shape[2], x.shape[3])
+        if (height, width) == (x.shape[2], x.shape[3]):
+            x = x.float()
+        elif x.device.type == "cpu":
+            # torch's uint8 kernel (CPU only) resizes as PIL does, 15-18x faster than the float
+            # passes (measured on 384 -> 224 and 256)
+            x = F.interpolate(x, size=(height, width), mode=self.resample, antialias=True).float()
+        else:
+            x = self.float_resize(x.float(), height, width)
         if self.crop is not None:
             crop_height, crop_width = self.crop
             if crop_height > height or crop_width > width:
