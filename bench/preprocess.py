@@ -11,13 +11,12 @@ The shard repeats a few distinct synthetic frames under distinct names; parsing 
 the same whatever the content, and the file is read from the page cache after a warm-up pass. 1 and 2
 follow bench/timing.py: one pinned core, interleaved repetitions, medians of paired ratios.
 
-    python -m bench.preprocess [--records 120] [--distinct 6] [--repeats 5]
+    python -m bench.preprocess [--records 120] [--timing-records 480] [--distinct 6] [--repeats 5]
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import struct
 import subprocess
@@ -113,7 +112,10 @@ def peak_rss_mb(data: Path, cache: Path, stages: str, encoders: str) -> float:
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--records", type=int, default=120)
+    parser.add_argument("--records", type=int, default=120, help="records of each shard stage 1 and the memory part read")
+    parser.add_argument("--timing-records", type=int, default=480,
+                        help="records of the shard that 1 and 2 time: real shards hold 750-1,600 frames, and "
+                             "preprocess's fixed cost a shard (about 7 ms) weighs on a short one")
     parser.add_argument("--distinct", type=int, default=6)
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args(argv)
@@ -122,12 +124,12 @@ def main(argv: list[str] | None = None) -> dict:
         tmp = Path(tmp)
         data = tmp / "data"
         data.mkdir()
-        shard = realistic_shards(data, args.records, args.distinct)[-1]
+        realistic_shards(data, args.records, args.distinct)
+        timing = tmp / "timing"  # one shard, read by 1 and 2
+        timing.mkdir()
+        shard = realistic_shards(timing, args.timing_records, args.distinct, shards=1)[0]
         megabytes = shard.stat().st_size / 1e6
-        alone = tmp / "alone"  # the same shard alone, for stage 2 through preprocess
-        alone.mkdir()
-        os.link(shard, alone / shard.name)
-        stage2_config = PreprocessConfig(data=alone, cache=tmp / "cache2", stages=("kinematics",), workers=0,
+        stage2_config = PreprocessConfig(data=timing, cache=tmp / "cache2", stages=("kinematics",), workers=0,
                                          force=True)
         with one_core():
             seconds = interleaved({
@@ -145,13 +147,13 @@ def main(argv: list[str] | None = None) -> dict:
         memory = {(stage, size): peak_rss_mb(directory, tmp / f"mem-{stage}-{size}", stage, "thumbnail,vit")
                   for stage in ("kinematics", "images") for size, directory in (("1x", data), ("2x", long))}
 
-    rates = {name: args.records / statistics.median(values) for name, values in seconds.items()}
+    rates = {name: args.timing_records / statistics.median(values) for name, values in seconds.items()}
     ratios = {name: paired_ratio(seconds[BARE], values) for name, values in seconds.items()}
-    print(f"{args.records} records, {megabytes / args.records:.2f} MB each ({megabytes:.0f} MB), one core, "
+    print(f"{args.timing_records} records, {megabytes / args.timing_records:.2f} MB each ({megabytes:.0f} MB), one core, "
           f"{args.repeats} interleaved rounds")
     print(f"{'':56} {'records/s':>10} {'MB/s':>8} {'/ bare':>7}")
     for name, rate in rates.items():
-        print(f"{name:56} {rate:10.1f} {rate * megabytes / args.records:8.0f} {ratios[name]:7.2f}")
+        print(f"{name:56} {rate:10.1f} {rate * megabytes / args.timing_records:8.0f} {ratios[name]:7.2f}")
     print(f"read_records + parse_frame / bare loop with CRCs: {ratios[OURS]:.2f}x (target >= 1.0)")
     print(f"stage 2 (kinematics) through preprocess / bare loop with CRCs: {ratios[STAGE2]:.2f}x (target >= 1.8)")
     print("stage 1 frames/s on this CPU (one decoding worker + the encoder in the main process, tiny models):")
@@ -160,7 +162,7 @@ def main(argv: list[str] | None = None) -> dict:
     print("peak RSS (MB) of a run in one process, shard of 1x and 2x the records:")
     for stage in ("kinematics", "images"):
         print(f"  {stage:10} {memory[(stage, '1x')]:8.0f} {memory[(stage, '2x')]:8.0f}")
-    return {"record_mb": megabytes / args.records, "records_per_s": rates, "over_bare": ratios,
+    return {"record_mb": megabytes / args.timing_records, "timing_records": args.timing_records, "records_per_s": rates, "over_bare": ratios,
             "ours_over_bare": ratios[OURS], "stage2_frames_per_s": rates[STAGE2],
             "stage2_over_bare": ratios[STAGE2], "stage1_frames_per_s": stage1,
             "peak_rss_mb": {f"{stage}_{size}": mb for (stage, size), mb in memory.items()}}

@@ -53,6 +53,7 @@ class DemoRun:
     image_encoder: str = "vit"
     blank_images: bool = False
     modes: int = 20
+    image_tokens: str = "embedding"  # train --image-tokens
     seeds: tuple[int, ...] = ()  # several: trained as one run per seed, scored as one row
 
 
@@ -65,6 +66,9 @@ DEMO_RUNS = (
     DemoRun("fusion-blank", f"Vision Fusion, {score.TRAINED_BLANK}", "fusion", blank_images=True),
     DemoRun("fusion-single", "Vision Fusion, single trajectory", "fusion", modes=1),
     DemoRun("clip-dino", "CLIP + DINOv2 query fusion", "clip_dino"),
+    # Beyond the paper: the tiny ViT's cached 6x2 tokens as one image token (README, "Image tokens in
+    # the model"), the best of this project's additions on this data
+    DemoRun("mtrvp-cells", "MTR-VP, tiny ViT's tokens as cells", "mtrvp", image_tokens="cells"),
     DemoRun("mtrvp-thumbnail", "MTR-VP, thumbnail feature", "mtrvp", image_encoder="thumbnail",
             seeds=HEADLINE_SEEDS),
     DemoRun("mtrvp-thumbnail-blank", f"MTR-VP, thumbnail feature, {score.TRAINED_BLANK}", "mtrvp",
@@ -113,7 +117,8 @@ def train_config(run: DemoRun, cache: Path, runs: Path, settings: DemoSettings, 
     resume = bool(run.seeds) or checkpoint_path(runs / run.name, "last").is_file()
     return train.TrainConfig(
         cache=str(cache), out=str(runs / run.name), variant=run.variant, image_encoder=run.image_encoder,
-        modes=run.modes, blank_images=run.blank_images, seeds=run.seeds, device=device, resume=resume,
+        modes=run.modes, image_tokens=run.image_tokens, blank_images=run.blank_images, seeds=run.seeds,
+        device=device, resume=resume,
         **{"eval_every": EVAL_EVERY, **settings.training})
 
 

@@ -6,6 +6,7 @@ import re
 import pytest
 
 from model import demo, score
+from model.predict import SEED_DIR
 from pipeline.wod_e2e.errors import UsageError
 from tests.conftest import SMALL_SYNTH
 
@@ -31,6 +32,10 @@ def test_every_run_is_scored_and_reported(finished):
     assert set(summary["results"]) == {run.name for run in demo.DEMO_RUNS}
     for run in demo.DEMO_RUNS:
         assert (out / "runs" / run.name / "score-val" / "report.html").is_file()
+        first = out / "runs" / run.name / (SEED_DIR.format(run.seeds[0]) if run.seeds else "")
+        trained = json.loads((first / "config.json").read_text())["train"]
+        assert trained["image_tokens"] == run.image_tokens
+    assert "cells" in {run.image_tokens for run in demo.DEMO_RUNS}
     page = (out / "report.html").read_text()
     for run in demo.DEMO_RUNS:
         assert run.label in page and f'href="runs/{run.name}/score-val/report.html"' in page
