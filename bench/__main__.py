@@ -68,6 +68,9 @@ def table(results: dict) -> list[tuple[str, str, str, str, bool | None]]:
          f">= 1.0x bare: {pre['ours_over_bare']:.2f}x", pre["ours_over_bare"] >= 1.0),
         ("stage 2 kinematics through preprocess (1 core)", f"{pre['stage2_frames_per_s']:.0f} frames/s",
          f"bare loop {bare:.0f} rec/s", f">= 1.8x bare: {pre['stage2_over_bare']:.2f}x", pre["stage2_over_bare"] >= 1.8),
+        ("read_records alone, both CRCs, nothing parsed (1 core): stage 2's ceiling",
+         f"{rates[preprocess.READ_ONLY]:.0f} rec/s", f"bare loop {bare:.0f} rec/s",
+         f"{pre['over_bare'][preprocess.READ_ONLY]:.2f}x bare", None),
     ]
     for kind in ("photographs", "synthetic"):
         p = pano[kind]

@@ -3,7 +3,8 @@
 1. `read_records` + `parse_frame` on one core, beside a bare loop of reading plus a full protobuf
    parse of the same file (target: at least as fast), with and without the CRC checks in the bare loop.
 2. Stage 2 (kinematics) through `preprocess` on one core (index, read, parse, the table, Parquet
-   and the manifest) beside that bare loop (target: >= 1.8x).
+   and the manifest) beside that bare loop (target: >= 1.8x), and `read_records` alone (the data
+   and length CRCs over the mapped shard, nothing parsed): the ceiling of any reader that checks them.
 3. Stage 1 frames/s per encoder on this CPU (a worker decodes, the main process encodes).
 4. Peak memory of both stages on a shard and on one twice as long (streaming: it must not grow).
 
@@ -37,6 +38,7 @@ OURS = "read_records + parse_frame"
 BARE = "bare loop: read + full protobuf parse, CRCs checked"
 BARE_NO_CRC = "bare loop: read + full protobuf parse, no CRCs"
 STAGE2 = "stage 2 through preprocess (kinematics, Parquet)"
+READ_ONLY = "read_records alone: both CRCs, no parse"  # the most any reader that checks them can reach
 ENCODERS = ("thumbnail", "vit", "clip", "dino")
 
 
@@ -77,6 +79,10 @@ def bare_loop(path: Path, check_crc: bool) -> int:
             schema.E2EDFrame.FromString(data)
             count += 1
     return count
+
+
+def read_only(path: Path) -> int:
+    return sum(1 for _ in read_records(path))
 
 
 def ours(path: Path) -> int:
@@ -137,6 +143,7 @@ def main(argv: list[str] | None = None) -> dict:
                 BARE: lambda: bare_loop(shard, True),
                 BARE_NO_CRC: lambda: bare_loop(shard, False),
                 STAGE2: lambda: preprocess(stage2_config, progress=False),
+                READ_ONLY: lambda: read_only(shard),
             }, args.repeats)
         stage1 = {name: _stage_rate(data, tmp / f"cache1-{name}", stages=("images",), encoders=(name,),
                                     **TINY_CHECKPOINTS, workers=1) for name in ENCODERS}
