@@ -89,6 +89,10 @@ def table(results: dict) -> list[tuple[str, str, str, str, bool | None]]:
                  f"near zero cost, >= {token_cost.TARGET}x: {tok['ratio']:.2f}x", tok["ratio"] >= token_cost.TARGET))
     for name, row in enc["encoders"].items():
         rows.append((f"encoder {name} ({enc['size']}) alone", f"{row['frames_per_s']:.0f} frames/s", "", "", None))
+    for name, speedup in enc["resize_speedup"].items():
+        if speedup is not None:
+            rows.append((f"encoder {name}: its input resized on the CPU by the uint8 kernel (1 core, paired)",
+                         f"{speedup:.1f}x", "the float passes a GPU runs", "faster", speedup > 1))
     memory = pre["peak_rss_mb"]
     for stage in ("kinematics", "images"):
         one, two = memory[stage + "_1x"], memory[stage + "_2x"]

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 import transformers
 
-from bench.timing import timed
+from bench.timing import interleaved, one_core, paired_ratio, timed
 from features.encoders import ENCODERS, TINY, PretrainedEncoder, load_encoder, save_random_checkpoint
 from features.panorama import PANORAMA_SIZE
 
@@ -51,6 +51,19 @@ def measure(encoder, panoramas: np.ndarray, batches: int) -> dict:
     return row
 
 
+def resize_speedup(encoder: PretrainedEncoder, panoramas: np.ndarray, repeats: int) -> float | None:
+    """How many times faster the CPU's uint8 resize is than the float passes a GPU runs, on one pinned
+    core (bench/timing.py); None for an encoder that takes the panorama at its size."""
+    pixels = torch.from_numpy(panoramas).permute(0, 3, 1, 2)  # [B, 3, S, S] uint8
+    height, width = encoder.preprocessing.resized_shape(*pixels.shape[2:])
+    if (height, width) == tuple(pixels.shape[2:]):
+        return None
+    with one_core(), torch.inference_mode():
+        seconds = interleaved({"float": lambda: encoder.preprocessing.float_resize(pixels.float(), height, width),
+                               "uint8": lambda: encoder.preprocessing.uint8_resize(pixels, height, width)}, repeats)
+    return paired_ratio(seconds["float"], seconds["uint8"])
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--base", action="store_true", help="real-size architectures with random weights")
@@ -67,8 +80,10 @@ def main(argv: list[str] | None = None) -> dict:
     panoramas = np.random.default_rng(SEED).integers(
         0, 256, (args.batch, PANORAMA_SIZE, PANORAMA_SIZE, 3), dtype=np.uint8)
     with tempfile.TemporaryDirectory() as scratch:
-        results = {name: measure(build(name, size, Path(scratch), args.device), panoramas, args.batches)
-                   for name in ENCODERS}
+        encoders = {name: build(name, size, Path(scratch), args.device) for name in ENCODERS}
+        results = {name: measure(encoder, panoramas, args.batches) for name, encoder in encoders.items()}
+    resizes = {name: resize_speedup(encoder, panoramas, 2 * args.batches + 1) for name, encoder in encoders.items()
+               if isinstance(encoder, PretrainedEncoder)} if args.device == "cpu" else {}
 
     print(f"{size} encoders on {args.device} ({args.threads} torch threads), batches of {args.batch} "
           f"{PANORAMA_SIZE}x{PANORAMA_SIZE} panoramas, {args.batches} timed batches")
@@ -77,7 +92,10 @@ def main(argv: list[str] | None = None) -> dict:
     for name, row in results.items():
         print(f"{name:10} {row['parameters']:12,} {row['dim']:5} {row['dtype']:>9} {row['frames_per_s']:16.1f} "
               f"{row['best_frames_per_s']:9.1f} {1e3 / row['frames_per_s']:9.1f} {row['preprocess_ms']:23.1f}")
-    return {"size": size, "device": args.device, "threads": args.threads, "batch": args.batch, "encoders": results}
+    for name, speedup in resizes.items():
+        print(f"{name}: the CPU's uint8 resize of its input, against the float passes (1 core, paired): "
+              + ("none, it takes the panorama at its size" if speedup is None else f"{speedup:.1f}x"))
+    return {"resize_speedup": resizes, "size": size, "device": args.device, "threads": args.threads, "batch": args.batch, "encoders": results}
 
 
 if __name__ == "__main__":

@@ -174,15 +174,17 @@ def image_tokens_cost(cache: Path, config: TrainConfig, repeats: int) -> dict:
             "cpu_seconds": seconds}
 
 
-# Run in a fresh process each, so that ru_maxrss (KiB on Linux) is this load's peak alone.
-PEAK_RSS = "resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024"
+# Run in a fresh process each, which reports its own VmHWM (kB): getrusage's ru_maxrss carries the
+# parent's peak over exec, and under `mtrvp bench`, whose process had grown to 5 GB, it said 5.3 GB
+# for a load that peaks at 3.1.
+PEAK_RSS = "int([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1]) * 1024"
 IMPORT_ONLY = f"""
-import json, resource
+import json
 import features.dataset
 print(json.dumps({{"peak_rss": {PEAK_RSS}}}))
 """
 LOAD = f"""
-import json, resource, sys
+import json, sys
 from features.dataset import load_split
 data = load_split(sys.argv[1], "training", sys.argv[2].split(","))
 print(json.dumps({{"frames": len(data), "nbytes": data.nbytes(), "peak_rss": {PEAK_RSS}}}))

@@ -270,6 +270,12 @@ class Preprocessing:
             return (edge, scaled) if height <= width else (scaled, edge)
         return self.resize["height"], self.resize["width"]
 
+    def uint8_resize(self, x: torch.Tensor, height: int, width: int) -> torch.Tensor:
+        """uint8 [B, 3, S, S] on the CPU -> float32 [B, 3, height, width]: torch's uint8 kernel (a
+        port of Pillow-SIMD's, CPU only) does PIL's two rounded passes, many times faster than
+        `float_resize` (`python -m bench.encoders` measures both)."""
+        return F.interpolate(x, size=(height, width), mode=self.resample, antialias=True).float()
+
     def float_resize(self, x: torch.Tensor, height: int, width: int) -> torch.Tensor:
         """float32 [B, 3, S, S] 0..255 -> [B, 3, height, width]: PIL's resize in float, a horizontal
         pass, then a vertical one, each rounded to uint8 as PIL rounds them."""
@@ -288,9 +294,7 @@ class Preprocessing:
         if (height, width) == (x.shape[2], x.shape[3]):
             x = x.float()
         elif x.device.type == "cpu":
-            # torch's uint8 kernel (CPU only) resizes as PIL does, 15-18x faster than the float
-            # passes (measured on 384 -> 224 and 256)
-            x = F.interpolate(x, size=(height, width), mode=self.resample, antialias=True).float()
+            x = self.uint8_resize(x, height, width)
         else:
             x = self.float_resize(x.float(), height, width)
         if self.crop is not None:

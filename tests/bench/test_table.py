@@ -17,7 +17,7 @@ RESULTS = {
     "token_cost": {"grid": "6x2", "encoders": ["thumbnail", "vit", "clip", "dino"],
                    "frames_per_s": {"tokens": 24.0, "none": 24.5}, "ratio": 0.98, "extra_bytes_per_frame": 3840.0},
     "panorama": {"photographs": PANORAMA, "synthetic": PANORAMA},
-    "encoders": {"size": "tiny", "encoders": {"vit": {"frames_per_s": 100.0}}},
+    "encoders": {"size": "tiny", "encoders": {"vit": {"frames_per_s": 100.0}}, "resize_speedup": {"vit": None, "clip": 15.0}},
     "train": {"size": "compact", "batch_size": 64, "device": "cpu", "loop_samples_per_second": 1000.0,
               "bare_samples_per_second": 1000.0, "ratio": 1.0,
               "image_tokens": {"grid": "6x2", "samples_per_second": {"embedding": 1200.0, "grid": 660.0}, "ratio": 0.55}},

@@ -103,8 +103,7 @@ def test_the_float_resize_a_gpu_runs_is_the_cpus_uint8_resize_to_one_grey_level(
     preprocessing = load_encoder(name, str(checkpoints[name])).preprocessing
     x = torch.from_numpy(panoramas).permute(0, 3, 1, 2)
     height, width = preprocessing.resized_shape(x.shape[2], x.shape[3])
-    uint8 = torch.nn.functional.interpolate(x, size=(height, width), mode=preprocessing.resample,
-                                            antialias=True).float()
+    uint8 = preprocessing.uint8_resize(x, height, width)
     floats = preprocessing.float_resize(x.float(), height, width)
     assert floats.shape == uint8.shape == (len(panoramas), 3, height, width) and (height, width) != x.shape[2:]
     assert (floats - uint8).abs().max() <= 1 and (floats != uint8).float().mean() < 0.01
