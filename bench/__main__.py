@@ -30,7 +30,8 @@ def run_all(quick: bool) -> dict:
     """Each benchmark's own figures, keyed by benchmark."""
     return {
         "synth": synth.main(["--quick"] if quick else []),
-        "preprocess": preprocess.main(["--records", "48" if quick else "120", "--timing-records", "48" if quick else "480",
+        "preprocess": preprocess.main(["--records", "48" if quick else "120",
+                                       "--timing-records", "48" if quick else "480",
                                        "--repeats", "3" if quick else "5"]),
         "token_cost": token_cost.main(["--records", "24" if quick else "48", "--repeats", "2" if quick else "3"]),
         "panorama": panorama.main(["--frames", "3" if quick else "6", "--repeats", "3" if quick else "7"]),

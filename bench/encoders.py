@@ -95,7 +95,8 @@ def main(argv: list[str] | None = None) -> dict:
     for name, speedup in resizes.items():
         print(f"{name}: the CPU's uint8 resize of its input, against the float passes (1 core, paired): "
               + ("none, it takes the panorama at its size" if speedup is None else f"{speedup:.1f}x"))
-    return {"resize_speedup": resizes, "size": size, "device": args.device, "threads": args.threads, "batch": args.batch, "encoders": results}
+    return {"size": size, "device": args.device, "threads": args.threads, "batch": args.batch, "encoders": results,
+            "resize_speedup": resizes}
 
 
 if __name__ == "__main__":

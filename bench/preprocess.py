@@ -118,7 +118,8 @@ def peak_rss_mb(data: Path, cache: Path, stages: str, encoders: str) -> float:
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--records", type=int, default=120, help="records of each shard stage 1 and the memory part read")
+    parser.add_argument("--records", type=int, default=120,
+                        help="records of each shard stage 1 and the memory part read")
     parser.add_argument("--timing-records", type=int, default=480,
                         help="records of the shard that 1 and 2 time: real shards hold 750-1,600 frames, and "
                              "preprocess's fixed cost a shard (about 7 ms) weighs on a short one")
@@ -156,8 +157,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     rates = {name: args.timing_records / statistics.median(values) for name, values in seconds.items()}
     ratios = {name: paired_ratio(seconds[BARE], values) for name, values in seconds.items()}
-    print(f"{args.timing_records} records, {megabytes / args.timing_records:.2f} MB each ({megabytes:.0f} MB), one core, "
-          f"{args.repeats} interleaved rounds")
+    print(f"{args.timing_records} records, {megabytes / args.timing_records:.2f} MB each ({megabytes:.0f} MB), "
+          f"one core, {args.repeats} interleaved rounds")
     print(f"{'':56} {'records/s':>10} {'MB/s':>8} {'/ bare':>7}")
     for name, rate in rates.items():
         print(f"{name:56} {rate:10.1f} {rate * megabytes / args.timing_records:8.0f} {ratios[name]:7.2f}")
@@ -169,7 +170,8 @@ def main(argv: list[str] | None = None) -> dict:
     print("peak RSS (MB) of a run in one process, shard of 1x and 2x the records:")
     for stage in ("kinematics", "images"):
         print(f"  {stage:10} {memory[(stage, '1x')]:8.0f} {memory[(stage, '2x')]:8.0f}")
-    return {"record_mb": megabytes / args.timing_records, "timing_records": args.timing_records, "records_per_s": rates, "over_bare": ratios,
+    return {"record_mb": megabytes / args.timing_records, "timing_records": args.timing_records,
+            "records_per_s": rates, "over_bare": ratios,
             "ours_over_bare": ratios[OURS], "stage2_frames_per_s": rates[STAGE2],
             "stage2_over_bare": ratios[STAGE2], "stage1_frames_per_s": stage1,
             "peak_rss_mb": {f"{stage}_{size}": mb for (stage, size), mb in memory.items()}}

@@ -87,8 +87,8 @@ class TrainConfig:
                                             "(those tokens through one linear map into one image token; not "
                                             "with fusion)",
                                choices=IMAGE_TOKENS)
-    token_placement: str = option("auto", "with --image-tokens grid or cells, where the tokens live: device (copied to it), "
-                                          "stream (read from the cache per batch) or auto (device when they take at "
+    token_placement: str = option("auto", "with --image-tokens grid or cells, where the tokens live: device "
+                                          "(copied to it), stream (read from the cache per batch) or auto (device when they take at "
                                           "most half its free memory)", choices=TOKEN_PLACEMENTS)
     modes: int = option(20, "K predicted trajectories; 1 is the single-trajectory ablation")
     intent: str = option("embedding", "how the intent enters the decoder query: embedding (a learned vector "

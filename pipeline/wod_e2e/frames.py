@@ -133,7 +133,7 @@ def _wire_error(where: str, detail: str) -> BadInput:
 
 
 def _varint(buf: memoryview, pos: int, where: str) -> tuple[int, int]:
-    if pos < len(buf) and buf[pos] < 0x80:  # one byte: every key and length but the images' lengths
+    if pos < len(buf) and buf[pos] < 0x80:  # one byte: every key, and values below 128
         return buf[pos], pos + 1
     result, shift = 0, 0
     while True:
@@ -243,7 +243,7 @@ def parse_frame(payload: bytes, images: bool = True) -> Frame:
     """Parse and validate one E2EDFrame record; raises `BadInput` naming the frame and field.
 
     With `images=False` the camera images are not looked into, and the frame's `images` is empty:
-    stage 2 reads none, and walking the eight images' fields was most of its parsing time."""
+    stage 2 reads none, and walking the eight images' fields was a third of its parsing time."""
     buf = memoryview(payload)
     frame_chunks, future_chunks, past_chunks, preference_chunks = [], [], [], []
     intent = 0
