@@ -209,15 +209,16 @@ class TokenInput(nn.Module):
 
 
 class CellsInput(nn.Module):
-    """Normalised image tokens [..., T, C] -> one token [..., width]: every cell's values through
-    one linear map, each cell with its own weights (module docstring)."""
+    """Normalised image tokens [..., T, C] -> one token [..., 1, width]: every cell's values through
+    one linear map, each cell with its own weights (module docstring). It keeps the token axis, so
+    that the cells read like a grid of one token wherever tokens are read."""
 
     def __init__(self, layout: dict, width: int):
         super().__init__()
         self.project = nn.Linear(len(layout["camera"]) * layout["dimension"], width)
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        return self.project(tokens.flatten(-2))  # [..., T C] -> [..., width]
+        return self.project(tokens.flatten(-2))[..., None, :]  # [..., T C] -> [..., 1, width]
 
 
 @dataclasses.dataclass
@@ -350,10 +351,8 @@ class MTRVP(nn.Module):
         """The image tokens of the scene context: [B, 1, d] from the embedding or the cells, or [B, T, d]
         from the grid."""
         name = self.config.image_encoder
-        if self.config.image_tokens == "grid":
-            return self.image_in(self.normalization.tokens(name, tokens[name]))  # [B, T, d]
-        if self.config.image_tokens == "cells":
-            return self.image_in(self.normalization.tokens(name, tokens[name]))[:, None]  # [B, 1, d]
+        if self.config.token_encoders:
+            return self.image_in(self.normalization.tokens(name, tokens[name]))  # [B, T or 1, d]
         return self.image_in(self.normalization.embedding(name, embeddings[name]))[:, None]  # [B, 1, d]
 
     def past_images(self, history: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
@@ -361,10 +360,8 @@ class MTRVP(nn.Module):
         [B, H, D] or tokens [B, H, T, C] and which exist [B, H]: projected as the current image,
         a missing frame's replaced by its offset's 'missing' token, each plus its offset's time embedding."""
         name = self.config.image_encoder
-        if self.config.image_tokens == "grid":
-            images = self.image_in(self.normalization.tokens(name, history))  # [B, H, T, d]
-        elif self.config.image_tokens == "cells":
-            images = self.image_in(self.normalization.tokens(name, history))[:, :, None]  # [B, H, 1, d]
+        if self.config.token_encoders:
+            images = self.image_in(self.normalization.tokens(name, history))  # [B, H, T or 1, d]
         else:
             images = self.image_in(self.normalization.embedding(name, history))[:, :, None]  # [B, H, 1, d]
         images = torch.where(present[:, :, None, None], images, self.history_missing[:, None].to(images.dtype))
