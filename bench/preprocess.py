@@ -25,7 +25,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from bench.timing import interleaved, one_core, paired_ratio
+from bench.timing import PEAK_RSS, interleaved, one_core, paired_ratio
 from features.encoder_names import TINY_CHECKPOINTS
 from features.manifest import entries
 from pipeline.stages.preprocess import PreprocessConfig, preprocess
@@ -101,9 +101,8 @@ def _stage_rate(data: Path, cache: Path, **overrides) -> float:
     return last["rows"] / last["seconds"]
 
 
-# The child reports its own VmHWM: getrusage's ru_maxrss would carry the parent's peak over exec.
-_REPORT_PEAK = ("import sys, cli; code = cli.main(sys.argv[1:]); "
-                "print([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0]); sys.exit(code)")
+# The child reports its own peak (bench/timing.py).
+_REPORT_PEAK = f"import sys, cli; code = cli.main(sys.argv[1:]); print({PEAK_RSS}); sys.exit(code)"
 
 
 def peak_rss_mb(data: Path, cache: Path, stages: str, encoders: str) -> float:
@@ -113,7 +112,7 @@ def peak_rss_mb(data: Path, cache: Path, stages: str, encoders: str) -> float:
                "--vit", "tiny", "--device", "cpu"]
     output = subprocess.run(command, capture_output=True, text=True, check=True,
                             cwd=Path(__file__).resolve().parents[1]).stdout
-    return int(output.strip().splitlines()[-1].split()[1]) / 1024  # "VmHWM:  123456 kB"
+    return int(output.strip().splitlines()[-1]) / 2**20
 
 
 def main(argv: list[str] | None = None) -> dict:

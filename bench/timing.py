@@ -3,6 +3,8 @@ machine uses the rest: one pinned core, the cases of a comparison interleaved in
 CPU time (user + sys) rather than wall time, and the claim the median of the repetitions' paired
 ratios. Load that comes and goes then hits both sides of a pair alike, and a process waiting for the
 core costs no CPU time.
+
+A memory peak is measured in a fresh child process, which prints `PEAK_RSS`, its own.
 """
 
 from __future__ import annotations
@@ -12,6 +14,11 @@ import os
 import statistics
 import time
 from typing import Callable, Iterator
+
+# A Python expression: this process's peak resident bytes, its VmHWM. Not getrusage's ru_maxrss,
+# which a child keeps from its parent over exec: under `mtrvp bench`, whose process had grown to
+# 5 GB, a load that peaks at 3.1 GB reported 5.3.
+PEAK_RSS = "int([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1]) * 1024"
 
 
 def timed(run: Callable[[], object], repeats: int) -> list[float]:

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench.timing import interleaved, one_core, paired_ratio
+from bench.timing import PEAK_RSS, interleaved, one_core, paired_ratio
 from features.dataset import Batch, SplitData, holdout_split, load_split
 from features.device import default_device
 from features.kinematics import kinematics_table, write_kinematics
@@ -174,10 +174,7 @@ def image_tokens_cost(cache: Path, config: TrainConfig, repeats: int) -> dict:
             "cpu_seconds": seconds}
 
 
-# Run in a fresh process each, which reports its own VmHWM (kB): getrusage's ru_maxrss carries the
-# parent's peak over exec, and under `mtrvp bench`, whose process had grown to 5 GB, it said 5.3 GB
-# for a load that peaks at 3.1.
-PEAK_RSS = "int([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1]) * 1024"
+# Each in a fresh process, which reports its own peak (bench/timing.py).
 IMPORT_ONLY = f"""
 import json
 import features.dataset
