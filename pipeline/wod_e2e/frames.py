@@ -133,8 +133,10 @@ def _wire_error(where: str, detail: str) -> BadInput:
 
 
 def _varint(buf: memoryview, pos: int, where: str) -> tuple[int, int]:
-    if pos < len(buf) and buf[pos] < 0x80:  # one byte: every key, and values below 128
-        return buf[pos], pos + 1
+    if pos < len(buf):
+        byte = buf[pos]
+        if byte < 0x80:  # one byte: every key, and values below 128
+            return byte, pos + 1
     result, shift = 0, 0
     while True:
         if pos >= len(buf):
