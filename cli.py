@@ -16,8 +16,8 @@ import sys
 from pathlib import Path
 from typing import Callable
 
-from pipeline.wod_e2e.errors import BadInput, UsageError
-from pipeline.wod_e2e.options import add_options, config_from_args
+from common.errors import BadInput, UsageError
+from common.options import add_options, config_from_args
 
 
 class _Parser(argparse.ArgumentParser):
@@ -42,22 +42,22 @@ def _inspect(config, progress: bool) -> None:
 
 def _print_inspection(paths, progress: bool, decode: str = "first") -> None:
     """Print the summary; any problem makes the command fail (exit 1) after it."""
-    from pipeline.wod_e2e import summary
+    from pipeline import inspect
 
-    result = summary.summarize_shards(paths, progress=progress, decode=decode)
-    print(summary.format_summary(result))
+    result = inspect.summarize_shards(paths, progress=progress, decode=decode)
+    print(inspect.format_summary(result))
     if result["problems"]:
         raise BadInput("problems found", f"{len(result['problems'])} in {result['shards']} shards, listed above")
 
 
 def _slim(config, progress: bool) -> None:
-    from pipeline.stages import slim
+    from pipeline import slim
 
     print(slim.format_summary(slim.slim(config, progress=progress)))
 
 
 def _preprocess(config, progress: bool) -> None:
-    from pipeline.stages import preprocess
+    from pipeline import preprocess
 
     print(preprocess.format_summary(preprocess.preprocess(config, progress=progress)))
 
@@ -134,17 +134,17 @@ COMMANDS = {
                      "ones, plus the side JSON files.", _classes("pipeline.synth.release:SynthJob", "pipeline.synth.release:SynthConfig"), _synth),
     "inspect": Command("summarise shards before a long job",
                        "Read, CRC-check and parse every record; report frames, sequences, splits, cameras, "
-                       "intents, rated frames and problems.", _classes("pipeline.wod_e2e.summary:InspectConfig"), _inspect),
+                       "intents, rated frames and problems.", _classes("pipeline.inspect:InspectConfig"), _inspect),
     "slim": Command("copy a WOD-E2E directory keeping only some cameras (default: the three front ones)",
                     "Write every shard and side file of DATA into OUT under the same names, with only the "
                     "chosen cameras' images; each copy is checked against its input before it counts as done. "
                     "Incremental and safe to kill: a rerun copies only what is missing or stale.",
-                    _classes("pipeline.stages.slim:SlimConfig"), _slim),
+                    _classes("pipeline.slim:SlimConfig"), _slim),
     "preprocess": Command("shards -> cached kinematics (Parquet) and embeddings (Zarr)",
                           "Stage 2 writes CACHE/kinematics (Parquet), stage 1 CACHE/features (Zarr) with the "
                           "frozen encoders. Only missing or stale outputs are computed; safe to kill and rerun. "
                           "Under torchrun each rank takes its share of the shards and its own GPU.",
-                          _classes("pipeline.stages.preprocess:PreprocessConfig"), _preprocess),
+                          _classes("pipeline.preprocess:PreprocessConfig"), _preprocess),
     "train": Command("train an MTR-VP variant from the cache",
                      "Train from cached kinematics and embeddings (never a JPEG). For DDP run it under "
                      "torchrun: torchrun --nproc_per_node=G cli.py train ...", _classes("model.train:TrainConfig"), _train),

@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 
 from bench import baselines, encoders, gpu, metrics, panorama, preprocess, slim, synth, token_cost, train
-from pipeline.wod_e2e.options import add_options, config_from_args, option
+from common.options import add_options, config_from_args, option
 
 
 def run_all(quick: bool) -> dict:

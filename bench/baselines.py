@@ -22,9 +22,9 @@ from features.kinematics import kinematics_table
 from model.evaluation.baselines import BASELINES
 from model.evaluation.metric_set import ScoringTargets, metric_set
 from pipeline.synth import release
-from pipeline.wod_e2e.frames import parse_frame
-from pipeline.wod_e2e.shards import find_shards, load_clusters
-from pipeline.wod_e2e.tfrecord import read_records
+from wod_e2e.frames import parse_frame
+from wod_e2e.shards import find_shards, load_clusters
+from wod_e2e.tfrecord import read_records
 
 # The real val split (WOD-E2E.md): constant-velocity style extrapolation and the logged future.
 REAL = {"constant_velocity": {"ade_5s_top1": (2.5, 2.8), "rfs": (7.0, 7.2)}, "logged future": {"rfs": (8.1, 8.2)}}

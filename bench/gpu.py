@@ -40,8 +40,9 @@ import torch
 
 from bench.preprocess import realistic_shards
 from bench.train import SIMULATED_DIMS, write_simulated_cache
+from common.device import autocast_dtype, default_device
+from common.options import add_options, config_from_args, option
 from features.dataset import holdout_split, load_split
-from features.device import autocast_dtype, default_device
 from features.encoders import PretrainedEncoder, load_encoder, save_random_checkpoint, upload
 from features.manifest import entries
 from features.panorama import front_panorama
@@ -49,12 +50,11 @@ from model.mtrvp import MTRVP, winner_takes_all_loss
 from model.score import ScoreConfig, score
 from model.submission import SubmitConfig, read_submission, submit
 from model.train import TrainConfig, _optimizer, compute_normalization, model_config, train
-from pipeline.stages.preprocess import PreprocessConfig, preprocess
+from pipeline.preprocess import PreprocessConfig, preprocess
 from pipeline.synth.release import SynthConfig, generate
-from pipeline.wod_e2e.options import add_options, config_from_args, option
-from pipeline.wod_e2e.shards import find_shards
-from pipeline.wod_e2e.tfrecord import read_records
-from pipeline.wod_e2e.frames import parse_frame
+from wod_e2e.frames import parse_frame
+from wod_e2e.shards import find_shards
+from wod_e2e.tfrecord import read_records
 
 REPO = Path(__file__).resolve().parents[1]
 NO_CUDA = "no CUDA device"

@@ -14,7 +14,7 @@ import numpy as np
 
 from bench.timing import timed
 from model.evaluation.metrics import pad_raters, rater_feedback_score
-from pipeline.wod_e2e.schema import FUTURE_STEPS, RATERS_PER_FRAME, STATE_HZ
+from wod_e2e.schema import FUTURE_STEPS, RATERS_PER_FRAME, STATE_HZ
 
 SEED = 0
 RATER_LENGTHS = (7, 21)  # real raters have 7 to 21 waypoints, mostly 21

@@ -25,7 +25,7 @@ from bench.photographs import REAL_CAMERA_KB, photographic_frames
 from bench.timing import interleaved, one_core, paired_ratio
 from features.panorama import PANORAMA_SIZE, decode_camera, front_panorama, reference_panorama
 from pipeline.synth.release import SynthConfig, synthesize_sequence
-from pipeline.wod_e2e.schema import PANORAMA_CAMERAS
+from wod_e2e.schema import PANORAMA_CAMERAS
 
 NAIVE = "naive: full decode + stitch + area resize"
 OURS = "front_panorama"

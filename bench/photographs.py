@@ -17,7 +17,7 @@ import numpy as np
 import simplejpeg
 from matplotlib import cbook
 
-from pipeline.wod_e2e.schema import CAMERA_SIZES, PANORAMA_CAMERAS
+from wod_e2e.schema import CAMERA_SIZES, PANORAMA_CAMERAS
 
 REAL_CAMERA_KB = 330  # a real WOD-E2E front camera JPEG (WOD-E2E.md)
 MOSAIC_ROWS = 4  # rows of crops in a camera: 270 pixels each, lower than every sample photograph

@@ -28,11 +28,11 @@ from pathlib import Path
 from bench.timing import PEAK_RSS, interleaved, one_core, paired_ratio
 from features.encoder_names import TINY_CHECKPOINTS
 from features.manifest import entries
-from pipeline.stages.preprocess import PreprocessConfig, preprocess
+from pipeline.preprocess import PreprocessConfig, preprocess
 from pipeline.synth.release import SHARD_STAMPS, SynthConfig, synthesize_sequence
-from pipeline.wod_e2e import schema
-from pipeline.wod_e2e.frames import parse_frame
-from pipeline.wod_e2e.tfrecord import masked_crc, read_records, write_records
+from wod_e2e import schema
+from wod_e2e.frames import parse_frame
+from wod_e2e.tfrecord import masked_crc, read_records, write_records
 
 OURS = "read_records + parse_frame"
 BARE = "bare loop: read + full protobuf parse, CRCs checked"

@@ -16,9 +16,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from pipeline.stages import slim
+from pipeline import slim
 from pipeline.synth import release
-from pipeline.wod_e2e.tfrecord import read_records, write_records
+from wod_e2e.tfrecord import read_records, write_records
 
 REAL_FRONT_SHARE = 0.44  # the front three cameras' share of a real frame's bytes (WOD-E2E.md)
 DISTINCT_FRAMES = 3  # full-size frames rendered; the shard repeats them

@@ -23,7 +23,7 @@ from bench import vision_probe as synth_probe
 from bench.timing import interleaved, one_core, paired_ratio
 from model.demo import DEMO_SYNTH
 from pipeline.synth import release
-from pipeline.wod_e2e.schema import CAMERA_SIZES, PANORAMA_CAMERAS, CameraName
+from wod_e2e.schema import CAMERA_SIZES, PANORAMA_CAMERAS, CameraName
 
 REAL_FRAME_MB = 2.27  # a real WOD-E2E frame, eight JPEGs (WOD-E2E.md)
 REAL_CAMERA_KB = 330  # a real 972x1079 camera JPEG

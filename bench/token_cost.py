@@ -27,7 +27,7 @@ from bench.timing import interleaved, one_core, paired_ratio
 from features.encoder_names import TINY_CHECKPOINTS
 from features.store import token_groups
 from features.token_grid import DEFAULT_TOKEN_GRID, NO_TOKENS
-from pipeline.stages.preprocess import PreprocessConfig, preprocess
+from pipeline.preprocess import PreprocessConfig, preprocess
 
 TARGET = 0.95  # stage 1's frames/s with tokens over without
 GRIDS = (DEFAULT_TOKEN_GRID, NO_TOKENS)

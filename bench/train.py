@@ -36,15 +36,15 @@ import numpy as np
 import torch
 
 from bench.timing import PEAK_RSS, interleaved, one_core, paired_ratio
+from common.device import default_device
 from features.dataset import Batch, SplitData, holdout_split, load_split
-from features.device import default_device
 from features.kinematics import kinematics_table, write_kinematics
 from features.store import write_embeddings, write_tokens
 from features.token_grid import DEFAULT_TOKEN_GRID, TokenGrid
 from model.mtrvp import IMAGE_TOKENS, MTRVP, winner_takes_all_loss
 from model.train import TrainConfig, _optimizer, compute_normalization, model_config, train
-from pipeline.wod_e2e.frames import Frame
-from pipeline.wod_e2e.schema import FUTURE_STEPS, PAST_STEPS, Intent
+from wod_e2e.frames import Frame
+from wod_e2e.schema import FUTURE_STEPS, PAST_STEPS, Intent
 
 SEED = 0
 THROUGHPUT_FRAMES = 4000  # the demo's size class; the loop's cost per step does not depend on it

@@ -31,10 +31,10 @@ import numpy as np
 
 from features.encoders import ThumbnailEncoder
 from features.panorama import front_panorama
-from pipeline.wod_e2e.frames import Frame, parse_frame
-from pipeline.wod_e2e.schema import FUTURE_STEPS, HORIZON_5S_STEPS, Intent
-from pipeline.wod_e2e.shards import find_shards
-from pipeline.wod_e2e.tfrecord import read_records
+from wod_e2e.frames import Frame, parse_frame
+from wod_e2e.schema import FUTURE_STEPS, HORIZON_5S_STEPS, Intent
+from wod_e2e.shards import find_shards
+from wod_e2e.tfrecord import read_records
 
 STATE_PENALTY = 3.0
 IMAGE_PENALTY = 3000.0

@@ -39,11 +39,11 @@ import pyarrow.compute as pc
 import torch
 import zarr
 
+from common.errors import BadInput, UsageError
 from features import manifest
 from features.kinematics import KINEMATICS_DIR, read_kinematics
 from features.store import encoder_metadata, read_blank_embedding, read_embeddings, token_groups
-from pipeline.wod_e2e.errors import BadInput, UsageError
-from pipeline.wod_e2e.schema import FRAME_HZ, FUTURE_STEPS, PAST_COLUMNS, PAST_STEPS
+from wod_e2e.schema import FRAME_HZ, FUTURE_STEPS, PAST_COLUMNS, PAST_STEPS
 
 CHUNK_ROWS = 65536  # whole-split scans (statistics, finite checks) go this many rows at a time
 TOKEN_CHUNK_ROWS = 4096  # the same for image tokens, [T, C] each
@@ -64,7 +64,7 @@ class Batch:
     """B frames gathered from a SplitData, on the device of its tensors."""
 
     past: torch.Tensor  # [B, 16, 6] float32, columns x, y, vx, vy, ax, ay, t=0 ego frame
-    intent: torch.Tensor  # [B] int64, pipeline.wod_e2e.schema.Intent values
+    intent: torch.Tensor  # [B] int64, wod_e2e.schema.Intent values
     future: torch.Tensor  # [B, 20, 2] float32 logged waypoints (zeros where there is none)
     embeddings: dict[str, torch.Tensor]  # encoder -> [B, D] float16
     tokens: dict[str, torch.Tensor] = dataclasses.field(default_factory=dict)  # encoder -> [B, T, C] float16

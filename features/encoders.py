@@ -56,12 +56,12 @@ from huggingface_hub import try_to_load_from_cache
 from transformers.image_utils import PILImageResampling
 from transformers.utils import CONFIG_NAME, IMAGE_PROCESSOR_NAME
 
-from features.device import autocast_dtype
+from common.device import autocast_dtype
+from common.errors import UsageError
 from features.encoder_names import DEFAULT_CHECKPOINTS, ENCODERS, THUMBNAIL_GRID, TINY
 from features.panorama import PANORAMA_SIZE
 from features.thumbnail import thumbnail_embeddings
 from features.token_grid import TokenGrid, cell_layout
-from pipeline.wod_e2e.errors import UsageError
 
 TINY_SEED = 0
 POOLER_SEED = 0  # initialises a ViT pooler that the checkpoint lacks

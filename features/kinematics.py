@@ -18,11 +18,11 @@ import pyarrow as pa
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
+from common.atomic import atomic_file
+from common.errors import UsageError
 from features import manifest
-from pipeline.wod_e2e import schema
-from pipeline.wod_e2e.atomic import atomic_file
-from pipeline.wod_e2e.errors import UsageError
-from pipeline.wod_e2e.frames import Frame, initial_speed
+from wod_e2e import schema
+from wod_e2e.frames import Frame, initial_speed
 
 KINEMATICS_DIR = "kinematics"
 PAST_VALUES = schema.PAST_STEPS * len(schema.PAST_COLUMNS)  # 96

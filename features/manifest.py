@@ -18,8 +18,8 @@ import json
 import os
 from pathlib import Path
 
-from pipeline.wod_e2e.atomic import write_json
-from pipeline.wod_e2e.errors import UsageError
+from common.atomic import write_json
+from common.errors import UsageError
 
 MANIFEST_DIR = "manifest"
 CHECKPOINTS_FILE = "checkpoints.json"  # in MANIFEST_DIR: encoder -> the SPEC its arrays were last made with

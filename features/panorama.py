@@ -26,8 +26,8 @@ import cv2
 import numpy as np
 import simplejpeg
 
-from pipeline.wod_e2e.errors import BadInput, UsageError
-from pipeline.wod_e2e.schema import PANORAMA_CAMERAS, CameraName
+from common.errors import BadInput, UsageError
+from wod_e2e.schema import PANORAMA_CAMERAS, CameraName
 
 PANORAMA_SIZE = 384  # the paper's ViT input: google/vit-base-patch16-384
 MISSING_CAMERA = "missing camera"

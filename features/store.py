@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 import zarr
 
+from common.atomic import commit, discard, naming, temporary_path
+from common.errors import UsageError
 from features import manifest
-from pipeline.wod_e2e.atomic import commit, discard, naming, temporary_path
-from pipeline.wod_e2e.errors import UsageError
 
 FEATURES_DIR = "features"
 TMP_DIR = "tmp"

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from pipeline.wod_e2e.errors import UsageError
+from common.errors import UsageError
 
 CAMERAS = 3  # the panorama's cameras, left to right
 # Chosen by `python -m bench.vision_probe --grids` (README, "Image tokens"): the best ridge gain

@@ -15,13 +15,13 @@ import dataclasses
 import json
 from pathlib import Path
 
+from common.atomic import write_json
+from common.errors import UsageError
+from common.options import option
 from model import score
 from model.evaluation.bootstrap import Interval, describe
 from model.evaluation.metric_set import COMPARED_KEYS, ScoringTargets, bootstrap_for, compare
-from pipeline.wod_e2e.atomic import write_json
-from pipeline.wod_e2e.errors import UsageError
-from pipeline.wod_e2e.options import option
-from pipeline.wod_e2e.schema import SPLITS
+from wod_e2e.schema import SPLITS
 
 PREDICTION_SETS = ("model", "evaluated_blank")  # as `score` saves them: the run as trained, and blind
 

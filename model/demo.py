@@ -22,23 +22,23 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from features.device import default_device
+from common.atomic import write_json
+from common.device import default_device
+from common.errors import UsageError
+from common.options import option
+from common.progress import progress_bar
+from common.workers import SPAWN, process_pool
 from features.encoder_names import ENCODERS, TINY_CHECKPOINTS
 from model import score, submission, train
 from model.compare import compare_scored
 from model.evaluation.bootstrap import Interval, describe
 from model.predict import SEED_DIR, checkpoint_path
 from model.report import html
-from pipeline.stages.preprocess import PreprocessConfig, preprocess
-from pipeline.stages.preprocess import format_summary as preprocess_report
+from pipeline.preprocess import PreprocessConfig, preprocess
+from pipeline.preprocess import format_summary as preprocess_report
 from pipeline.synth.release import SynthConfig, generate
 from pipeline.synth.release import format_summary as synth_summary
-from pipeline.wod_e2e import schema
-from pipeline.wod_e2e.atomic import write_json
-from pipeline.wod_e2e.errors import UsageError
-from pipeline.wod_e2e.options import option
-from pipeline.wod_e2e.processes import SPAWN, process_pool
-from pipeline.wod_e2e.progress import progress_bar
+from wod_e2e import schema
 
 VISION_MARGIN = 0.20  # images must cut ADE@5s top-1 by at least this much against blank images
 MAX_PARALLEL_RUNS = 4  # at most this many runs at once on a CPU, one per core

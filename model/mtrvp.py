@@ -60,7 +60,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from pipeline.wod_e2e.schema import FUTURE_STEPS, PAST_COLUMNS, PAST_STEPS, Intent
+from wod_e2e.schema import FUTURE_STEPS, PAST_COLUMNS, PAST_STEPS, Intent
 
 VARIANTS = ("mtrvp", "fusion", "clip_dino")
 # one cached embedding per encoder, its grid of image tokens, or those tokens as one (module doc)

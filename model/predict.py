@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from common.errors import BadInput, UsageError
 from features.dataset import SplitData
 from model.mtrvp import MTRVP, ContextAttention, ModelConfig, Normalization
-from pipeline.wod_e2e.errors import BadInput, UsageError
 
 CHECKPOINTS_DIR = "checkpoints"
 SEED_DIR = "seed-{}"  # `train --seeds` writes one run per seed, RUN/seed-N/

@@ -13,8 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
+from common.atomic import atomic_file, write_json
+from common.device import default_device
+from common.errors import BadInput, UsageError
+from common.options import option
 from features.dataset import load_split
-from features.device import default_device
 from model.evaluation.baselines import BASELINES
 from model.evaluation.bootstrap import Interval, describe
 from model.evaluation.metric_set import ScoringTargets, bootstrap_for, compare, frame_metrics, metric_set, summarize
@@ -23,10 +26,7 @@ from model.evaluation.select import SELECTIONS, select_modes
 from model.predict import SEED_DIR, load_run, seed_runs
 from model.report import html, plots
 from model.submission import check_predictions, read_submission
-from pipeline.wod_e2e.atomic import atomic_file, write_json
-from pipeline.wod_e2e.errors import BadInput, UsageError
-from pipeline.wod_e2e.options import option
-from pipeline.wod_e2e.schema import SPLITS
+from wod_e2e.schema import SPLITS
 
 PREDICTIONS_FILE = "predictions.npz"
 METRICS_FILE = "metrics.json"

@@ -24,19 +24,19 @@ from pathlib import Path
 import numpy as np
 from google.protobuf.message import DecodeError
 
+from common.atomic import atomic_file
+from common.device import default_device
+from common.errors import BadInput, UsageError
+from common.options import option
 from features import manifest
 from features.dataset import load_split
-from features.device import default_device
 from features.kinematics import read_kinematics
 from model.evaluation.metrics import top1
 from model.evaluation.select import SELECTIONS, select_modes
 from model.predict import load_run
-from pipeline.wod_e2e import schema
-from pipeline.wod_e2e.atomic import atomic_file
-from pipeline.wod_e2e.errors import BadInput, UsageError
-from pipeline.wod_e2e.frames import frame_key, frame_name
-from pipeline.wod_e2e.options import option
-from pipeline.wod_e2e.shards import load_submission_frames
+from wod_e2e import schema
+from wod_e2e.frames import frame_key, frame_name
+from wod_e2e.shards import load_submission_frames
 
 TEST_SPLIT = "test"
 PREDICTIONS_PER_SHARD = 5000

@@ -40,20 +40,37 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
-from features.dataset import (CHUNK_ROWS, TOKEN_CHUNK_ROWS, TOKEN_PLACEMENTS, ImageTokens, SplitData, history_steps,
-                              holdout_split, load_split)
-from features.device import autocast_dtype, rank_device
-from features.device import processes as torchrun_place
+from common.atomic import atomic_file, naming, remove_stale, temporary_path, write_json
+from common.device import autocast_dtype, rank_device
+from common.errors import UsageError
+from common.options import option
+from common.processes import processes as torchrun_place
+from common.progress import progress_bar
+from features.dataset import (
+    CHUNK_ROWS,
+    TOKEN_CHUNK_ROWS,
+    TOKEN_PLACEMENTS,
+    ImageTokens,
+    SplitData,
+    history_steps,
+    holdout_split,
+    load_split,
+)
 from features.encoder_names import ENCODERS
 from model.evaluation.metrics import ade_against_log
-from model.mtrvp import (DECODERS, IMAGE_TOKENS, INTENT_ENCODINGS, MTRVP, SIZES, VARIANTS, ModelConfig,
-                         Normalization, winner_takes_all_loss)
+from model.mtrvp import (
+    DECODERS,
+    IMAGE_TOKENS,
+    INTENT_ENCODINGS,
+    MTRVP,
+    SIZES,
+    VARIANTS,
+    ModelConfig,
+    Normalization,
+    winner_takes_all_loss,
+)
 from model.predict import SEED_DIR, checkpoint_path, predict_rows
-from pipeline.wod_e2e.atomic import atomic_file, naming, remove_stale, temporary_path, write_json
-from pipeline.wod_e2e.errors import UsageError
-from pipeline.wod_e2e.options import option
-from pipeline.wod_e2e.progress import progress_bar
-from pipeline.wod_e2e.schema import FUTURE_STEPS, PAST_COLUMNS, SPLITS
+from wod_e2e.schema import FUTURE_STEPS, PAST_COLUMNS, SPLITS
 
 try:
     from torch.utils.tensorboard import SummaryWriter

@@ -6,12 +6,9 @@ from __future__ import annotations
 import pytest
 
 from features.encoder_names import ENCODERS, TINY_CHECKPOINTS
-from pipeline.stages.preprocess import PreprocessConfig, preprocess
-from pipeline.synth.release import SynthConfig, generate
-
-SMALL_SYNTH = SynthConfig(seed=11, training_sequences=10, val_sequences=6, test_sequences=4,
-                          frames_per_sequence=6, training_shards=2, val_shards=2, test_shards=1,
-                          image_scale=0.15)
+from pipeline.preprocess import PreprocessConfig, preprocess
+from pipeline.synth.release import generate
+from tests.support.synthetic import SMALL_SYNTH
 
 
 @pytest.fixture(scope="session")

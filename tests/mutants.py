@@ -47,25 +47,25 @@ MUTANTS = [
     # --- metrics -------------------------------------------------------------------------------
     Mutant("ade_3s_window", "ADE@3s averages 11 waypoints instead of 12", "model/evaluation/metrics.py",
            'ADE_HORIZONS = {"3s": HORIZON_3S_STEPS,', 'ADE_HORIZONS = {"3s": HORIZON_3S_STEPS - 1,',
-           ("tests/model/test_metrics.py",)),
+           ("tests/model/evaluation/test_metrics.py",)),
     Mutant("by_intent_mean", "ADE by intent averaged over all frames instead of each intent's",
            "model/evaluation/metric_set.py", "np.where(intents == intent, values[key], np.nan)",
            "np.where(logged, values[key], np.nan)",
-           ("tests/model/test_evaluate.py",)),
+           ("tests/model/evaluation/test_metric_set.py",)),
     Mutant("rfs_floor", "the score outside every trust region floored at 3 instead of 4",
            "model/evaluation/metrics.py", "MIN_SCORE_OUTSIDE_TRUST_REGION = 4.0",
-           "MIN_SCORE_OUTSIDE_TRUST_REGION = 3.0", ("tests/model/test_metrics.py",)),
+           "MIN_SCORE_OUTSIDE_TRUST_REGION = 3.0", ("tests/model/evaluation/test_metrics.py",)),
     Mutant("rfs_decay", "the score decays 5x per threshold instead of 10x", "model/evaluation/metrics.py",
-           "SCORE_DECAY = 0.1", "SCORE_DECAY = 0.2", ("tests/model/test_metrics.py",)),
+           "SCORE_DECAY = 0.1", "SCORE_DECAY = 0.2", ("tests/model/evaluation/test_metrics.py",)),
     Mutant("rfs_thresholds_swapped", "the 3 s and 5 s lateral thresholds swapped", "model/evaluation/metrics.py",
            "LAT_THRESHOLDS_M = np.array([1.0, 1.8])", "LAT_THRESHOLDS_M = np.array([1.8, 1.0])",
-           ("tests/model/test_metrics.py",)),
+           ("tests/model/evaluation/test_metrics.py",)),
     Mutant("top_k_least_probable", "top-k ADE takes the k least probable modes", "model/evaluation/metrics.py",
            "np.argsort(-np.asarray(probabilities), axis=1", "np.argsort(np.asarray(probabilities), axis=1",
-           ("tests/model/test_metrics.py",)),
+           ("tests/model/evaluation/test_metrics.py",)),
     Mutant("leaderboard_frame_mean", "RFS averaged over frames instead of per cluster first",
            "model/evaluation/metric_set.py", 'put("rfs", bootstrap.interval(values["rfs"], targets.cluster))',
-           'put("rfs", bootstrap.interval(values["rfs"]))', ("tests/model/test_evaluate.py",)),
+           'put("rfs", bootstrap.interval(values["rfs"]))', ("tests/model/evaluation/test_metric_set.py",)),
     # --- the network ---------------------------------------------------------------------------
     Mutant("embedding_normalisation_skipped", "the embedding normalisation is skipped inside the model",
            "model/mtrvp.py", "return (values.float() - mean) / std  # [B, D]", "return values.float()  # [B, D]",
@@ -122,7 +122,7 @@ MUTANTS = [
            (f"{TRAIN}::test_ddp_on_two_cpu_processes_matches_one_process",)),
     # --- the stage runner and the cache -----------------------------------------------------------
     Mutant("manifest_before_output", "the manifest entry is written before the output is renamed into place",
-           "pipeline/stages/preprocess.py",
+           "pipeline/preprocess.py",
            """        write_kinematics(config.cache, shard.name, table)
         manifest.write_entry(config.cache, "kinematics", shard.path, run.identity, output.config, output.path,
                              table.num_rows, run.skipped_kinematics, seconds)
@@ -134,7 +134,7 @@ MUTANTS = [
            "entry is not None and output.exists() and", "entry is not None and",
            (f"{PREPROCESS}::test_an_output_missing_from_the_cache_is_made_again",)),
     Mutant("stale_temporaries_kept", "stale temporaries from a killed run are never removed",
-           "pipeline/stages/preprocess.py", "atomic.remove_stale(config.cache)", "None",
+           "pipeline/preprocess.py", "atomic.remove_stale(config.cache)", "None",
            (f"{PREPROCESS}::test_temporaries_of_dead_processes_on_this_host_are_removed",
             f"{PREPROCESS}::test_killed_run_resumes_to_the_same_result")),
     # --- scoring and the submission ----------------------------------------------------------------
@@ -149,16 +149,16 @@ MUTANTS = [
            (f"{SCORE}::{SUBMISSION_TEST}",)),
     # --- the WOD-E2E format ----------------------------------------------------------------------
     Mutant("inspect_drops_corrupt_records", "`inspect` silently drops corrupt records from its problem list",
-           "pipeline/wod_e2e/summary.py", """            self.problems.append(str(error))
+           "pipeline/inspect.py", """            self.problems.append(str(error))
             index += 1""", """            index += 1""",
-           ("tests/pipeline/test_summary.py",)),
-    Mutant("crc_mask", "the TFRecord CRC mask constant off by one", "pipeline/wod_e2e/tfrecord.py",
-           "_MASK_DELTA = 0xA282EAD8", "_MASK_DELTA = 0xA282EAD9", ("tests/pipeline/test_tfrecord.py",)),
+           ("tests/pipeline/test_inspect.py",)),
+    Mutant("crc_mask", "the TFRecord CRC mask constant off by one", "wod_e2e/tfrecord.py",
+           "_MASK_DELTA = 0xA282EAD8", "_MASK_DELTA = 0xA282EAD9", ("tests/wod_e2e/test_tfrecord.py",)),
     Mutant("panorama_left_right_swapped", "the panorama's left and right cameras swapped",
-           "pipeline/wod_e2e/schema.py",
+           "wod_e2e/schema.py",
            "PANORAMA_CAMERAS = (CameraName.FRONT_LEFT, CameraName.FRONT, CameraName.FRONT_RIGHT)",
            "PANORAMA_CAMERAS = (CameraName.FRONT_RIGHT, CameraName.FRONT, CameraName.FRONT_LEFT)",
-           ("tests/features/test_images.py",)),
+           ("tests/features/test_panorama.py",)),
     Mutant("holdout_by_frame", "the holdout split draws frames, not sequences", "features/dataset.py",
            "in_holdout = torch.from_numpy(np.isin(codes.numpy(), held))",
            "in_holdout = torch.from_numpy(np.random.default_rng(seed).random(len(codes)) < fraction)",
@@ -167,10 +167,10 @@ MUTANTS = [
     Mutant("camera_views_at_ground_zero", "the report draws the top-1 at z = 0 instead of the road's height",
            "model/report/html.py",
            "heights = frame.future_states[:, 2] if frame.future_states is not None else np.zeros(len(predicted_xy))",
-           "heights = np.zeros(len(predicted_xy))", ("tests/model/test_camera_views.py",)),
+           "heights = np.zeros(len(predicted_xy))", ("tests/model/report/test_camera_views.py",)),
     Mutant("camera_views_one_calibration", "every camera view projects through the FRONT calibration",
            "model/report/plots.py", "project_to_image(points, calibrations[camera])",
-           "project_to_image(points, calibrations[CameraName.FRONT])", ("tests/model/test_camera_views.py",)),
+           "project_to_image(points, calibrations[CameraName.FRONT])", ("tests/model/report/test_camera_views.py",)),
 ]
 
 

@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 
 import cli
-from pipeline.wod_e2e.shards import find_shards
-from pipeline.wod_e2e.tfrecord import index_records
+from wod_e2e.shards import find_shards
+from wod_e2e.tfrecord import index_records
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMANDS = ("synth", "inspect", "slim", "preprocess", "train", "score", "submit", "demo", "bench")

@@ -1,20 +1,20 @@
 """The floors of the house, read from every module's imports.
 
-    pipeline.wod_e2e    the WOD-E2E format (schema, TFRecord framing, frames, calibrations, shard
-                        names, atomic writes, errors): imports nothing of ours outside itself
-    pipeline.synth      the synthetic generator: writes that format, stands on it alone
-    features            panorama, encoders, the cache's stores and manifest, the in-memory dataset:
-                        stands on the format alone
-    pipeline.stages     the stage runner: orchestrates features over the format
-    model               networks, training, evaluation, report, submission: reads the cache through
-                        features; model.demo, the whole-paper launcher, also drives the generator
-                        and the stage runner
-    model.mtrvp         the network: torch and the format's constants, nothing else
-    bench               benchmarks: anything but the command line
-    cli                 the roof: nothing imports it (tests aside)
+    common      generic helpers: atomic writes, the error model, options, processes, progress
+    wod_e2e     the WOD-E2E format: schema, TFRecord framing, frames, calibrations, shard names
+    features    the cache: panorama, encoders, the Zarr and Parquet stores, the manifest, the dataset
+    pipeline    the offline stages that fill it (preprocess, slim, inspect) and the synthetic generator
+    model       what reads it: the network, training, evaluation, the report, the submission, the demo
+    bench       benchmarks
+    cli         the roof
 
-Imports inside functions count as much as those at the top. Besides the floors, no two subpackages
-may import each other, directly or through others.
+The rules, with no exceptions:
+1. Each package imports only the floors below it (and itself).
+2. The synthetic generator (pipeline.synth) writes the format and stands on it alone.
+3. The network (model.network) is torch and the format's constants, nothing else.
+4. Nothing imports cli.py (tests aside).
+5. No two subpackages import each other, directly or through others.
+Imports inside functions count as much as those at the top.
 """
 
 from __future__ import annotations
@@ -26,34 +26,22 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-OURS = ("pipeline", "features", "model", "bench", "cli", "tests")
-
-# module prefix -> the prefixes of ours it may import; the longest matching prefix applies
-ALLOWED = {
-    "pipeline": (),  # the package itself: its subpackages below are the floors
-    "pipeline.wod_e2e": ("pipeline.wod_e2e",),
-    "pipeline.synth": ("pipeline.wod_e2e", "pipeline.synth"),
-    "features": ("pipeline.wod_e2e", "features"),
-    "pipeline.stages": ("pipeline.wod_e2e", "features", "pipeline.stages"),
-    "model": ("pipeline.wod_e2e", "features", "model"),
-    "model.demo": ("pipeline.wod_e2e", "features", "model", "pipeline.synth", "pipeline.stages"),
-    "model.mtrvp": ("pipeline.wod_e2e.schema",),
-    "bench": ("pipeline", "features", "model", "bench"),
-    "cli": OURS,
-    "tests": OURS,
-}
-# modules whose imports from outside the standard library are limited too
-THIRD_PARTY_ALLOWED = {"model.mtrvp": ("torch",)}
+FLOORS = ("common", "wod_e2e", "features", "pipeline", "model", "bench", "cli")  # bottom to top
+OURS = (*FLOORS, "tests")
+# Rules 2 and 3: packages held below what their floor allows (ours, and outside the standard library).
+NARROWER = {"pipeline.synth": ("common", "wod_e2e", "pipeline.synth"),
+            "model.network": ("wod_e2e.schema", "model.network")}
+THIRD_PARTY = {"model.network": ("torch",)}
 
 
-def _module_name(path: Path) -> str:
-    parts = path.relative_to(ROOT).with_suffix("").parts
+def _module_name(path: Path, root: Path = ROOT) -> str:
+    parts = path.relative_to(root).with_suffix("").parts
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def _modules() -> dict[str, Path]:
-    paths = [ROOT / "cli.py"] + [p for top in OURS[:-2] + ("tests",) for p in (ROOT / top).rglob("*.py")]
-    return {_module_name(p): p for p in paths}
+def _modules(root: Path = ROOT) -> dict[str, Path]:
+    paths = [root / "cli.py"] + [p for top in OURS if top != "cli" for p in (root / top).rglob("*.py")]
+    return {_module_name(p, root): p for p in paths if p.is_file()}
 
 
 def _imports(path: Path) -> set[str]:
@@ -72,32 +60,62 @@ def _within(name: str, prefix: str) -> bool:
     return name == prefix or name.startswith(prefix + ".")
 
 
-def _rule(module: str, table: dict) -> tuple[str, ...] | None:
-    matches = [prefix for prefix in table if _within(module, prefix)]
-    return table[max(matches, key=len)] if matches else None
+def allowed(module: str) -> tuple[str, ...]:
+    """The packages of ours `module` may import: the floors up to its own (rule 1), or fewer (2, 3)."""
+    narrower = [prefix for prefix in NARROWER if _within(module, prefix)]
+    if narrower:
+        return NARROWER[max(narrower, key=len)]
+    top = module.split(".")[0]
+    return OURS if top == "tests" else FLOORS[:FLOORS.index(top) + 1]
+
+
+def violations(modules: dict[str, Path]) -> dict[str, list[str]]:
+    """module -> the modules of ours it imports that its floor does not allow."""
+    found = {}
+    for module, path in modules.items():
+        ours = {name for name in _imports(path) if name.split(".")[0] in OURS}
+        # `from model import submission` also names the package `model` itself: only modules count
+        ours = {name for name in ours if name in modules and not (modules[name].name == "__init__.py"
+                                                                  and any(m.startswith(name + ".") for m in ours))}
+        wrong = sorted(name for name in ours if not any(_within(name, prefix) for prefix in allowed(module)))
+        if wrong:
+            found[module] = wrong
+    return found
 
 
 MODULES = _modules()
+VIOLATIONS = violations(MODULES)
 
 
 @pytest.mark.parametrize("module", sorted(MODULES))
 def test_each_module_imports_only_from_the_floors_below_it(module):
-    allowed = _rule(module, ALLOWED)
-    assert allowed is not None, f"{module} is on no floor: add it to ALLOWED"
-    ours = {name for name in _imports(MODULES[module]) if name.split(".")[0] in OURS}
-    # `from model import submission` also names the package `model` itself: only modules count
-    ours = {name for name in ours if name in MODULES and not (MODULES[name].name == "__init__.py"
-                                                               and any(m.startswith(name + ".") for m in ours))}
-    wrong = sorted(name for name in ours if not any(_within(name, prefix) for prefix in allowed))
-    assert not wrong, f"{module} imports {wrong}, above its floor (allowed: {', '.join(allowed)})"
+    wrong = VIOLATIONS.get(module)
+    assert not wrong, f"{module} imports {wrong}, above its floor (allowed: {', '.join(allowed(module))})"
 
 
-@pytest.mark.parametrize("module", sorted(THIRD_PARTY_ALLOWED))
-def test_the_network_needs_only_torch(module):
-    allowed = THIRD_PARTY_ALLOWED[module]
-    foreign = {name.split(".")[0] for name in _imports(MODULES[module])} - set(OURS) - {"__future__"}
-    extra = sorted(name for name in foreign if name not in sys.stdlib_module_names and name not in allowed)
-    assert not extra, f"{module} imports {extra}; it may use only {allowed} and the standard library"
+def test_every_module_stands_on_a_floor():
+    assert all(name.split(".")[0] in OURS for name in MODULES)
+
+
+def test_a_planted_violation_is_caught(tmp_path):
+    # The features floor importing the trainer, and the generator importing the cache.
+    for package, source in (("features", "from model import train\n"), ("pipeline/synth", "import features.store\n")):
+        (tmp_path / package).mkdir(parents=True)
+        (tmp_path / package / "planted.py").write_text(source)
+    (tmp_path / "cli.py").write_text("")
+    modules = {**MODULES, **{name: path for name, path in _modules(tmp_path).items() if name.endswith("planted")}}
+    found = violations(modules)
+    assert found.get("features.planted") == ["model.train"]
+    assert found.get("pipeline.synth.planted") == ["features.store"]
+
+
+@pytest.mark.parametrize("package", sorted(THIRD_PARTY))
+def test_the_network_needs_only_torch(package):
+    for module in (m for m in MODULES if _within(m, package)):
+        foreign = {name.split(".")[0] for name in _imports(MODULES[module])} - set(OURS) - {"__future__"}
+        extra = sorted(name for name in foreign if name not in sys.stdlib_module_names
+                       and name not in THIRD_PARTY[package])
+        assert not extra, f"{module} imports {extra}; it may use only {THIRD_PARTY[package]} and the standard library"
 
 
 def test_nothing_imports_the_command_line():

@@ -30,7 +30,7 @@ from typing import Callable
 
 import numpy as np
 
-from pipeline.wod_e2e.schema import FUTURE_STEPS, PAST_COLUMNS, PAST_STEPS, STATE_HZ
+from wod_e2e.schema import FUTURE_STEPS, PAST_COLUMNS, PAST_STEPS, STATE_HZ
 
 STEP_S = 1.0 / STATE_HZ
 FUTURE_TIMES_S = np.arange(1, FUTURE_STEPS + 1) * STEP_S  # (20,) 0.25 .. 5 s

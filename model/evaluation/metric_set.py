@@ -31,12 +31,12 @@ import os
 import numpy as np
 import pyarrow as pa
 
+from common.errors import UsageError
 from features.kinematics import read_kinematics
 from model.evaluation import metrics
 from model.evaluation.bootstrap import RESAMPLES, SEED, Interval, SequenceBootstrap
-from pipeline.wod_e2e import schema
-from pipeline.wod_e2e.errors import UsageError
-from pipeline.wod_e2e.frames import frame_key
+from wod_e2e import schema
+from wod_e2e.frames import frame_key
 
 NO_CLUSTER = "(no cluster)"
 # The figures `compare` gives a difference for: the leaderboard's and the paper's headline figures.

@@ -31,7 +31,7 @@ from typing import Sequence
 
 import numpy as np
 
-from pipeline.wod_e2e.schema import FUTURE_STEPS, HORIZON_3S_STEPS, HORIZON_5S_STEPS, RATERS_PER_FRAME
+from wod_e2e.schema import FUTURE_STEPS, HORIZON_3S_STEPS, HORIZON_5S_STEPS, RATERS_PER_FRAME
 
 # --- The official RFS constants (rater_feedback_utils.py, default arguments) ---------------------
 RFS_STEP_INDICES = np.array([HORIZON_3S_STEPS, HORIZON_5S_STEPS]) - 1  # (H,) = 11, 19

@@ -22,16 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
+from common.atomic import atomic_file
+from common.errors import BadInput
 from features import manifest
 from model.evaluation import metrics
 from model.evaluation.bootstrap import Interval, describe
 from model.evaluation.metric_set import COMPARED_KEYS, FIGURE_LABELS, ScoringTargets
 from model.report import plots
-from pipeline.wod_e2e.atomic import atomic_file
-from pipeline.wod_e2e.errors import BadInput
-from pipeline.wod_e2e.frames import parse_frame
-from pipeline.wod_e2e.schema import RATERS_PER_FRAME
-from pipeline.wod_e2e.tfrecord import read_record_at
+from wod_e2e.frames import parse_frame
+from wod_e2e.schema import RATERS_PER_FRAME
+from wod_e2e.tfrecord import read_record_at
 
 TABLE_KEYS = ("ade_3s_top1", "ade_5s_top1", "ade_3s_top5", "ade_5s_top5", "ade_3s_top10", "ade_5s_top10",
               "ade_5s_rater", "rfs", "rfs_frame_mean", "trust_region_rate")

@@ -22,8 +22,8 @@ from matplotlib.patches import Polygon
 from matplotlib.ticker import MaxNLocator, PercentFormatter
 
 from model.evaluation.metric_set import FIGURE_LABELS
-from pipeline.wod_e2e.camera import project_to_image
-from pipeline.wod_e2e.schema import PANORAMA_CAMERAS, CameraName
+from wod_e2e.camera import project_to_image
+from wod_e2e.schema import PANORAMA_CAMERAS, CameraName
 
 HORIZON_LABELS = ("3 s", "5 s")
 PREDICTION_COLOR = "tab:blue"

@@ -26,7 +26,7 @@ driver brakes, how long it waits at a stop line) varies little. The cues are big
 thumbnail of the front panorama: the walls along the road make a bend ahead a large change in
 where the sky shows, and a gantry spans the sky before every junction and crosswalk, since stop
 lines alone vanish at 16x16. `bench.vision_probe` checks it: a ridge regression on past states and
-intent gets clearly better with the thumbnail (tests/pipeline/test_synth.py asks for a margin;
+intent gets clearly better with the thumbnail (tests/pipeline/synth/test_synth.py asks for a margin;
 `python -m bench.synth` prints the gain on the demo dataset). An event may come after a frame's
 5 s future (`scenarios.EVENT_LATE_S`), as in most real frames, and speeds are urban, so that the
 kinematic baselines score near the real val's figures (`python -m bench.baselines`).
@@ -62,19 +62,19 @@ from typing import Iterator
 
 import numpy as np
 
+from common.atomic import atomic_file, discard, naming, temporary_path, write_json
+from common.errors import UsageError
+from common.options import option
+from common.progress import progress_bar
+from common.workers import process_pool
 from pipeline.synth import render
 from pipeline.synth.driver import drive
 from pipeline.synth.scenarios import build_world
 from pipeline.synth.world import LEAD_IN_S, SIM_DT_S, DriverStyle, Track, World, rotation
-from pipeline.wod_e2e import schema
-from pipeline.wod_e2e.atomic import atomic_file, discard, naming, temporary_path, write_json
-from pipeline.wod_e2e.errors import UsageError
-from pipeline.wod_e2e.frames import Calibration, encode_frame, frame_name
-from pipeline.wod_e2e.options import option
-from pipeline.wod_e2e.processes import process_pool
-from pipeline.wod_e2e.progress import progress_bar
-from pipeline.wod_e2e.shards import split_of
-from pipeline.wod_e2e.tfrecord import encode_record, read_records, write_records
+from wod_e2e import schema
+from wod_e2e.frames import Calibration, encode_frame, frame_name
+from wod_e2e.shards import split_of
+from wod_e2e.tfrecord import encode_record, read_records, write_records
 
 # The release stamps of the real shard names, e.g. `val_202504211843.tfrecord-00000-of-00093`.
 SHARD_STAMPS = {"training": "202504031202_202504151040", "val": "202504211843",

@@ -36,9 +36,9 @@ from pipeline.synth.world import (
     World,
     rotation,
 )
-from pipeline.wod_e2e import camera
-from pipeline.wod_e2e.frames import Calibration
-from pipeline.wod_e2e.schema import CAMERA_SIZES, CameraName
+from wod_e2e import camera
+from wod_e2e.frames import Calibration
+from wod_e2e.schema import CAMERA_SIZES, CameraName
 
 TEXEL_M = 0.1  # ground texture resolution at image scales from FULL_TEXEL_SCALE up
 FULL_TEXEL_SCALE = 0.25  # below this image scale the texture coarsens with the pixels

@@ -40,7 +40,7 @@ from pipeline.synth.world import (
     World,
     centerline,
 )
-from pipeline.wod_e2e.schema import Intent
+from wod_e2e.schema import Intent
 
 ROAD_BEHIND_M = 150.0  # road built behind the ego's start, so the rear cameras see road
 ROUTE_AHEAD_M = 420.0  # route length from the ego's start: more than it can drive in a sequence

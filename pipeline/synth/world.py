@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from pipeline.wod_e2e.schema import PAST_STEPS, STATE_HZ, Intent
+from wod_e2e.schema import PAST_STEPS, STATE_HZ, Intent
 
 # --- Clock and ego vehicle ----------------------------------------------------------------------
 SIM_DT_S = 0.05  # simulation step: frame times (0.1 s) and state times (0.25 s) fall on it

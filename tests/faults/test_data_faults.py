@@ -17,15 +17,15 @@ import numpy as np
 import pytest
 
 import cli
+from common.errors import BadInput
 from features import manifest
 from features.kinematics import read_kinematics
 from features.store import read_embeddings
-from pipeline.stages.preprocess import PreprocessConfig, preprocess
-from pipeline.wod_e2e.errors import BadInput
-from pipeline.wod_e2e.shards import find_shards
-from pipeline.wod_e2e.summary import summarize_shards
-from pipeline.wod_e2e.tfrecord import FRAMING_BYTES, index_records
+from pipeline.inspect import summarize_shards
+from pipeline.preprocess import PreprocessConfig, preprocess
 from tests.faults.conftest import SMALL_FILESYSTEM_BYTES
+from wod_e2e.shards import find_shards
+from wod_e2e.tfrecord import FRAMING_BYTES, index_records
 
 
 def _main(capsys, *args) -> tuple[int, str, str]:
@@ -288,8 +288,8 @@ def test_another_data_directory_is_refused_and_a_moved_copy_is_not(synthetic_dat
 
 
 def test_reading_a_cache_whose_outputs_are_of_an_older_shard_is_refused(synthetic_data, tmp_path, capsys):
+    from common.errors import UsageError
     from features.dataset import load_split
-    from pipeline.wod_e2e.errors import UsageError
 
     data = _val_and_test_shard(synthetic_data, tmp_path / "data")
     cache = tmp_path / "cache"
@@ -313,7 +313,7 @@ def test_reading_a_cache_whose_outputs_are_of_an_older_shard_is_refused(syntheti
 def test_the_preprocess_command_a_missing_split_suggests_works_as_printed(synthetic_data, tmp_path, capsys):
     import shlex
 
-    from pipeline.wod_e2e.errors import UsageError
+    from common.errors import UsageError
 
     data = _val_and_test_shard(synthetic_data, tmp_path / "data")
     cache = tmp_path / "cache"

@@ -24,8 +24,8 @@ import model.train as training
 from model import score, submission
 from model.evaluation.metric_set import ScoringTargets
 from model.predict import checkpoint_path
-from pipeline.stages.preprocess import PreprocessConfig, preprocess
-from tests.features.toy_cache import write_toy_cache
+from pipeline.preprocess import PreprocessConfig, preprocess
+from tests.support.toy_cache import write_toy_cache
 
 TINY = ("--size", "compact", "--d-model", "32", "--n-heads", "2", "--n-layers", "1", "--d-feedforward", "64",
         "--d-intent", "16", "--d-decoder", "32", "--decoder-heads", "2")

@@ -23,9 +23,9 @@ import cli
 from features import manifest
 from features.kinematics import read_kinematics
 from features.store import TMP_DIR, TOKENS_GROUP, read_embeddings, shard_groups
-from pipeline.stages.lock import LOCK_FILE
-from pipeline.stages.preprocess import PreprocessConfig, preprocess
-from pipeline.wod_e2e.shards import find_shards
+from pipeline.lock import LOCK_FILE
+from pipeline.preprocess import PreprocessConfig, preprocess
+from wod_e2e.shards import find_shards
 
 ROOT = Path(__file__).resolve().parents[2]
 PROCESS_WAIT_S = 60  # how long a test waits for processes to appear or to go; never a timing claim
@@ -114,7 +114,7 @@ import os, signal, sys
 from pathlib import Path
 import zarr
 import cli
-from pipeline.stages import preprocess
+from pipeline import preprocess
 
 point, at, children = sys.argv[1], int(sys.argv[2]), Path(sys.argv[3])
 reached = 0

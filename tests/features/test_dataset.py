@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
+from common.errors import BadInput, UsageError
 from features.dataset import holdout_split, load_split
 from features.kinematics import kinematics_table, write_kinematics
 from features.store import write_embeddings
-from pipeline.wod_e2e.errors import BadInput, UsageError
-from tests.features.toy_cache import toy_frame, write_toy_cache
+from tests.support.toy_cache import toy_frame, write_toy_cache
 
 
 @pytest.fixture(scope="module")

@@ -8,6 +8,7 @@ import pytest
 import torch
 from transformers import AutoImageProcessor, ViTConfig, ViTForImageClassification
 
+from common.errors import UsageError
 from features.encoders import (
     DEFAULT_CHECKPOINTS,
     ENCODERS,
@@ -19,9 +20,8 @@ from features.encoders import (
     save_random_checkpoint,
 )
 from features.panorama import PANORAMA_SIZE, reference_panorama
-from pipeline.wod_e2e.errors import UsageError
-from pipeline.wod_e2e.schema import PANORAMA_CAMERAS
-from tests.features.test_images import scene_jpeg
+from tests.support.images import scene_jpeg
+from wod_e2e.schema import PANORAMA_CAMERAS
 
 HF_ENCODERS = [name for name in ENCODERS if name != "thumbnail"]
 

@@ -7,9 +7,9 @@ import json
 import pytest
 
 import cli
+from common.errors import UsageError
 from model import compare, score
 from model.train import TrainConfig, train
-from pipeline.wod_e2e.errors import UsageError
 
 TINY_RUN = dict(size="compact", d_model=32, n_layers=1, d_feedforward=64, d_decoder=32, d_intent=16, modes=6,
                 steps=30, batch_size=16, warmup_steps=5, eval_every=15, device="cpu")

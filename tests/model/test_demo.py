@@ -5,10 +5,10 @@ import re
 
 import pytest
 
+from common.errors import UsageError
 from model import demo, score
 from model.predict import SEED_DIR
-from pipeline.wod_e2e.errors import UsageError
-from tests.conftest import SMALL_SYNTH
+from tests.support.synthetic import SMALL_SYNTH
 
 # The demo's whole path on the test suite's small dataset, with runs a few steps long: this checks
 # the plumbing (every run, score, submission, report, rerun), not the numbers.

@@ -11,6 +11,7 @@ import torch
 import zarr
 
 import cli
+from common.errors import BadInput, UsageError
 from features.dataset import load_split
 from features.kinematics import read_kinematics
 from features.store import group_path, read_blank_embedding
@@ -21,10 +22,9 @@ from model.report import html as report_html
 from model.report import plots
 from model.submission import SubmissionInfo, format_parameter_count, read_submission, write_submission
 from model.train import TrainConfig, train, train_seeds
-from pipeline.wod_e2e.errors import BadInput, UsageError
-from pipeline.wod_e2e.frames import frame_key
-from pipeline.wod_e2e.shards import load_submission_frames
-from tests.model.test_metrics import reference_rfs
+from tests.support.rfs_reference import reference_rfs
+from wod_e2e.frames import frame_key
+from wod_e2e.shards import load_submission_frames
 
 CHROMIUM = "chromium"
 METRIC_KEYS = {"n_frames", "n_rated_frames", "ade_3s_top1", "ade_5s_top1", "ade_3s_top5", "ade_5s_top5",

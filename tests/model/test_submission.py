@@ -3,9 +3,9 @@ import tarfile
 import numpy as np
 import pytest
 
+from common.errors import BadInput, UsageError
 from model import submission
-from pipeline.wod_e2e import schema
-from pipeline.wod_e2e.errors import BadInput, UsageError
+from wod_e2e import schema
 
 NAMES = [f"seq{i}-{i * 10}" for i in range(7)]
 KEYS = [(f"seq{i}", i * 10) for i in range(7)]  # what load_submission_frames returns for NAMES

@@ -16,19 +16,26 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from torch.optim.optimizer import register_optimizer_step_pre_hook
 
+import model.train as training
 from bench.train import one_thread
+from common.errors import UsageError
 from features.dataset import holdout_split, load_split
 from model.evaluation.baselines import BASELINES
 from model.evaluation.metrics import average_displacement_error
-from model.mtrvp import ModelConfig
+from model.mtrvp import MTRVP, ModelConfig, Normalization
 from model.predict import checkpoint_path, load_run
-import model.train as training
-from model.mtrvp import MTRVP, Normalization
-from model.train import (MIN_STD, TrainConfig, compute_normalization, evaluation_due, learning_rate, model_config,
-                         train, wrap)
-from pipeline.wod_e2e.errors import UsageError
-from pipeline.wod_e2e.schema import HORIZON_5S_STEPS
-from tests.features.toy_cache import write_toy_cache
+from model.train import (
+    MIN_STD,
+    TrainConfig,
+    compute_normalization,
+    evaluation_due,
+    learning_rate,
+    model_config,
+    train,
+    wrap,
+)
+from tests.support.toy_cache import write_toy_cache
+from wod_e2e.schema import HORIZON_5S_STEPS
 
 REPO = Path(__file__).resolve().parents[2]
 TINY = dict(size="compact", d_model=32, n_heads=2, n_layers=1, d_feedforward=64, d_intent=16,

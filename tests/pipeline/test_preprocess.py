@@ -12,6 +12,7 @@ import pyarrow.dataset as ds
 import pytest
 import torch
 
+from common.errors import BadInput, UsageError
 from features import manifest
 from features.encoder_names import ENCODERS, TINY_CHECKPOINTS
 from features.encoders import load_encoder
@@ -19,15 +20,14 @@ from features.kinematics import KINEMATICS_DIR, KINEMATICS_SCHEMA, read_kinemati
 from features.panorama import front_panorama
 from features.store import TOKENS_GROUP, group_path, read_blank_embedding, read_embeddings, shard_groups
 from features.token_grid import DEFAULT_TOKEN_GRID, TokenGrid
-from pipeline.stages import preprocess as preprocess_module
-from pipeline.stages.lock import cache_lock
-from pipeline.stages.preprocess import PreprocessConfig, preprocess
-from pipeline.stages.workers import RECORDS_PER_CHUNK, Chunk, WorkerPool
-from pipeline.wod_e2e import schema
-from pipeline.wod_e2e.errors import BadInput, UsageError
-from pipeline.wod_e2e.frames import encode_frame, parse_frame
-from pipeline.wod_e2e.shards import find_shards, load_clusters, partition
-from pipeline.wod_e2e.tfrecord import index_records, read_records, write_records
+from pipeline import preprocess as preprocess_module
+from pipeline.decode import RECORDS_PER_CHUNK, Chunk, WorkerPool
+from pipeline.lock import cache_lock
+from pipeline.preprocess import PreprocessConfig, preprocess
+from wod_e2e import schema
+from wod_e2e.frames import encode_frame, parse_frame
+from wod_e2e.shards import find_shards, load_clusters, partition
+from wod_e2e.tfrecord import index_records, read_records, write_records
 
 ROOT = Path(__file__).resolve().parents[2]
 

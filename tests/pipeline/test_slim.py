@@ -4,17 +4,17 @@ import shutil
 import numpy as np
 import pytest
 
+from common.errors import BadInput
 from features.kinematics import read_kinematics
 from features.store import read_embeddings
-from pipeline.stages import slim
-from pipeline.stages.preprocess import PreprocessConfig, preprocess
+from pipeline import slim
+from pipeline.inspect import summarize_shards
+from pipeline.preprocess import PreprocessConfig, preprocess
 from pipeline.synth.release import generate
-from pipeline.wod_e2e import schema
-from pipeline.wod_e2e.errors import BadInput
-from pipeline.wod_e2e.frames import parse_frame
-from pipeline.wod_e2e.shards import find_shards
-from pipeline.wod_e2e.summary import summarize_shards
-from pipeline.wod_e2e.tfrecord import read_records, write_records
+from wod_e2e import schema
+from wod_e2e.frames import parse_frame
+from wod_e2e.shards import find_shards
+from wod_e2e.tfrecord import read_records, write_records
 
 FRONT = {int(schema.CameraName[name]) for name in slim.FRONT_CAMERAS}
 
@@ -57,7 +57,7 @@ def test_the_copy_is_the_release_layout_with_the_front_cameras_only(synthetic_da
 
 def test_synth_rendering_only_the_front_cameras_writes_the_slim_copy_byte_for_byte(front_only, tmp_path):
     """What `synth --cameras` skips is only the work: the shards are those `slim` makes of a full synth."""
-    from tests.conftest import SMALL_SYNTH
+    from tests.support.synthetic import SMALL_SYNTH
 
     out, _ = front_only
     generate(tmp_path, dataclasses.replace(SMALL_SYNTH, cameras=slim.FRONT_CAMERAS), progress=False, workers=1)

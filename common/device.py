@@ -1,0 +1,71 @@
+"""Where this process computes: its device, from a device SPEC and its place in its job.
+
+A device SPEC is the same for every rank of a node and is mapped to the rank's own device here
+(the rank's place is common/processes.py):
+
+    cpu       every rank on the CPU
+    cuda      local rank r on GPU r
+    cuda:N    local rank r on GPU N + r: a job that starts at GPU N (two 4-process jobs share an
+              8-GPU node with --device cuda:0 and --device cuda:4)
+    None      cuda when torch sees a GPU, else cpu
+
+torch is imported inside the functions that need it: the kinematics stage never does.
+"""
+
+from __future__ import annotations
+
+import re
+
+from common.errors import UsageError
+from common.processes import Processes, processes
+
+DEVICE_SPEC = re.compile(r"(cpu|cuda)(?::(\d+))?")
+BF16_MIN_CAPABILITY = (8, 0)  # Ampere and later: bf16 tensor cores; older GPUs only emulate bf16
+
+
+def default_device() -> str:
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def check_device_spec(spec: str) -> re.Match:
+    """The parts of a device SPEC (see the module docstring), or a UsageError saying what fits."""
+    match = DEVICE_SPEC.fullmatch(spec)
+    if match is None or (match[1] == "cpu" and match[2] is not None):
+        raise UsageError(f"device {spec!r}: choose cpu, cuda or cuda:N")
+    return match
+
+
+def rank_device(spec: str | None, place: Processes | None = None):
+    """The torch.device of this rank for a device SPEC (see the module docstring); on CUDA it is
+    also made the current device, so that NCCL and every library that uses the current device
+    use this rank's GPU."""
+    import torch
+
+    place = place or processes()
+    spec = spec or default_device()
+    match = check_device_spec(spec)
+    if match[1] == "cpu":
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        raise UsageError(f"device {spec!r} asked for, but torch sees no CUDA device here")
+    gpu = int(match[2] or 0) + place.local_rank
+    count = torch.cuda.device_count()
+    if gpu >= count:
+        raise UsageError(f"device {spec!r} on local rank {place.local_rank} is GPU {gpu}, but this machine "
+                         f"has {count} (GPUs 0-{count - 1})")
+    device = torch.device("cuda", gpu)
+    torch.cuda.set_device(device)
+    return device
+
+
+def autocast_dtype(device):
+    """The reduced precision for autocast on `device`: bf16 where the GPU computes it natively
+    (compute capability 8.0 and up), fp16 on older GPUs (where bf16 would be emulated), None (fp32)
+    off CUDA."""
+    import torch
+
+    if device.type != "cuda":
+        return None
+    return torch.bfloat16 if torch.cuda.get_device_capability(device) >= BF16_MIN_CAPABILITY else torch.float16

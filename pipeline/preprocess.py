@@ -1,0 +1,468 @@
+"""The offline stages: WOD-E2E shards -> Parquet kinematics (stage 2) and Zarr embeddings (stage 1).
+
+For each input shard, one pass computes whatever of its outputs is missing or stale:
+
+    shard --index_records--> chunks of records --worker processes--> parse_frame
+        -> kinematics rows                      (stage 2, never decodes a JPEG)
+        -> front_panorama (384x384 RGB)         (stage 1) -> thumbnail feature, in the worker
+                                                          --main process, batched--> encoders
+    -> CACHE/kinematics/<shard>.parquet, CACHE/features/<encoder>/<shard>/, CACHE/manifest/...
+
+Stage 1 also stores each encoder's image tokens (`--token-grid`), from the forward pass that gives
+the embedding, as their own output `tokens/<encoder>` inside the embeddings' group with its own
+manifest entry: a cache made without them gains them by running the encoders again and writing
+the tokens only.
+
+A few threads index the shards ahead (one small read per record: slow on network storage), and
+every shard's chunks reach the workers as one stream, so the workers do not wait at a shard's end;
+at most a bounded window of chunks is in flight (memory does not grow with the shard), and at least
+two encoder batches. The main process copies each batch to the device once for all encoders and
+waits for the device only when a shard's arrays are written. Each output is renamed into place when
+complete and then recorded in the manifest, in shard order, so a killed run leaves nothing that
+looks done, and a rerun redoes only what is missing or stale.
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures
+import dataclasses
+import os
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Iterator
+
+import numpy as np
+import pyarrow as pa
+from tqdm import tqdm
+
+from common import atomic
+from common.device import check_device_spec, rank_device
+from common.errors import BadInput, UsageError
+from common.options import option
+from common.processes import cores_per_rank, processes
+from common.progress import progress_bar
+from features import manifest
+from features.encoder_names import CHECKPOINT_SPEC, DEFAULT_CHECKPOINTS, ENCODERS, THUMBNAIL_GRID
+from features.kinematics import kinematics_table, table_path, write_kinematics
+from features.panorama import PANORAMA_SIZE
+from features.store import group_path, tokens_path, write_embeddings, write_tokens
+from features.token_grid import DEFAULT_TOKEN_GRID, NO_TOKENS, TokenGrid
+from pipeline.decode import RECORDS_PER_CHUNK, Chunk, ChunkResult, WorkerPool, skip_entry
+from pipeline.lock import cache_lock
+from wod_e2e import schema
+from wod_e2e.shards import Shard, find_shards, load_clusters, partition
+from wod_e2e.tfrecord import FRAMING_BYTES, empty_shard_error, index_records
+
+if TYPE_CHECKING:
+    from features.encoders import EncoderBatches
+
+STAGES = ("kinematics", "images")
+ON_ERROR = ("fail", "skip")
+KINEMATICS_VERSION = 1  # bump when the table's content or schema changes
+IMAGES_VERSION = 2  # bump when the panorama or the stored arrays change
+TOKENS_VERSION = 1  # bump when the stored tokens change
+INDEXING_THREADS = 8  # shards indexed ahead at once: a small read per record, bound by storage latency
+FRAMES_IN_FLIGHT_BATCHES = 2  # records in the workers: at least this many encoder batches
+IN_WORKERS = "thumbnail"  # the encoder that the decode workers compute, beside the panorama
+
+
+@dataclasses.dataclass
+class PreprocessConfig:
+    data: Path = option(help="directory of WOD-E2E shards and side JSON files (real or synthetic)", must_exist=True)
+    cache: Path = option(help="cache directory (created if missing)")
+    splits: tuple[str, ...] = option(schema.SPLITS, "splits to process", choices=schema.SPLITS)
+    stages: tuple[str, ...] = option(STAGES, "stages to run: kinematics (Parquet), images (Zarr)", choices=STAGES)
+    encoders: tuple[str, ...] = option(ENCODERS, "image encoders for the images stage", choices=ENCODERS)
+    vit: str | None = option(None, f"vit checkpoint: {CHECKPOINT_SPEC} (default: {DEFAULT_CHECKPOINTS['vit']})")
+    clip: str | None = option(None, f"clip checkpoint: {CHECKPOINT_SPEC} (default: {DEFAULT_CHECKPOINTS['clip']})")
+    dino: str | None = option(None, f"dino checkpoint: {CHECKPOINT_SPEC} (default: {DEFAULT_CHECKPOINTS['dino']})")
+    thumbnail: str | None = option(None, f"thumbnail grid cells per side (default: {THUMBNAIL_GRID})")
+    token_grid: str = option(DEFAULT_TOKEN_GRID, "image tokens stored beside each embedding: the patch tokens "
+                                                 "average-pooled to COLUMNSxROWS over the panorama (columns a "
+                                                 "multiple of the 3 cameras; the thumbnail stores its cells); "
+                                                 f"'{NO_TOKENS}': no tokens")
+    device: str | None = option(None, "where encoders run: cpu, cuda (each local rank its GPU) or cuda:N (local "
+                                      "rank r on GPU N + r); default: cuda when available")
+    batch_size: int = option(64, "panoramas per encoder batch")
+    workers: int | None = option(None, "processes that read, parse and decode (0: in the main process; "
+                                       "default: the cores available to this rank)")
+    shard_index: int = option(0, "this task's index in an array job")
+    num_shards: int = option(1, "how many tasks of the array job share the input shards")
+    on_error: str = option("fail", "bad input: stop with one line (fail) or count it, record it in the manifest "
+                                   "and go on (skip)", choices=ON_ERROR)
+    force: bool = option(False, "recompute the selected outputs even if they are current")
+
+    @property
+    def grid(self) -> TokenGrid | None:
+        return None if self.token_grid == NO_TOKENS else TokenGrid.parse(self.token_grid)
+
+    def validate(self) -> None:
+        """Refuse, before any work, a config that cannot run as asked (UsageError: one line, exit 2)."""
+        unknown = [s for s in self.stages if s not in STAGES]
+        if unknown:
+            raise UsageError(f"unknown stage {unknown[0]!r}: choose from {', '.join(STAGES)}")
+        if self.on_error not in ON_ERROR:
+            raise UsageError(f"--on-error must be one of {', '.join(ON_ERROR)}")
+        if Path(self.cache).exists() and not Path(self.cache).is_dir():
+            raise UsageError(f"--cache {self.cache} is a file, not a directory")
+        if self.batch_size < 1:
+            raise UsageError(f"--batch-size must be at least 1, got {self.batch_size}")
+        if self.workers is not None and self.workers < 0:
+            raise UsageError(f"--workers must be 0 (in the main process) or more, got {self.workers}")
+        if self.device is not None:
+            check_device_spec(self.device)
+
+    def checkpoints(self) -> dict[str, str]:
+        """encoder -> the checkpoint asked for, for the encoders given one."""
+        return {name: getattr(self, name) for name in ENCODERS if getattr(self, name) is not None}
+
+
+@dataclasses.dataclass
+class _Output:
+    """One output of one shard that this run must (re)compute."""
+
+    stage: str  # "kinematics", "images/<encoder>" or "tokens/<encoder>"
+    path: Path
+    config: dict
+
+    @property
+    def kind(self) -> str:
+        """"kinematics", "images" or "tokens"."""
+        return self.stage.split("/", 1)[0]
+
+    @property
+    def encoder(self) -> str | None:
+        """The encoder of an images or tokens output."""
+        return self.stage.split("/", 1)[1] if "/" in self.stage else None
+
+
+@dataclasses.dataclass
+class StageTally:
+    """What one stage (kinematics, or one encoder's images) wrote in this run."""
+
+    outputs: int = 0
+    rows: int = 0
+    skipped: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+    lost_frames: int = 0  # frames of the input missing from the outputs because of the skips
+    lost_frames_known: bool = True  # False when damage hid how many records a span held (then: at least)
+    lost_bytes: int = 0  # bytes of the input that could not be read
+
+
+def _plan(shard: Shard, config: PreprocessConfig, encoders: dict,
+          clusters_hash: str | None) -> tuple[list[_Output], list[dict]]:
+    """The outputs of `shard` that are missing, stale, or forced; and the manifest entries of the
+    others, which are current."""
+    identity = shard.identity()
+    wanted = []
+    if "kinematics" in config.stages:
+        wanted.append(_Output("kinematics", table_path(config.cache, shard.name), {
+            "stage": "kinematics", "version": KINEMATICS_VERSION,
+            "clusters": clusters_hash if shard.split == "val" else None}))
+    if "images" in config.stages:
+        for name, encoder in encoders.items():
+            wanted.append(_Output(f"images/{name}", group_path(config.cache, name, shard.name), {
+                "stage": "images", "version": IMAGES_VERSION, "panorama_size": PANORAMA_SIZE,
+                "encoder": encoder.identity}))
+            if config.grid is not None:
+                wanted.append(_Output(f"tokens/{name}", tokens_path(config.cache, name, shard.name), {
+                    "stage": "tokens", "version": TOKENS_VERSION, "panorama_size": PANORAMA_SIZE,
+                    "encoder": encoder.identity, "layout": encoder.token_layout(config.grid)}))
+    current = {o.stage: manifest.current_entry(config.cache, o.stage, identity, o.config, o.path)
+               for o in wanted if not config.force}
+    # Rewriting an embeddings group removes the tokens inside it: they are rewritten too.
+    rewritten = {o.encoder for o in wanted if o.kind == "images" and current.get(o.stage) is None}
+    for o in wanted:
+        if o.kind == "tokens" and o.encoder in rewritten:
+            current[o.stage] = None
+    return [o for o in wanted if current.get(o.stage) is None], [e for e in current.values() if e is not None]
+
+
+@dataclasses.dataclass
+class _ShardRun:
+    """One shard's outputs in the making: its chunks go to the workers in one stream with the other
+    shards', its results gather here, and it is committed when the last of them is back."""
+
+    shard: Shard
+    identity: dict  # the input's identity when the run planned it
+    outputs: list[_Output]
+    batches: EncoderBatches | None  # the encoders that run in this process, if any output needs them
+    records: int = 0
+    index_errors: list[BadInput] = dataclasses.field(default_factory=list)  # damage between its records
+    chunks_left: int = 0
+    tables: list = dataclasses.field(default_factory=list)
+    names: list[str] = dataclasses.field(default_factory=list)
+    thumbnails: list[np.ndarray] = dataclasses.field(default_factory=list)
+    skipped_kinematics: list[dict] = dataclasses.field(default_factory=list)
+    skipped_images: list[dict] = dataclasses.field(default_factory=list)
+
+    @property
+    def kinematics_output(self) -> _Output | None:
+        return next((o for o in self.outputs if o.stage == "kinematics"), None)
+
+    @property
+    def image_outputs(self) -> dict[str, _Output]:
+        return {o.encoder: o for o in self.outputs if o.kind == "images"}
+
+    @property
+    def token_outputs(self) -> dict[str, _Output]:
+        return {o.encoder: o for o in self.outputs if o.kind == "tokens"}
+
+    @property
+    def encoders_needed(self) -> set[str]:
+        """The encoders whose embeddings or tokens this shard writes."""
+        return set(self.image_outputs) | set(self.token_outputs)
+
+    def add(self, result: ChunkResult) -> None:
+        if result.kinematics is not None:
+            self.tables.append(result.kinematics)
+        self.names.extend(result.frame_names)
+        if result.panoramas is not None:
+            self.batches.add(result.panoramas)
+        if result.thumbnails is not None:
+            self.thumbnails.append(result.thumbnails)
+        self.skipped_kinematics.extend(result.skipped_kinematics)
+        self.skipped_images.extend(result.skipped_images)
+
+
+def _encoder_batches(outputs: list[_Output], encoders: dict, batch_size: int, device,
+                     grid: TokenGrid | None) -> EncoderBatches | None:
+    """The batches of the encoders that run in this process (all but IN_WORKERS), for the shard's
+    outputs that need them; with the grid for those whose tokens it writes."""
+    names = {o.encoder for o in outputs if o.encoder is not None}
+    in_process = {name: encoders[name] for name in sorted(names) if name != IN_WORKERS}
+    if not in_process:
+        return None
+    from features.encoders import EncoderBatches  # loaded with the encoders already
+
+    tokens = {o.encoder for o in outputs if o.kind == "tokens"}
+    return EncoderBatches(in_process, batch_size, device, {name: grid for name in tokens if name in in_process})
+
+
+def _index(path: Path) -> tuple[list[tuple[int, int, int]], list[BadInput]]:
+    """The shard's intact records (index, offset, length), and the damage found between them: the
+    index reads on after a damaged record, so that a skipping run loses only the damaged bytes."""
+    if path.stat().st_size == 0:
+        return [], [empty_shard_error(path)]
+    errors = []
+    return list(index_records(path, on_bad=errors.append)), errors
+
+
+def _contiguous_runs(records: list[tuple[int, int, int]]) -> list[list[tuple[int, int, int]]]:
+    """The records in runs of at most RECORDS_PER_CHUNK with no damaged bytes between them (a worker
+    reads a run by following the lengths from its first record); one empty run if there are none."""
+    runs = [[]]
+    for record in records:
+        last = runs[-1][-1] if runs[-1] else None
+        if last is not None and (len(runs[-1]) == RECORDS_PER_CHUNK or last[1] + last[2] + FRAMING_BYTES != record[1]):
+            runs.append([])
+        runs[-1].append(record)
+    return runs
+
+
+def _chunks(runs: list[_ShardRun], indexes: list[concurrent.futures.Future], config: PreprocessConfig,
+            thumbnail_grid: int | None, clusters: dict, bar: tqdm) -> Iterator[Chunk]:
+    """Every shard's chunks, in order, as one stream; a shard without records gets one empty chunk,
+    so that it is committed in its turn like the others."""
+    skip = config.on_error == "skip"
+    for run, index in zip(runs, indexes):
+        records, run.index_errors = index.result()
+        if run.index_errors and not skip:
+            records = []  # the shard fails when committed, after the shards before it are
+        run.records = len(records)
+        bar.total = (bar.total or 0) + len(records)
+        bar.refresh()
+        shard, images = run.shard, run.encoders_needed
+        chunks = [Chunk(path=str(shard.path), split=shard.split, start_index=part[0][0] if part else 0,
+                        offsets=[offset for _, offset, _ in part],
+                        kinematics=run.kinematics_output is not None, panoramas=run.batches is not None,
+                        thumbnail_grid=thumbnail_grid if IN_WORKERS in images else None,
+                        clusters=clusters if shard.split == "val" else {}, skip=skip)
+                  for part in _contiguous_runs(records)]
+        run.chunks_left = len(chunks)
+        yield from chunks
+
+
+def _process_shards(plans: list[tuple[Shard, list[_Output]]], config: PreprocessConfig, encoders: dict,
+                    device, blanks: dict, clusters: dict, workers: WorkerPool, bar: tqdm,
+                    tallies: dict[str, StageTally]) -> int:
+    """Compute and commit every planned shard's outputs; returns the number of records read.
+
+    The shards are indexed ahead by a few threads, and their chunks reach the workers as one
+    stream, so the workers never wait at a shard's end and at least two encoder batches of
+    records are in flight."""
+    thumbnail = encoders.get(IN_WORKERS)
+    runs = [_ShardRun(shard=shard, identity=shard.identity(), outputs=outputs,
+                      batches=_encoder_batches(outputs, encoders, config.batch_size, device, config.grid))
+            for shard, outputs in plans]
+    by_path = {str(run.shard.path): run for run in runs}
+    frames = 0
+    indexing = concurrent.futures.ThreadPoolExecutor(min(INDEXING_THREADS, len(runs)))
+    try:
+        indexes = [indexing.submit(_index, run.shard.path) for run in runs]
+        stream = _chunks(runs, indexes, config, thumbnail.grid if thumbnail else None, clusters, bar)
+        committed = time.perf_counter()
+        for chunk, result in workers.map(stream, frames_in_flight=FRAMES_IN_FLIGHT_BATCHES * config.batch_size):
+            run = by_path[chunk.path]
+            run.add(result)
+            bar.update(len(chunk.offsets))
+            run.chunks_left -= 1
+            if run.chunks_left == 0:
+                bar.set_postfix_str(run.shard.name)
+                _commit(run, config, encoders, blanks, tallies, seconds=time.perf_counter() - committed)
+                frames += run.records
+                committed = time.perf_counter()
+    finally:
+        indexing.shutdown(wait=False, cancel_futures=True)
+    return frames
+
+
+def _commit(run: _ShardRun, config: PreprocessConfig, encoders: dict, blanks: dict,
+            tallies: dict[str, StageTally], seconds: float) -> None:
+    """Write the shard's outputs and their manifest entries (`seconds`: the stream's time since the
+    previous shard's commit)."""
+    if run.index_errors:
+        if config.on_error != "skip":
+            raise run.index_errors[0]
+        damage = [skip_entry(error) for error in run.index_errors]  # the records around it were read
+        run.skipped_kinematics = sorted(run.skipped_kinematics + damage, key=lambda s: s["offset"])
+        run.skipped_images = sorted(run.skipped_images + damage, key=lambda s: s["offset"])
+    shard, output = run.shard, run.kinematics_output
+    if output is not None:
+        table = pa.concat_tables(run.tables) if run.tables else kinematics_table([], [], shard.split, shard.name, {})
+        write_kinematics(config.cache, shard.name, table)
+        manifest.write_entry(config.cache, "kinematics", shard.path, run.identity, output.config, output.path,
+                             table.num_rows, run.skipped_kinematics, seconds)
+        _count(tallies["kinematics"], table.num_rows, run.skipped_kinematics)
+    embeddings, tokens = run.batches.finish() if run.batches is not None else ({}, {})  # waits for the device
+    if IN_WORKERS in run.encoders_needed:
+        embeddings[IN_WORKERS] = (np.concatenate(run.thumbnails) if run.thumbnails
+                                  else np.zeros((0, encoders[IN_WORKERS].dim), np.float32))
+        tokens[IN_WORKERS] = encoders[IN_WORKERS].cells(embeddings[IN_WORKERS])
+    for name, output in run.image_outputs.items():
+        write_embeddings(config.cache, name, shard.name, shard.split, run.names, embeddings[name], blanks[name][0],
+                         encoders[name].metadata | {"identity": encoders[name].identity})
+        manifest.write_entry(config.cache, output.stage, shard.path, run.identity, output.config, output.path,
+                             len(run.names), run.skipped_images, seconds)
+        _count(tallies[output.stage], len(run.names), run.skipped_images)
+    for name, output in run.token_outputs.items():
+        write_tokens(config.cache, name, shard.name, run.names, tokens[name], blanks[name][1],
+                     output.config["layout"])
+        manifest.write_entry(config.cache, output.stage, shard.path, run.identity, output.config, output.path,
+                             len(run.names), run.skipped_images, seconds)
+        _count(tallies[output.stage], len(run.names), run.skipped_images)
+
+
+def _recordable(encoder: str, spec: str) -> str:
+    """A checkpoint SPEC as the cache records it: a directory by its absolute path, so that a rerun
+    from anywhere finds it (the thumbnail's SPEC is its grid size)."""
+    return str(Path(spec).resolve()) if encoder != "thumbnail" and Path(spec).is_dir() else spec
+
+
+def _count(tally: StageTally, rows: int, skipped: list[dict]) -> None:
+    tally.outputs += 1
+    tally.rows += rows
+    tally.skipped.update(s["reason"] for s in skipped)
+    tally.lost_frames += sum(s["lost_records"] or 1 for s in skipped)
+    tally.lost_frames_known &= all(s["lost_records"] is not None for s in skipped)
+    tally.lost_bytes += sum(s["lost_bytes"] for s in skipped)
+
+
+def _refuse_accepted_skips(entries: list[dict], cache: Path) -> None:
+    """Fail when outputs that this run counts as done were made by skipping bad input: a default run
+    must not pass over them in silence. --on-error skip accepts them."""
+    skipping = sorted({e["input"]["name"] for e in entries if e["skipped"]})
+    if not skipping:
+        return
+    lost = StageTally()
+    for entry in entries:
+        _count(lost, 0, entry["skipped"])
+    raise BadInput("skipped input", f"outputs in {cache} of {len(skipping)} shards were made with --on-error skip "
+                   f"and lack {'' if lost.lost_frames_known else 'at least '}{lost.lost_frames} frames of bad "
+                   f"input: {', '.join(skipping)} (listed in {cache / manifest.MANIFEST_DIR}); rerun with "
+                   f"--on-error skip to accept them, or replace those shards")
+
+
+def preprocess(config: PreprocessConfig, progress: bool = True) -> dict:
+    """Run the requested stages over this task's share of the shards; returns a summary."""
+    config.validate()
+    place = processes()
+    part = (config.shard_index * place.world_size + place.rank, config.num_shards * place.world_size)
+    shards = partition(find_shards(config.data, config.splits), *part)
+    every_shard = find_shards(config.data)  # the directory's identity: the same for every task of a job
+    clusters = load_clusters(config.data)
+    clusters_hash = manifest.config_hash(clusters) if clusters else None
+    started = time.perf_counter()
+
+    with cache_lock(config.cache, part):
+        writable = os.access(config.cache, os.W_OK)  # a read-only cache is fine when it is up to date
+        data = manifest.join_data(config.cache, config.data, {s.name: s.identity()["size"] for s in every_shard})
+        if writable:
+            atomic.remove_stale(config.cache)
+            if data != manifest.read_data(config.cache):
+                manifest.write_data(config.cache, data)
+        encoders, device, reused = {}, None, {}
+        if "images" in config.stages:
+            # Imported here: torch and transformers take seconds that the kinematics stage never needs.
+            from features.encoders import load_encoder
+
+            device = rank_device(config.device, place)
+            backbones = Path(config.cache) / "backbones"
+            recorded = manifest.read_checkpoints(config.cache)
+            reused = {name: recorded[name] for name in config.encoders
+                      if name in recorded and name not in config.checkpoints()}
+            specs = {name: _recordable(name, spec) for name, spec in config.checkpoints().items()
+                     if name in config.encoders} | reused
+            encoders = {name: load_encoder(name, specs.get(name), device, backbones) for name in config.encoders}
+            if writable and recorded | specs != recorded:
+                manifest.write_checkpoints(config.cache, recorded | specs)
+        plans = [(shard, *_plan(shard, config, encoders, clusters_hash)) for shard in shards]
+        if config.on_error != "skip":
+            _refuse_accepted_skips([entry for _, _, entries in plans for entry in entries], Path(config.cache))
+        plans = [(shard, outputs) for shard, outputs, _ in plans if outputs]
+        if plans and not writable:
+            raise UsageError(f"cache {config.cache} is read-only here, and {sum(len(o) for _, o in plans)} outputs "
+                             f"of {len(plans)} shards need writing: give a --cache this process can write")
+        per_encoder = 1 + (config.grid is not None)  # embeddings, and tokens
+        up_to_date = (len(shards) * (("kinematics" in config.stages) + per_encoder * len(encoders))
+                      - sum(len(o) for _, o in plans))
+        tallies = collections.defaultdict(StageTally)
+        frames_read, processing_seconds = 0, 0.0
+        workers = config.workers if config.workers is not None else cores_per_rank(place)
+        if plans:
+            # encoder -> (the blank panorama's embedding, and its tokens when tokens are stored)
+            blanks = {name: (encoder.blank_embedding(),
+                             None if config.grid is None else encoder.blank_tokens(config.grid))
+                      for name, encoder in encoders.items()}
+            processing = time.perf_counter()
+            with (WorkerPool(workers) as pool,
+                  progress_bar(total=0, unit="frame", desc="preprocess", disable=not progress) as bar):
+                frames_read = _process_shards(plans, config, encoders, device, blanks, clusters, pool, bar, tallies)
+            processing_seconds = time.perf_counter() - processing
+    return {"shards": len(shards), "part": part, "outputs_up_to_date": up_to_date,
+            "outputs_written": sum(len(o) for _, o in plans), "frames_read": frames_read,
+            "seconds": time.perf_counter() - started, "workers": workers, "device": str(device),
+            "frames_per_second": frames_read / processing_seconds if processing_seconds else 0.0,
+            "checkpoints_from_cache": reused,
+            "stages": {stage: dataclasses.asdict(t) | {"skipped": dict(t.skipped)} for stage, t in tallies.items()}}
+
+
+def format_summary(summary: dict) -> str:
+    """The lines a user reads at the end of a run."""
+    reused = summary["checkpoints_from_cache"]
+    note = (f"\n  checkpoints as recorded in the cache: {', '.join(f'{n} {s}' for n, s in reused.items())} "
+            f"(give --{'/--'.join(reused)} to change)" if reused else "")
+    if not summary["outputs_written"]:
+        return (f"preprocess: nothing to do: all {summary['outputs_up_to_date']} outputs of "
+                f"{summary['shards']} shards are up to date{note}")
+    lines = [f"preprocess: wrote {summary['outputs_written']} outputs ({summary['outputs_up_to_date']} "
+             f"already up to date) from {summary['shards']} shards: {summary['frames_read']} frames "
+             f"in {summary['seconds']:.1f} s ({summary['frames_per_second']:.1f} frames/s once loaded, "
+             f"{summary['workers']} decode workers)"]
+    for stage, tally in summary["stages"].items():
+        skipped = ", ".join(f"{n} {reason}" for reason, n in tally["skipped"].items()) or "none"
+        if tally["lost_frames"]:
+            skipped += (f" ({'at least ' if not tally['lost_frames_known'] else ''}{tally['lost_frames']} "
+                        f"frames lost, {tally['lost_bytes']} bytes unreadable)")
+        lines.append(f"  {stage:<18} {tally['rows']:>8} frames in {tally['outputs']} outputs, skipped: {skipped}")
+    return "\n".join(lines) + note

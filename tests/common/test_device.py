@@ -1,0 +1,70 @@
+from __future__ import annotations
+
+import pytest
+import torch
+
+from common.device import autocast_dtype, rank_device
+from common.errors import UsageError
+from common.processes import Processes, cores_per_rank, processes
+
+TORCHRUN = {"RANK": "5", "LOCAL_RANK": "1", "WORLD_SIZE": "8", "LOCAL_WORLD_SIZE": "4"}
+
+
+def test_the_launcher_environment_is_read_once_into_a_place():
+    assert processes({}) == Processes(rank=0, local_rank=0, world_size=1, local_world_size=1, launched=False)
+    assert processes(TORCHRUN) == Processes(rank=5, local_rank=1, world_size=8, local_world_size=4, launched=True)
+    with pytest.raises(UsageError, match="LOCAL_RANK='x'"):
+        processes({**TORCHRUN, "LOCAL_RANK": "x"})
+    with pytest.raises(UsageError, match="inconsistent"):
+        processes({**TORCHRUN, "RANK": "8"})
+
+
+def test_each_rank_of_a_node_gets_its_share_of_the_cores(monkeypatch):
+    monkeypatch.setattr("os.sched_getaffinity", lambda pid: set(range(16)))
+    assert cores_per_rank(processes({})) == 16
+    assert cores_per_rank(processes(TORCHRUN)) == 4  # 16 cores, 4 ranks on this node
+    monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 1, 2})
+    assert cores_per_rank(processes(TORCHRUN)) == 1  # never none
+
+
+@pytest.fixture
+def eight_gpus(monkeypatch) -> list:
+    """torch believes in 8 GPUs; returns the devices set_device was called with."""
+    current = []
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 8)
+    monkeypatch.setattr(torch.cuda, "set_device", current.append)
+    return current
+
+
+def test_cuda_maps_the_local_rank_to_its_gpu_and_makes_it_current(eight_gpus):
+    place = processes(TORCHRUN)  # local rank 1
+    assert rank_device("cuda", place) == torch.device("cuda", 1)
+    assert rank_device("cuda:4", place) == torch.device("cuda", 5)  # a job that starts at GPU 4
+    assert rank_device(None, place) == torch.device("cuda", 1)  # the default where there is a GPU
+    assert eight_gpus == [torch.device("cuda", 1), torch.device("cuda", 5), torch.device("cuda", 1)]
+    assert rank_device("cuda:3", processes({})) == torch.device("cuda", 3)  # one process: exactly that GPU
+    with pytest.raises(UsageError, match="'cuda:7' on local rank 1 is GPU 8, but this machine has 8"):
+        rank_device("cuda:7", place)
+
+
+def test_cpu_and_bad_specs(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert rank_device(None, processes(TORCHRUN)) == torch.device("cpu")
+    assert rank_device("cpu", processes(TORCHRUN)) == torch.device("cpu")
+    for spec in ("bogus", "cpu:0", "cuda:x", "gpu"):
+        with pytest.raises(UsageError, match="choose cpu, cuda or cuda:N"):
+            rank_device(spec)
+    with pytest.raises(UsageError, match="no CUDA device"):
+        rank_device("cuda")
+
+
+@pytest.mark.parametrize("capability, expected", [((6, 0), torch.float16), ((7, 0), torch.float16),
+                                                  ((7, 5), torch.float16), ((8, 0), torch.bfloat16),
+                                                  ((8, 9), torch.bfloat16), ((9, 0), torch.bfloat16)])
+def test_bf16_only_where_the_gpu_computes_it_natively(monkeypatch, capability, expected):
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: capability)
+    # is_bf16_supported counts emulation (True on a V100 or T4): it must not decide.
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *args, **kwargs: True)
+    assert autocast_dtype(torch.device("cuda", 0)) == expected
+    assert autocast_dtype(torch.device("cpu")) is None

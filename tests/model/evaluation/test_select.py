@@ -1,0 +1,93 @@
+import numpy as np
+import pytest
+
+from model.evaluation.select import expected_rater_feedback, mbr_modes, select_modes
+from tests.support.rfs_reference import TIMES, random_frames, reference_rfs
+
+
+def _straight(speed: float, lateral: float = 0.0) -> np.ndarray:
+    """[20, 2] driving along +x at `speed`, `lateral` metres to the left."""
+    return np.stack([speed * TIMES, np.full_like(TIMES, lateral)], axis=1)
+
+
+def _reference_expected(modes, probabilities, speed):
+    """One frame, by the metric tests' scalar reference: each mode against every mode as a rater scored 10."""
+    return [sum(p * reference_rfs([candidate], [1.0], [rater], [10.0], speed)
+                for rater, p in zip(modes, probabilities)) for candidate in modes]
+
+
+def test_the_expected_score_is_the_official_rfs_against_each_mode_as_a_rater():
+    rng = np.random.default_rng(5)
+    predictions, probabilities, _, _, speeds = random_frames(rng, 24, 5)  # speeds include 0, 1.4, 11, 25
+    expected = expected_rater_feedback(predictions, probabilities, speeds)
+    assert expected.shape == (24, 5)
+    for b in range(24):
+        np.testing.assert_allclose(expected[b], _reference_expected(predictions[b], probabilities[b], speeds[b]),
+                                   rtol=1e-9)
+    # The choice is the best of the reference's expectations, frame by frame, the more probable of equals.
+    best = []
+    for b in range(24):
+        reference = np.array(_reference_expected(predictions[b], probabilities[b], speeds[b]))
+        best.append(max(np.flatnonzero(reference > reference.max() - 1e-9), key=lambda k: probabilities[b, k]))
+    np.testing.assert_array_equal(mbr_modes(predictions, probabilities, speeds), best)
+
+
+def test_the_bulk_of_the_probability_beats_a_more_probable_outlier():
+    outlier = _straight(10.0, lateral=20.0)
+    # The middle mode is inside both neighbours' regions (0.95 m wide at 3 s at this speed); they,
+    # 1.3 m apart, are not inside each other's.
+    bulk = [_straight(10.0, lateral=offset) for offset in (-0.7, 0.0, 0.6)]
+    modes = np.stack([outlier, *bulk])[None]  # [1, 4, 20, 2]
+    probabilities = np.array([[0.4, 0.2, 0.2, 0.2]])
+    speed = np.array([10.0])
+    assert select_modes(modes, probabilities, speed, "argmax").tolist() == [0]
+    # The outlier expects 0.4 * 10 + 0.6 * 4.0 (floored against the bulk); the middle of the bulk
+    # scores 10 against itself and its two neighbours and 4.0 against the outlier.
+    assert select_modes(modes, probabilities, speed, "mbr").tolist() == [2]
+    expected = expected_rater_feedback(modes, probabilities, speed)[0]
+    assert expected[0] == pytest.approx(0.4 * 10.0 + 0.6 * 4.0)
+    assert expected[2] == pytest.approx(0.6 * 10.0 + 0.4 * 4.0)
+    assert expected[2] > expected[1] > expected[0] and expected[2] > expected[3] > expected[0]
+
+
+def test_the_initial_speed_scales_the_trust_regions():
+    # Two modes 0.8 m apart: at 11 m/s the lateral half-widths (1.0 m at 3 s, 1.8 m at 5 s) cover the
+    # offset; standing still they halve, and at 3 s it is 1.6 half-widths away: 10 * 0.1 ** 0.6 there.
+    modes = np.stack([_straight(10.0, 0.0), _straight(10.0, 0.8)])[None]
+    probabilities = np.array([[0.5, 0.5]])
+    fast = expected_rater_feedback(modes, probabilities, np.array([11.0]))[0]
+    slow = expected_rater_feedback(modes, probabilities, np.array([0.0]))[0]
+    assert fast[0] == pytest.approx(0.5 * 10.0 + 0.5 * 10.0)  # 0.8 m inside 1.0 m and 1.8 m
+    assert slow[0] == pytest.approx(0.5 * 10.0 + 0.5 * (10.0 * 0.1 ** 0.6 + 10.0) / 2)
+
+
+def test_one_mode_is_the_only_choice():
+    modes = np.stack([_straight(3.0, 1.0), _straight(8.0)])[:, None]  # two frames of one mode
+    for selection in ("argmax", "mbr"):
+        assert select_modes(modes, np.ones((2, 1)), np.array([3.0, 8.0]), selection).tolist() == [0, 0]
+
+
+def test_ties_go_to_the_more_probable_mode_then_to_the_first():
+    same = np.stack([_straight(10.0)] * 3)  # three identical modes: equal expected scores
+    frames = np.stack([same, same])  # [2, 3, 20, 2]
+    probabilities = np.array([[0.2, 0.5, 0.3], [1 / 3, 1 / 3, 1 / 3]])
+    expected = expected_rater_feedback(frames, probabilities, np.array([10.0, 10.0]))
+    np.testing.assert_allclose(expected, 10.0)
+    assert mbr_modes(frames, probabilities, np.array([10.0, 10.0])).tolist() == [1, 0]
+    # Symmetric camps: the two outer modes tie exactly; the first of them is taken, every time.
+    camps = np.stack([_straight(10.0, -30.0), _straight(10.0, 30.0)])[None]
+    choices = {int(mbr_modes(camps, np.array([[0.5, 0.5]]), np.array([10.0]))[0]) for _ in range(3)}
+    assert choices == {0}
+
+
+def test_frames_are_chosen_independently_of_each_other():
+    rng = np.random.default_rng(8)
+    predictions, probabilities, _, _, speeds = random_frames(rng, 12, 4)
+    together = mbr_modes(predictions, probabilities, speeds)
+    alone = [int(mbr_modes(predictions[b:b + 1], probabilities[b:b + 1], speeds[b:b + 1])[0]) for b in range(12)]
+    assert together.tolist() == alone
+
+
+def test_an_unknown_selection_is_refused():
+    with pytest.raises(ValueError, match="unknown selection 'median': one of argmax, mbr"):
+        select_modes(np.zeros((1, 1, 20, 2)), np.ones((1, 1)), np.zeros(1), "median")
