@@ -1,7 +1,7 @@
 """Fault injection on the data side: damaged shards, a cache that records skips, a full or
 read-only disk, paths and options that are not what they should be.
 
-Each test is one row of the README's table "What it promises under faults". The promise: a
+Each test is one row of the table "What it promises under faults" (docs/faults.md). The promise: a
 damaged record costs that record and says how many bytes and records were lost; a default run
 never passes over a loss in silence; a mistake is one line naming the path and the cause, exit 1
 or 2, with nothing already written lost.

@@ -1,4 +1,4 @@
-"""The README's table "What it promises under faults" against the tests: every test a row names
+"""The table "What it promises under faults" (docs/faults.md) against the tests: every test a row names
 exists, and every fault test has its row, so the table cannot promise what nothing checks."""
 
 from __future__ import annotations
@@ -9,14 +9,15 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 FAULTS = Path(__file__).resolve().parent
 SECTION = "## What it promises under faults"
+TABLE = ROOT / "docs" / "faults.md"
 TEST_REFERENCE = re.compile(r"`([\w/.]*)::(test_\w+)`")  # `FILE::NAME`, or `::NAME` for the file named before it
 
 
 def _named_tests() -> set[tuple[Path, str]]:
     """(file, test name) of every test the table's rows name."""
-    section = (ROOT / "README.md").read_text().split(SECTION, 1)[1].split("\n## ", 1)[0]
+    section = TABLE.read_text().split(SECTION, 1)[1].split("\n## ", 1)[0]
     rows = [line for line in section.splitlines() if line.startswith("| ") and not line.startswith("| case |")]
-    assert rows, f"no rows under {SECTION!r} in README.md"
+    assert rows, f"no rows under {SECTION!r} in {TABLE.relative_to(ROOT)}"
     named = set()
     for row in rows:
         tests_cell = row.rstrip().rstrip("|").rsplit("|", 1)[1]

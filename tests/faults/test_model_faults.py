@@ -1,7 +1,7 @@
 """Fault injection on the model side: train, score and submit under bad options, a diverging run, a
 full or read-only disk, a moved run, and files that are not what they should be.
 
-Each test is one row of the README's table "What it promises under faults". Every command runs
+Each test is one row of the table "What it promises under faults" (docs/faults.md). Every command runs
 through `cli.main` in this process, so that anything but the promised one line would surface here as
 a traceback; the networks are tiny and the data is the session's synthetic cache.
 """

@@ -1,6 +1,6 @@
 """Fault injection: what the tool does when the cluster, the disk or the data misbehave.
 
-Each test is one row of the README's table "What it promises under faults": a killed process, an
+Each test is one row of the table "What it promises under faults" (docs/faults.md): a killed process, an
 interrupt, a corrupt or truncated shard, a full or read-only disk, an option or a file that is not
 what it should be. The promise is always the same: one line naming the path and the cause, exit
 status 1 or 2, nothing already written lost, no process left behind.

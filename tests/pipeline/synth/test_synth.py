@@ -287,7 +287,7 @@ def test_intent_follows_the_route():
 
 VISION = dataclasses.replace(SMALL, seed=0, training_sequences=150, val_sequences=0, test_sequences=0,
                              frames_per_sequence=8, frame_stride=7, training_shards=2, image_scale=0.05)
-# Below the gain that these settings give across seeds (README, "The synthetic data against the
+# Below the gain that these settings give across seeds (docs/dataset.md, "The synthetic data against the
 # real"): a cue the thumbnail cannot see fails the test, an unlucky seed does not.
 VISION_MIN_GAIN = 0.06
 
