@@ -77,7 +77,7 @@ try:
 except ImportError:  # tensorboard is optional; metrics.jsonl has everything
     SummaryWriter = None
 
-DEFAULT_EPOCHS = 30  # the demo's ~1.2 k training frames: the holdout ADE stops improving by then
+DEFAULT_EPOCHS = 30  # the default for users, when neither --epochs nor --steps is given (the demo sets 20)
 MIN_STD = 1e-6  # a feature constant over the training part (a blank image) is centred, not scaled
 OPTIMIZERS = ("adam", "adamw")
 BEST_METRIC = "holdout_ade_5s_top1"  # the best checkpoint is the one lowest in this
