@@ -1,8 +1,14 @@
-"""This process's place in its job: alone, or one rank of a torchrun job, and its share of the cores.
+"""This process's place in its job: alone, or one rank of a torchrun job; its share of the cores,
+its process group and its RNG states.
 
 Under torchrun each process finds RANK, LOCAL_RANK, WORLD_SIZE and LOCAL_WORLD_SIZE in its
 environment; without them it is a job of one. Preprocess and train read their place here; the
-device a rank computes on follows from it (common/device.py).
+device a rank computes on follows from it (common/device.py). A command launched by torchrun
+starts the job's process group when it begins and ends it when it ends (`start_process_group`,
+`end_process_group`); every rank's RNG states are gathered into a checkpoint and each rank's
+restored from it (`rng_states`, `restore_rng_state`).
+
+torch is imported inside the functions that need it: the kinematics stage never does.
 """
 
 from __future__ import annotations
@@ -23,6 +29,11 @@ class Processes:
     world_size: int = 1
     local_world_size: int = 1
     launched: bool = False
+
+    @property
+    def master(self) -> bool:
+        """Rank 0: the one process that writes what the job writes once (logs, checkpoints)."""
+        return self.rank == 0
 
 
 def processes(environ: dict | None = None) -> Processes:
@@ -49,3 +60,51 @@ def cores_per_rank(place: Processes | None = None) -> int:
     """The cores this process may use: its CPU affinity shared evenly by the ranks of its node."""
     place = place or processes()
     return max(1, len(os.sched_getaffinity(0)) // place.local_world_size)
+
+
+def start_process_group(place: Processes, device) -> bool:
+    """Under torchrun (`place.launched`), start the job's process group on this rank, NCCL between
+    GPUs and gloo between CPUs, unless one is running already (a script that runs several commands
+    in one group ends its own). True where this call started it: the command ends it when it ends
+    (`end_process_group`)."""
+    import torch.distributed as dist
+
+    started = place.launched and not dist.is_initialized()
+    if started:
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    return started
+
+
+def end_process_group(started: bool) -> None:
+    """End the process group that `start_process_group` started (`started`), at the command's end."""
+    if started:
+        import torch.distributed as dist
+
+        dist.destroy_process_group()
+
+
+def rng_states(place: Processes) -> list[dict]:
+    """Every rank's RNG states (the CPU's, and the current GPU's where CUDA has been initialised), in
+    rank order: a collective, which all ranks call together."""
+    import torch
+    import torch.distributed as dist
+
+    state = {"cpu": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state()
+    if place.world_size == 1:
+        return [state]
+    states = [None] * place.world_size
+    dist.all_gather_object(states, state)
+    return states
+
+
+def restore_rng_state(states: list[dict], place: Processes, device) -> None:
+    """Restore this rank's RNG states from every rank's (`rng_states`); its GPU's where it computes
+    on one."""
+    import torch
+
+    rng = states[place.rank]
+    torch.set_rng_state(rng["cpu"])
+    if "cuda" in rng and device.type == "cuda":
+        torch.cuda.set_rng_state(rng["cuda"], device)

@@ -5,26 +5,9 @@ import torch
 
 from common.device import autocast_dtype, rank_device
 from common.errors import UsageError
-from common.processes import Processes, cores_per_rank, processes
+from common.processes import processes
 
 TORCHRUN = {"RANK": "5", "LOCAL_RANK": "1", "WORLD_SIZE": "8", "LOCAL_WORLD_SIZE": "4"}
-
-
-def test_the_launcher_environment_is_read_once_into_a_place():
-    assert processes({}) == Processes(rank=0, local_rank=0, world_size=1, local_world_size=1, launched=False)
-    assert processes(TORCHRUN) == Processes(rank=5, local_rank=1, world_size=8, local_world_size=4, launched=True)
-    with pytest.raises(UsageError, match="LOCAL_RANK='x'"):
-        processes({**TORCHRUN, "LOCAL_RANK": "x"})
-    with pytest.raises(UsageError, match="inconsistent"):
-        processes({**TORCHRUN, "RANK": "8"})
-
-
-def test_each_rank_of_a_node_gets_its_share_of_the_cores(monkeypatch):
-    monkeypatch.setattr("os.sched_getaffinity", lambda pid: set(range(16)))
-    assert cores_per_rank(processes({})) == 16
-    assert cores_per_rank(processes(TORCHRUN)) == 4  # 16 cores, 4 ranks on this node
-    monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 1, 2})
-    assert cores_per_rank(processes(TORCHRUN)) == 1  # never none
 
 
 @pytest.fixture
