@@ -49,7 +49,7 @@ from features.panorama import front_panorama
 from model.mtrvp import MTRVP, winner_takes_all_loss
 from model.score import ScoreConfig, score
 from model.submission import SubmitConfig, read_submission, submit
-from model.train import TrainConfig, _optimizer, compute_normalization, model_config, train
+from model.train import TrainConfig, build_optimizer, compute_normalization, model_config, train
 from pipeline.preprocess import PreprocessConfig, preprocess
 from pipeline.synth.release import SynthConfig, generate
 from wod_e2e.frames import parse_frame
@@ -247,7 +247,7 @@ def step_split(config: TrainConfig, device: torch.device, warmup: int, steps: in
     rows = rows.to(device)
     torch.manual_seed(config.seed)
     model = MTRVP(model_config(config, data), compute_normalization(data, rows)).to(device)
-    optimizer = _optimizer(model, config)
+    optimizer = build_optimizer(model, config)
     precision = autocast_dtype(device)
     scaler = torch.amp.GradScaler(device.type, enabled=precision == torch.float16)
     clock = _Clock(device)

@@ -42,7 +42,7 @@ from features.kinematics import kinematics_table, write_kinematics
 from features.store import write_embeddings, write_tokens
 from features.token_grid import DEFAULT_TOKEN_GRID, TokenGrid
 from model.mtrvp import IMAGE_TOKENS, MTRVP, winner_takes_all_loss
-from model.train import TrainConfig, _optimizer, compute_normalization, model_config, train
+from model.train import TrainConfig, build_optimizer, compute_normalization, model_config, train
 from wod_e2e.frames import Frame
 from wod_e2e.schema import FUTURE_STEPS, PAST_STEPS, Intent
 
@@ -108,7 +108,7 @@ class Training:
         torch.manual_seed(config.seed)
         model = MTRVP(model_config(config, data), compute_normalization(data, train_rows)).to(device)
         return cls(config, data, train_rows[torch.randperm(len(train_rows))].to(device), model,
-                   _optimizer(model, config))
+                   build_optimizer(model, config))
 
     def batches(self) -> int:
         return len(self.order) // self.config.batch_size

@@ -30,9 +30,9 @@ from common.progress import progress_bar
 from common.workers import SPAWN, process_pool
 from features.encoder_names import ENCODERS, TINY_CHECKPOINTS
 from model import score, submission, train
+from model.checkpoint import SEED_DIR, checkpoint_path
 from model.compare import compare_scored
 from model.evaluation.bootstrap import Interval, describe
-from model.predict import SEED_DIR, checkpoint_path
 from model.report import html
 from pipeline.preprocess import PreprocessConfig, preprocess
 from pipeline.preprocess import format_summary as preprocess_report

@@ -1,6 +1,6 @@
-"""Predictions from a trained run: load a checkpoint, predict K trajectories with probabilities.
+"""Predictions from a trained run: K trajectories with probabilities.
 
-    run = load_run("runs/mtrvp", checkpoint="best", device="cuda")
+    run = load_run("runs/mtrvp", checkpoint="best", device="cuda")  # model/checkpoint.py
     data = load_split(cache, "val", run.encoders, run.token_encoders)
     trajectories, probabilities = run.predict(data)  # [N, K, 20, 2] metres, [N, K]
     attention = run.attention(data, rows)  # where the decoder looks in a few frames (report)
@@ -12,33 +12,16 @@ the caller asks: its model has never seen anything else.
 from __future__ import annotations
 
 import dataclasses
-import os
-import pickle
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from common.errors import BadInput, UsageError
+from common.errors import UsageError
 from features.dataset import SplitData
 from model.mtrvp import MTRVP, ContextAttention, ModelConfig, Normalization
 
-CHECKPOINTS_DIR = "checkpoints"
-SEED_DIR = "seed-{}"  # `train --seeds` writes one run per seed, RUN/seed-N/
-CHECKPOINT_NAMES = ("best", "last")
 PREDICT_BATCH_SIZE = 1024
-
-
-def checkpoint_path(run_dir: str | os.PathLike, name: str) -> Path:
-    return Path(run_dir) / CHECKPOINTS_DIR / f"{name}.pt"
-
-
-def seed_runs(run_dir: str | os.PathLike) -> dict[int, Path]:
-    """{seed: RUN/seed-N} of a run trained with `train --seeds`, in seed order; {} for a single run."""
-    prefix = SEED_DIR.format("")
-    found = {int(path.name.removeprefix(prefix)): path for path in Path(run_dir).glob(f"{prefix}*")
-             if path.is_dir() and path.name.removeprefix(prefix).isdigit()}
-    return dict(sorted(found.items()))
 
 
 @torch.no_grad()
@@ -81,7 +64,8 @@ def attention_rows(model: MTRVP, data: SplitData, rows: torch.Tensor,
 
 @dataclasses.dataclass
 class TrainedRun:
-    """A checkpoint loaded for prediction, with what scoring and submission need to know."""
+    """A checkpoint loaded for prediction (model/checkpoint.py's `load_run`), with what scoring and
+    submission need to know."""
 
     model: MTRVP
     model_config: ModelConfig
@@ -145,29 +129,3 @@ class TrainedRun:
                                  f"the ones {self.checkpoint} was trained on (grid {layout.get('grid')})")
         data = data.with_image_history(self.model_config.image_history)  # the frames' own past frames, joined here
         return data.with_blank_images() if blank_images or self.blank_images else data
-
-
-def load_run(run_dir: str | os.PathLike, checkpoint: str | os.PathLike = "best",
-             device: str | torch.device = "cpu") -> TrainedRun:
-    """Load RUN/checkpoints/{best,last}.pt (or a checkpoint file) onto `device`."""
-    path = checkpoint_path(run_dir, checkpoint) if checkpoint in CHECKPOINT_NAMES else Path(checkpoint)
-    if not path.is_file():
-        seeds = seed_runs(run_dir)
-        if seeds and checkpoint in CHECKPOINT_NAMES:
-            raise UsageError(f"{run_dir} holds one run per seed ({', '.join(p.name for p in seeds.values())}): "
-                             f"give one of them, e.g. {next(iter(seeds.values()))}")
-        raise UsageError(f"no checkpoint {path}: `cli.py train --cache CACHE --out {run_dir}` makes one")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        model_config = ModelConfig(**state["model_config"])
-        normalization = Normalization.from_state_dict(state["normalization"])
-        model = MTRVP(model_config, normalization)
-        model.load_state_dict(state["model"])
-    except (pickle.UnpicklingError, RuntimeError, EOFError, KeyError, TypeError) as error:
-        # a file that is not torch.save's, one cut short, or a checkpoint of something else
-        raise BadInput("not a checkpoint of `cli.py train`", f"{type(error).__name__}: {error}".splitlines()[0],
-                       file=str(path)) from None
-    model.to(device).eval()
-    return TrainedRun(model=model, model_config=model_config, train_config=state["train_config"],
-                      normalization=normalization, encoder_metadata=state["encoder_metadata"],
-                      checkpoint=path, step=state["step"])

@@ -18,12 +18,12 @@ from common.device import default_device
 from common.errors import BadInput, UsageError
 from common.options import option
 from features.dataset import load_split
+from model.checkpoint import SEED_DIR, load_run, seed_runs
 from model.evaluation.baselines import BASELINES
 from model.evaluation.bootstrap import Interval, describe
 from model.evaluation.metric_set import ScoringTargets, bootstrap_for, compare, frame_metrics, metric_set, summarize
 from model.evaluation.metrics import rated_frames
 from model.evaluation.select import SELECTIONS, select_modes
-from model.predict import SEED_DIR, load_run, seed_runs
 from model.report import html, plots
 from model.submission import check_predictions, read_submission
 from wod_e2e.schema import SPLITS

@@ -31,9 +31,9 @@ from common.options import option
 from features import manifest
 from features.dataset import load_split
 from features.kinematics import read_kinematics
+from model.checkpoint import load_run
 from model.evaluation.metrics import top1
 from model.evaluation.select import SELECTIONS, select_modes
-from model.predict import load_run
 from wod_e2e import schema
 from wod_e2e.frames import frame_key, frame_name
 from wod_e2e.shards import load_submission_frames

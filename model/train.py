@@ -16,20 +16,20 @@ GPU the network runs under autocast: bf16 from compute capability 8.0, fp16 with
 before it.
 
 RUN/ holds config.json, metrics.jsonl (one JSON object per log or evaluation), TensorBoard events
-when tensorboard is installed, and checkpoints/{best,last}.pt, written atomically. A checkpoint
-holds all that resuming needs (model, optimiser, step, best so far, every rank's RNG state) and all
-that prediction needs (model config, normalisation, encoder metadata). The schedule is a function of
-the step and the epoch permutation a function of (seed, epoch), so a resumed run continues exactly
-where the killed one stopped: on CPU, with --eval-every, it ends with the same weights and losses,
-bit for bit.
+when tensorboard is installed, and checkpoints/{best,last}.pt, which hold all that resuming and
+prediction need (model/checkpoint.py). The schedule is a function of the step and the epoch
+permutation a function of (seed, epoch), so a resumed run continues exactly where the killed one
+stopped: on CPU, with --eval-every, it ends with the same weights and losses, bit for bit.
+
+The file reads top to bottom: the options (`TrainConfig`), the network they make, the schedule,
+the loop (`train`), `train_seeds` and `format_summary`; then the helpers the loop calls, in the
+order it calls them.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import inspect
-import io
 import json
 import math
 import time
@@ -44,7 +44,7 @@ from common.atomic import atomic_file, naming, remove_stale, temporary_path, wri
 from common.device import autocast_dtype, rank_device
 from common.errors import UsageError
 from common.options import option
-from common.processes import processes as torchrun_place
+from common.processes import Processes, end_process_group, processes, rng_states, start_process_group
 from common.progress import progress_bar
 from features.dataset import (
     CHUNK_ROWS,
@@ -57,6 +57,15 @@ from features.dataset import (
     load_split,
 )
 from features.encoder_names import ENCODERS
+from model.checkpoint import (
+    DATA_FINGERPRINT,
+    SEED_DIR,
+    checkpoint_path,
+    checkpoint_state,
+    data_fingerprint,
+    resume_from,
+    save_checkpoint,
+)
 from model.evaluation.metrics import ade_against_log
 from model.mtrvp import (
     DECODERS,
@@ -69,7 +78,7 @@ from model.mtrvp import (
     Normalization,
     winner_takes_all_loss,
 )
-from model.predict import SEED_DIR, checkpoint_path, predict_rows
+from model.predict import predict_rows
 from wod_e2e.schema import FUTURE_STEPS, PAST_COLUMNS, SPLITS
 
 try:
@@ -82,10 +91,6 @@ MIN_STD = 1e-6  # a feature constant over the training part (a blank image) is c
 OPTIMIZERS = ("adam", "adamw")
 BEST_METRIC = "holdout_ade_5s_top1"  # the best checkpoint is the one lowest in this
 DEFAULT_EVAL_BUDGET = 0.05  # evaluation and checkpoints: at most this fraction of the wall time
-# May change between a run and its resumption: the paths are where the cache and the run are now
-# (the data is compared by its fingerprint instead).
-RESUME_FREE_FIELDS = ("resume", "device", "compile", "cache", "out", "token_placement")
-DATA_FINGERPRINT = "data"  # the saved train config's key for `_data_fingerprint`
 MODEL_WIDTH_FIELDS = ("d_model", "n_heads", "n_layers", "d_feedforward", "d_intent", "d_decoder", "decoder_heads")
 MODEL_SIZE_FIELDS = (*MODEL_WIDTH_FIELDS, "dropout")
 
@@ -230,371 +235,6 @@ def learning_rate(step: int, total_steps: int, config: TrainConfig) -> float:
     return min_lr + 0.5 * (1.0 + math.cos(math.pi * progress)) * (config.lr - min_lr)
 
 
-def _mean_std(values: torch.Tensor | ImageTokens, rows: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """CPU float32 (mean [width], std [width]) over values[rows] [M, ...] seen as [-1, width],
-    gathered and summed in float64 a chunk at a time where `values` lives, so that a float16
-    [N, D] (or an expanded blank view of one, or tokens read from the cache) is never copied whole."""
-    tokens = isinstance(values, ImageTokens)
-    device = values.blank.device if tokens else values.device
-    total = torch.zeros(width, dtype=torch.float64, device=device)
-    squares = torch.zeros_like(total)
-    count = 0
-    for chunk_rows in rows.to(device).split(TOKEN_CHUNK_ROWS if tokens else CHUNK_ROWS):
-        chunk = (values.gather(chunk_rows) if tokens else values[chunk_rows]).double().reshape(-1, width)
-        total += chunk.sum(0)
-        squares += (chunk * chunk).sum(0)
-        count += len(chunk)
-    mean = total / count
-    std = (squares / count - mean * mean).clamp(min=0).sqrt()
-    std = torch.where(std < MIN_STD, torch.ones_like(std), std)
-    return mean.float().cpu(), std.float().cpu()
-
-
-def compute_normalization(data: SplitData, rows: torch.Tensor) -> Normalization:
-    """Statistics over the frames at `rows` [M] (the training part) only."""
-    past_mean, past_std = _mean_std(data.past, rows, len(PAST_COLUMNS))
-    future_mean, future_std = _mean_std(data.future, rows, FUTURE_STEPS * 2)
-    embedding_stats = {name: _mean_std(values, rows, values.shape[1])
-                       for name, values in data.embeddings.items()}
-    token_stats = {name: _mean_std(tokens, rows, tokens.blank.numel()) for name, tokens in data.tokens.items()}
-    return Normalization(
-        past_mean=past_mean, past_std=past_std,
-        future_mean=future_mean.reshape(FUTURE_STEPS, 2), future_std=future_std.reshape(FUTURE_STEPS, 2),
-        embedding_mean={name: stats[0] for name, stats in embedding_stats.items()},
-        embedding_std={name: stats[1] for name, stats in embedding_stats.items()},
-        token_mean={name: stats[0].view(data.tokens[name].blank.shape) for name, stats in token_stats.items()},
-        token_std={name: stats[1].view(data.tokens[name].blank.shape) for name, stats in token_stats.items()})
-
-
-def evaluate(model: MTRVP, data: SplitData, rows: torch.Tensor) -> dict[str, float]:
-    """Holdout ADE@3s/5s against the log: top-1 and min over the top 5 and 10 modes."""
-    trajectories, probabilities = predict_rows(model, data, rows)
-    future = data.future[rows.to(data.future.device)].cpu().numpy()
-    return {f"holdout_{name}": float(values.mean())
-            for name, values in ade_against_log(trajectories, probabilities, future).items()}
-
-
-def _optimizer(model: MTRVP, config: TrainConfig) -> torch.optim.Optimizer:
-    # Weight decay regularises the matrices and embeddings only; biases and norm gains stay free.
-    decay = [p for p in model.parameters() if p.dim() >= 2]
-    no_decay = [p for p in model.parameters() if p.dim() < 2]
-    groups = [{"params": decay, "weight_decay": config.weight_decay},
-              {"params": no_decay, "weight_decay": 0.0}]
-    # fused: one kernel per step for all parameters instead of several per parameter tensor
-    if config.optimizer == "adam":
-        return torch.optim.Adam(groups, lr=config.lr, fused=True)
-    if config.optimizer == "adamw":
-        return torch.optim.AdamW(groups, lr=config.lr, fused=True)
-    raise UsageError(f"--optimizer must be adam or adamw, got {config.optimizer!r}")
-
-
-def _rng_states(world_size: int) -> list[dict]:
-    """Every rank's RNG states, gathered (a collective: all ranks call it together)."""
-    state = {"cpu": torch.get_rng_state()}
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        state["cuda"] = torch.cuda.get_rng_state()
-    if world_size == 1:
-        return [state]
-    states = [None] * world_size
-    dist.all_gather_object(states, state)
-    return states
-
-
-def _weights_fingerprint(model: MTRVP) -> torch.Tensor:
-    """[2] float64 sum and sum of squares of every weight: equal on ranks in sync, NaN or inf where
-    a weight is."""
-    return torch.stack([sum(p.detach().double().sum() for p in model.parameters()),
-                        sum(p.detach().double().square().sum() for p in model.parameters())])
-
-
-def _weight_spread(fingerprint: torch.Tensor, world_size: int) -> float:
-    """Largest difference between ranks of the weights' fingerprint (0 when in sync)."""
-    if world_size == 1:
-        return 0.0
-    low, high = fingerprint.clone(), fingerprint.clone()
-    dist.all_reduce(low, op=dist.ReduceOp.MIN)
-    dist.all_reduce(high, op=dist.ReduceOp.MAX)
-    return float((high - low).abs().max())
-
-
-def _data_fingerprint(data: SplitData, encoders: tuple[str, ...], *parts: torch.Tensor) -> str:
-    """sha256 of what the run learns from and selects by: the names and the contents (past, intent,
-    future, embeddings) of the frames of each part (training rows, holdout rows), in order. Where
-    the cache lives or how its path was typed does not enter: a run resumes from anywhere, on the
-    same data only. With past frames, their rows (`SplitData.history`) of each part's frames too."""
-    digest = hashlib.sha256()
-    for rows in parts:
-        digest.update("\0".join(data.frame_names[rows.cpu().numpy()]).encode() + b"\1")
-        for chunk in rows.split(CHUNK_ROWS):
-            batch = data.batch(chunk.to(data.past.device), encoders)
-            history = () if data.history is None else (data.history[chunk.to(data.history.device)],)
-            for values in (batch.past, batch.intent, batch.future, *batch.embeddings.values(), *history):
-                digest.update(values.cpu().numpy().tobytes())
-    return digest.hexdigest()[:16]
-
-
-def _check_resumable(saved: dict, current: dict, path: Path) -> None:
-    saved, current = json.loads(json.dumps(saved)), json.loads(json.dumps(current))  # a tuple saved is a list
-    if saved.get(DATA_FINGERPRINT) != current[DATA_FINGERPRINT]:
-        raise UsageError(f"{path} was trained on other data than --cache {current['cache']} holds (training "
-                         f"and holdout frames fingerprint {saved.get(DATA_FINGERPRINT)} -> "
-                         f"{current[DATA_FINGERPRINT]}): resume with the cache it was trained on, or train "
-                         "into a new --out")
-    changed = [f"{key} {saved.get(key)!r} -> {current[key]!r}" for key in current
-               if key not in (*RESUME_FREE_FIELDS, DATA_FINGERPRINT) and saved.get(key) != current[key]]
-    if changed:
-        raise UsageError(f"{path} was trained with other options ({'; '.join(changed)}): resume with "
-                         "the original options, or train into a new --out")
-
-
-def _save(obj, path: Path) -> None:
-    """torch.save into memory, then the bytes to `path` atomically: a full or read-only disk fails
-    as an OSError naming `path` (torch's zip writer would fail mid-file with a RuntimeError about
-    stream positions), and the checkpoint that was there stays."""
-    buffer = io.BytesIO()
-    torch.save(obj, buffer)
-    with atomic_file(path) as tmp:
-        tmp.write_bytes(buffer.getbuffer())
-
-
-def _check_options(config: TrainConfig) -> None:
-    """Refuse options that cannot make a run, and a run directory that does not fit --resume."""
-    config.validate()
-    run_dir = Path(config.out)
-    if run_dir.exists() and not run_dir.is_dir():
-        raise UsageError(f"--out {run_dir} is a file; a run is a directory")
-    last_path = checkpoint_path(run_dir, "last")
-    if config.resume and not last_path.is_file():
-        raise UsageError(f"nothing to resume: {last_path} does not exist")
-    if not config.resume and last_path.is_file():
-        raise UsageError(f"{run_dir} already holds a run: pass --resume to continue it, or choose "
-                         "another --out")
-    _check_writable(run_dir)
-
-
-def _check_writable(run_dir: Path) -> None:
-    """Write and remove a file in RUN/checkpoints now: a read-only or full disk fails here, as an
-    OSError naming the directory, not at the first checkpoint."""
-    folder = checkpoint_path(run_dir, "last").parent
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        probe = temporary_path(folder / "probe")
-        probe.write_bytes(b"\0")
-        probe.unlink()
-    except OSError as error:
-        raise OSError(error.errno, f"cannot write the run directory: {error.strerror.lower()}", str(folder)) from error
-
-
-@dataclasses.dataclass(frozen=True)
-class _Processes:
-    """Where this process trains: alone, or as one rank of a torchrun job."""
-
-    world_size: int
-    rank: int
-    device: torch.device
-    distributed: bool  # launched by torchrun: DDP, even with one process
-    owns_process_group: bool  # this call started the process group, so it also ends it
-
-    @property
-    def master(self) -> bool:
-        """Rank 0 alone evaluates, logs and checkpoints."""
-        return self.rank == 0
-
-
-def _start_processes(config: TrainConfig) -> _Processes:
-    """This rank's device and, under torchrun (whose environment names the ranks), the process group."""
-    place = torchrun_place()
-    world_size = place.world_size
-    device = rank_device(config.device, place)
-    owns_process_group = place.launched and not dist.is_initialized()
-    if owns_process_group:
-        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
-    if config.batch_size % world_size:
-        raise UsageError(f"--batch-size {config.batch_size} must divide evenly across {world_size} processes")
-    if device.type == "cuda":
-        torch.backends.cuda.matmul.allow_tf32 = True
-        torch.backends.cudnn.allow_tf32 = True
-    return _Processes(world_size, place.rank, device, place.launched, owns_process_group)
-
-
-def _load_data(config: TrainConfig, device: torch.device
-               ) -> tuple[SplitData, torch.Tensor, torch.Tensor, Normalization, ModelConfig]:
-    """The training split on `device`, its training and holdout rows, the normalisation of the
-    training rows and the network that fits the data's embeddings."""
-    network = model_config(config)
-    data = load_split(config.cache, config.split, network.encoders, network.token_encoders)
-    train_rows, holdout_rows = holdout_split(data, config.holdout, config.seed)  # [N_train], [N_holdout]
-    if len(train_rows) < config.batch_size:
-        raise UsageError(f"--batch-size {config.batch_size} exceeds the {len(train_rows)} training frames")
-    data = data.to(device, config.token_placement).with_image_history(config.image_history)
-    if config.blank_images:  # after the move: a blank view stays one row on the device
-        data = data.with_blank_images()
-    normalization = compute_normalization(data, train_rows)  # training part only
-    return data, train_rows.to(device), holdout_rows, normalization, model_config(config, data)
-
-
-def _resume(path: Path, model: MTRVP, optimizer: torch.optim.Optimizer, scaler: torch.amp.GradScaler,
-            saved_config: dict, processes: _Processes) -> tuple[int, dict]:
-    """Load a checkpoint into the model, the optimiser and the loss scaler and restore this rank's
-    RNG state; returns its step and the best holdout record so far."""
-    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    _check_resumable(checkpoint["train_config"], saved_config, path)
-    model.load_state_dict(checkpoint["model"])
-    optimizer.load_state_dict(checkpoint["optimizer"])
-    scaler.load_state_dict(checkpoint.get("scaler", {}))
-    rng = checkpoint["rng"][processes.rank]
-    torch.set_rng_state(rng["cpu"])
-    if "cuda" in rng and processes.device.type == "cuda":
-        torch.cuda.set_rng_state(rng["cuda"], processes.device)
-    return checkpoint["step"], checkpoint["best"]
-
-
-def _model_and_optimizer(config: TrainConfig, network: ModelConfig, normalization: Normalization,
-                         saved_config: dict, processes: _Processes, scaler: torch.amp.GradScaler
-                         ) -> tuple[MTRVP, torch.optim.Optimizer, int, dict]:
-    """The network and its optimiser, new or resumed from last.pt, the step to start from and the
-    best holdout record so far. A new run seeds the same initial weights on every rank, then one
-    dropout stream per rank; a resumed one restores the RNG state it saved."""
-    torch.manual_seed(config.seed)
-    model = MTRVP(network, normalization).to(processes.device)
-    optimizer = _optimizer(model, config)
-    if config.resume:
-        return model, optimizer, *_resume(checkpoint_path(config.out, "last"), model, optimizer, scaler,
-                                          saved_config, processes)
-    # rank 0's stream is the one a single process uses
-    torch.manual_seed(int(np.random.SeedSequence((config.seed, processes.rank)).generate_state(1)[0]))
-    return model, optimizer, 0, {}
-
-
-def wrap(model: MTRVP, device: torch.device, distributed: bool, compile: bool) -> torch.nn.Module:
-    """The module the loop calls: DDP around the model under torchrun, then torch.compile around
-    that if asked (the order torch's DDP notes ask for: the compiled graph breaks at DDP's bucket
-    boundaries, so the all-reduces overlap the backward pass)."""
-    if distributed:
-        # No buffer sync before each forward: the only buffers are the normalisation statistics,
-        # the same on every rank and never changed. (torch 2.13 renamed the option.)
-        options = inspect.signature(DistributedDataParallel).parameters
-        no_sync = "forward_sync_buffers" if "forward_sync_buffers" in options else "broadcast_buffers"
-        model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
-                                        **{no_sync: False})
-    return torch.compile(model) if compile else model
-
-
-def evaluation_due(seconds_since: float, last_cost: float, budget: float) -> bool:
-    """Whether to evaluate and checkpoint now, `seconds_since` seconds of training after the last
-    time, which cost `last_cost` seconds: only if that keeps them within `budget` of the wall time,
-    i.e. after (1 - budget) / budget times their cost of training (19x at 5 %)."""
-    return seconds_since * budget >= last_cost * (1.0 - budget)
-
-
-def _logged_step(line: str) -> float:
-    """The step of a metrics.jsonl line; inf for the partial line a kill mid-append leaves (always
-    the last, and after the checkpoint that the run resumes from)."""
-    try:
-        return json.loads(line)["step"]
-    except json.JSONDecodeError:
-        return math.inf
-
-
-class _RunDirectory:
-    """Rank 0's outputs in RUN/: config.json, metrics.jsonl (and TensorBoard events) and the
-    checkpoints. On resumption, what the killed run logged after `resumed_step` is dropped, and the
-    temporaries it left behind."""
-
-    def __init__(self, run_dir: Path, run_config: dict, resumed_step: int | None):
-        self.last, self.best = checkpoint_path(run_dir, "last"), checkpoint_path(run_dir, "best")
-        self.saved_step = resumed_step  # the step last.pt holds
-        self.metrics = run_dir / "metrics.jsonl"
-        run_dir.mkdir(parents=True, exist_ok=True)
-        write_json(run_dir / "config.json", run_config)
-        kept = []
-        if resumed_step is not None:
-            remove_stale(run_dir)
-            kept = [line for line in self.metrics.read_text().splitlines()
-                    if _logged_step(line) <= resumed_step] if self.metrics.exists() else []
-        with atomic_file(self.metrics) as tmp:  # on a full disk the old log stays whole
-            tmp.write_text("".join(line + "\n" for line in kept))
-        self.writer = SummaryWriter(run_dir / "tensorboard") if SummaryWriter is not None else None
-
-    def log(self, record: dict) -> None:
-        """One line of metrics.jsonl, and each value but the step as a TensorBoard scalar."""
-        with naming(self.metrics), self.metrics.open("a") as f:
-            f.write(json.dumps(record) + "\n")
-        if self.writer is not None:
-            for key, value in record.items():
-                if key != "step":
-                    self.writer.add_scalar(key, value, record["step"])
-
-    def save(self, checkpoint: dict, best: bool) -> None:
-        """last.pt, and best.pt too where `best`."""
-        _save(checkpoint, self.last)
-        self.saved_step = checkpoint["step"]
-        if best:
-            _save(checkpoint, self.best)
-
-    def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
-
-
-def _diverged(what: str, outputs: _RunDirectory | None, progress) -> UsageError:
-    """The error that stops a run whose loss or weights are no longer finite, saying which
-    checkpoint is the last good one (nothing non-finite is ever saved)."""
-    progress.close()  # so that the error is a line of its own, not the end of the bar's
-    kept = "no checkpoint had been written"
-    if outputs is not None:
-        outputs.close()
-        if outputs.saved_step is not None:
-            kept = f"{outputs.last} keeps step {outputs.saved_step}, the last good one"
-    return UsageError(f"training diverged: {what}; {kept}. Train again into a new --out with a lower --lr "
-                      "(or a --grad-clip)")
-
-
-def _epoch_order(train_rows: torch.Tensor, seed: int, epoch: int) -> torch.Tensor:
-    """[N_train] the training rows in the order of `epoch`: a permutation that is a function of
-    (seed, epoch), so every rank and every resumption computes it alike."""
-    permutation = np.random.default_rng((seed, epoch)).permutation(len(train_rows))
-    return train_rows[torch.from_numpy(permutation).to(train_rows.device)]
-
-
-def _mean_losses(log_sums: torch.Tensor, steps: int, processes: _Processes) -> tuple[list[float], bool]:
-    """[4] loss sums of `steps` steps on every rank and rank 0's say on evaluating now -> (the three
-    means over all ranks, the say), by one collective: every rank learns rank 0's verdict."""
-    if processes.distributed:
-        dist.all_reduce(log_sums)
-    sums = log_sums.tolist()
-    return [value / (steps * processes.world_size) for value in sums[:3]], sums[3] > 0
-
-
-def _evaluate_and_checkpoint(step: int, model: MTRVP, optimizer: torch.optim.Optimizer,
-                             scaler: torch.amp.GradScaler, best: dict, processes: _Processes, data: SplitData,
-                             holdout_rows: torch.Tensor, outputs: _RunDirectory | None,
-                             run_state: dict, progress) -> tuple[dict, dict]:
-    """Every rank joins the collectives (weights in sync, RNG states); rank 0 evaluates on the
-    holdout, logs the record and writes last.pt, and best.pt where this step is the best so far (or
-    always, without a holdout). Returns (this step's record, the best record so far). Weights that
-    are no longer finite stop the run before anything is written (`_diverged`)."""
-    fingerprint = _weights_fingerprint(model)
-    if not torch.isfinite(fingerprint).all():  # the same on every rank: the weights are in sync
-        raise _diverged(f"the weights are not finite after step {step}", outputs, progress)
-    spread = _weight_spread(fingerprint, processes.world_size)
-    rng = _rng_states(processes.world_size)
-    if not processes.master:
-        return {}, best
-    record = {"step": step}
-    if len(holdout_rows):
-        record.update(evaluate(model, data, holdout_rows))
-        if not best or record[BEST_METRIC] < best[BEST_METRIC]:
-            best = dict(record)
-    if processes.distributed:
-        record["ddp_weight_spread"] = spread
-    outputs.log(record)
-    checkpoint = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
-                  "step": step, "best": best, "rng": rng, **run_state}
-    outputs.save(checkpoint, best=best.get("step") == step or not len(holdout_rows))
-    return record, best
-
-
 def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
     """Train one run (with a progress bar on rank 0 where `show_progress`). Under torchrun every
     process calls it; rank 0 returns {run_dir, steps, best_step, best (holdout metrics), seconds,
@@ -602,33 +242,38 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
     checkpoints), num_parameters}, the other ranks None."""
     started = time.perf_counter()
     _check_options(config)
-    processes = _start_processes(config)
-    device, world_size = processes.device, processes.world_size
+    place = processes()
+    device = rank_device(config.device, place)
+    owns_process_group = start_process_group(place, device)
+    world_size = place.world_size
+    if config.batch_size % world_size:
+        raise UsageError(f"--batch-size {config.batch_size} must divide evenly across {world_size} processes")
+    if device.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
     data, train_rows, holdout_rows, normalization, network = _load_data(config, device)
     steps_per_epoch = len(train_rows) // config.batch_size  # whole batches only: every step alike
     total_steps = config.steps or (config.epochs or DEFAULT_EPOCHS) * steps_per_epoch
     rank_batch = config.batch_size // world_size
 
     saved_config = {**dataclasses.asdict(config), "world_size": world_size,
-                    DATA_FINGERPRINT: _data_fingerprint(data, network.encoders, train_rows, holdout_rows)}
+                    DATA_FINGERPRINT: data_fingerprint(data, network.encoders, train_rows, holdout_rows)}
     precision = autocast_dtype(device)  # None: float32
     autocast = torch.autocast(device.type, dtype=precision, enabled=precision is not None)
     # fp16 (GPUs before compute capability 8.0) needs its loss scaled; bf16 and float32 do not.
     scaler = torch.amp.GradScaler(device.type, enabled=precision == torch.float16)
     raw_model, optimizer, start_step, best = _model_and_optimizer(config, network, normalization, saved_config,
-                                                                  processes, scaler)
-    model = wrap(raw_model, device, processes.distributed, config.compile)
-    run_state = {"train_config": saved_config, "model_config": dataclasses.asdict(network),
-                 "normalization": normalization.state_dict(), "encoder_metadata": data.encoder_metadata}
+                                                                  place, device, scaler)
+    model = wrap(raw_model, device, place.launched, config.compile)
     outputs = None
-    if processes.master:
+    if place.master:
         outputs = _RunDirectory(Path(config.out), {
             "train": saved_config, "model": dataclasses.asdict(network), "encoders": data.encoder_metadata,
             "train_frames": len(train_rows), "holdout_frames": len(holdout_rows), "steps": total_steps,
             "num_parameters": raw_model.num_parameters()}, start_step if config.resume else None)
 
     progress = progress_bar(total=total_steps, initial=start_step, desc=f"train {config.variant}",
-                            disable=not (processes.master and show_progress), dynamic_ncols=True)
+                            disable=not (place.master and show_progress), dynamic_ncols=True)
     # loss, regression, classification since the last log, and rank 0's say on evaluating now
     log_sums = torch.zeros(4, device=device)
     logged_steps, epoch, order, postfix = 0, -1, None, {}
@@ -642,7 +287,7 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
         for group in optimizer.param_groups:
             group["lr"] = lr
 
-        first = (step % steps_per_epoch) * config.batch_size + processes.rank * rank_batch
+        first = (step % steps_per_epoch) * config.batch_size + place.rank * rank_batch
         batch = data.batch(order[first:first + rank_batch], network.encoders, network.token_encoders,
                            network.history_encoder)  # this rank's share
         with autocast:
@@ -663,14 +308,14 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
         done = step + 1
         evaluate_now = done == total_steps or (config.eval_every is not None and done % config.eval_every == 0)
         if done % config.log_every == 0 or done == total_steps:
-            log_sums[3] = float(processes.master and config.eval_every is None and evaluation_due(
+            log_sums[3] = float(place.master and config.eval_every is None and evaluation_due(
                 time.perf_counter() - tick, last_evaluation, config.eval_budget))
-            means, budget_allows = _mean_losses(log_sums, logged_steps, processes)
+            means, budget_allows = _mean_losses(log_sums, logged_steps, place)
             if not all(map(math.isfinite, means)):  # all-reduced: every rank stops here together
                 raise _diverged(f"the mean loss of steps {done - logged_steps + 1}-{done} (epoch "
                                 f"{done / steps_per_epoch:.2f}) is {means[0]}", outputs, progress)
             evaluate_now = evaluate_now or budget_allows
-            if processes.master:
+            if place.master:
                 outputs.log({"step": done, "epoch": done / steps_per_epoch, "lr": lr, "loss": means[0],
                              "regression": means[1], "classification": means[2]})
                 postfix["loss"] = f"{means[0]:.3f}"
@@ -680,8 +325,8 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
         if evaluate_now:
             train_seconds += time.perf_counter() - tick
             tick = time.perf_counter()
-            record, best = _evaluate_and_checkpoint(done, raw_model, optimizer, scaler, best, processes, data,
-                                                    holdout_rows, outputs, run_state, progress)
+            record, best = _evaluate_and_checkpoint(done, raw_model, optimizer, scaler, best, place, data,
+                                                    holdout_rows, outputs, saved_config, normalization, progress)
             if BEST_METRIC in record:
                 postfix["ade5"] = f"{record[BEST_METRIC]:.2f}"
                 progress.set_postfix(postfix)
@@ -692,9 +337,8 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
     progress.close()
     if outputs is not None:
         outputs.close()
-    if processes.owns_process_group:
-        dist.destroy_process_group()
-    if not processes.master:
+    end_process_group(owns_process_group)
+    if not place.master:
         return None
     trained = total_steps - start_step
     return {"run_dir": str(Path(config.out)), "steps": total_steps, "best_step": best.get("step"),
@@ -733,3 +377,269 @@ def format_summary(summary: dict) -> str:
     else:
         lines.append("no holdout (--holdout 0): checkpoints/best.pt is the last step")
     return "\n".join(lines)
+
+
+def _check_options(config: TrainConfig) -> None:
+    """Refuse options that cannot make a run, and a run directory that does not fit --resume."""
+    config.validate()
+    run_dir = Path(config.out)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise UsageError(f"--out {run_dir} is a file; a run is a directory")
+    last_path = checkpoint_path(run_dir, "last")
+    if config.resume and not last_path.is_file():
+        raise UsageError(f"nothing to resume: {last_path} does not exist")
+    if not config.resume and last_path.is_file():
+        raise UsageError(f"{run_dir} already holds a run: pass --resume to continue it, or choose "
+                         "another --out")
+    _check_writable(run_dir)
+
+
+def _check_writable(run_dir: Path) -> None:
+    """Write and remove a file in RUN/checkpoints now: a read-only or full disk fails here, as an
+    OSError naming the directory, not at the first checkpoint."""
+    folder = checkpoint_path(run_dir, "last").parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = temporary_path(folder / "probe")
+        probe.write_bytes(b"\0")
+        probe.unlink()
+    except OSError as error:
+        raise OSError(error.errno, f"cannot write the run directory: {error.strerror.lower()}", str(folder)) from error
+
+
+def _load_data(config: TrainConfig, device: torch.device
+               ) -> tuple[SplitData, torch.Tensor, torch.Tensor, Normalization, ModelConfig]:
+    """The training split on `device`, its training and holdout rows, the normalisation of the
+    training rows and the network that fits the data's embeddings."""
+    network = model_config(config)
+    data = load_split(config.cache, config.split, network.encoders, network.token_encoders)
+    train_rows, holdout_rows = holdout_split(data, config.holdout, config.seed)  # [N_train], [N_holdout]
+    if len(train_rows) < config.batch_size:
+        raise UsageError(f"--batch-size {config.batch_size} exceeds the {len(train_rows)} training frames")
+    data = data.to(device, config.token_placement).with_image_history(config.image_history)
+    if config.blank_images:  # after the move: a blank view stays one row on the device
+        data = data.with_blank_images()
+    normalization = compute_normalization(data, train_rows)  # training part only
+    return data, train_rows.to(device), holdout_rows, normalization, model_config(config, data)
+
+
+def compute_normalization(data: SplitData, rows: torch.Tensor) -> Normalization:
+    """Statistics over the frames at `rows` [M] (the training part) only."""
+    past_mean, past_std = _mean_std(data.past, rows, len(PAST_COLUMNS))
+    future_mean, future_std = _mean_std(data.future, rows, FUTURE_STEPS * 2)
+    embedding_stats = {name: _mean_std(values, rows, values.shape[1])
+                       for name, values in data.embeddings.items()}
+    token_stats = {name: _mean_std(tokens, rows, tokens.blank.numel()) for name, tokens in data.tokens.items()}
+    return Normalization(
+        past_mean=past_mean, past_std=past_std,
+        future_mean=future_mean.reshape(FUTURE_STEPS, 2), future_std=future_std.reshape(FUTURE_STEPS, 2),
+        embedding_mean={name: stats[0] for name, stats in embedding_stats.items()},
+        embedding_std={name: stats[1] for name, stats in embedding_stats.items()},
+        token_mean={name: stats[0].view(data.tokens[name].blank.shape) for name, stats in token_stats.items()},
+        token_std={name: stats[1].view(data.tokens[name].blank.shape) for name, stats in token_stats.items()})
+
+
+def _mean_std(values: torch.Tensor | ImageTokens, rows: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """CPU float32 (mean [width], std [width]) over values[rows] [M, ...] seen as [-1, width],
+    gathered and summed in float64 a chunk at a time where `values` lives, so that a float16
+    [N, D] (or an expanded blank view of one, or tokens read from the cache) is never copied whole."""
+    tokens = isinstance(values, ImageTokens)
+    device = values.blank.device if tokens else values.device
+    total = torch.zeros(width, dtype=torch.float64, device=device)
+    squares = torch.zeros_like(total)
+    count = 0
+    for chunk_rows in rows.to(device).split(TOKEN_CHUNK_ROWS if tokens else CHUNK_ROWS):
+        chunk = (values.gather(chunk_rows) if tokens else values[chunk_rows]).double().reshape(-1, width)
+        total += chunk.sum(0)
+        squares += (chunk * chunk).sum(0)
+        count += len(chunk)
+    mean = total / count
+    std = (squares / count - mean * mean).clamp(min=0).sqrt()
+    std = torch.where(std < MIN_STD, torch.ones_like(std), std)
+    return mean.float().cpu(), std.float().cpu()
+
+
+def _model_and_optimizer(config: TrainConfig, network: ModelConfig, normalization: Normalization,
+                         saved_config: dict, place: Processes, device: torch.device, scaler: torch.amp.GradScaler
+                         ) -> tuple[MTRVP, torch.optim.Optimizer, int, dict]:
+    """The network and its optimiser, new or resumed from last.pt, the step to start from and the
+    best holdout record so far. A new run seeds the same initial weights on every rank, then one
+    dropout stream per rank; a resumed one restores the RNG state it saved."""
+    torch.manual_seed(config.seed)
+    model = MTRVP(network, normalization).to(device)
+    optimizer = build_optimizer(model, config)
+    if config.resume:
+        return model, optimizer, *resume_from(checkpoint_path(config.out, "last"), model, optimizer, scaler,
+                                              saved_config, place, device)
+    # rank 0's stream is the one a single process uses
+    torch.manual_seed(int(np.random.SeedSequence((config.seed, place.rank)).generate_state(1)[0]))
+    return model, optimizer, 0, {}
+
+
+def build_optimizer(model: MTRVP, config: TrainConfig) -> torch.optim.Optimizer:
+    """The --optimizer over the model's parameters, at --lr (the loop sets each step's rate)."""
+    # Weight decay regularises the matrices and embeddings only; biases and norm gains stay free.
+    decay = [p for p in model.parameters() if p.dim() >= 2]
+    no_decay = [p for p in model.parameters() if p.dim() < 2]
+    groups = [{"params": decay, "weight_decay": config.weight_decay},
+              {"params": no_decay, "weight_decay": 0.0}]
+    # fused: one kernel per step for all parameters instead of several per parameter tensor
+    if config.optimizer == "adam":
+        return torch.optim.Adam(groups, lr=config.lr, fused=True)
+    if config.optimizer == "adamw":
+        return torch.optim.AdamW(groups, lr=config.lr, fused=True)
+    raise UsageError(f"--optimizer must be adam or adamw, got {config.optimizer!r}")
+
+
+def wrap(model: MTRVP, device: torch.device, distributed: bool, compile: bool) -> torch.nn.Module:
+    """The module the loop calls: DDP around the model under torchrun, then torch.compile around
+    that if asked (the order torch's DDP notes ask for: the compiled graph breaks at DDP's bucket
+    boundaries, so the all-reduces overlap the backward pass)."""
+    if distributed:
+        # No buffer sync before each forward: the only buffers are the normalisation statistics,
+        # the same on every rank and never changed. (torch 2.13 renamed the option.)
+        options = inspect.signature(DistributedDataParallel).parameters
+        no_sync = "forward_sync_buffers" if "forward_sync_buffers" in options else "broadcast_buffers"
+        model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
+                                        **{no_sync: False})
+    return torch.compile(model) if compile else model
+
+
+class _RunDirectory:
+    """Rank 0's outputs in RUN/: config.json, metrics.jsonl (and TensorBoard events) and the
+    checkpoints. On resumption, what the killed run logged after `resumed_step` is dropped, and the
+    temporaries it left behind."""
+
+    def __init__(self, run_dir: Path, run_config: dict, resumed_step: int | None):
+        self.last, self.best = checkpoint_path(run_dir, "last"), checkpoint_path(run_dir, "best")
+        self.saved_step = resumed_step  # the step last.pt holds
+        self.metrics = run_dir / "metrics.jsonl"
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_json(run_dir / "config.json", run_config)
+        kept = []
+        if resumed_step is not None:
+            remove_stale(run_dir)
+            kept = [line for line in self.metrics.read_text().splitlines()
+                    if _logged_step(line) <= resumed_step] if self.metrics.exists() else []
+        with atomic_file(self.metrics) as tmp:  # on a full disk the old log stays whole
+            tmp.write_text("".join(line + "\n" for line in kept))
+        self.writer = SummaryWriter(run_dir / "tensorboard") if SummaryWriter is not None else None
+
+    def log(self, record: dict) -> None:
+        """One line of metrics.jsonl, and each value but the step as a TensorBoard scalar."""
+        with naming(self.metrics), self.metrics.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+        if self.writer is not None:
+            for key, value in record.items():
+                if key != "step":
+                    self.writer.add_scalar(key, value, record["step"])
+
+    def save(self, checkpoint: dict, best: bool) -> None:
+        """last.pt, and best.pt too where `best`."""
+        save_checkpoint(checkpoint, self.last)
+        self.saved_step = checkpoint["step"]
+        if best:
+            save_checkpoint(checkpoint, self.best)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def _logged_step(line: str) -> float:
+    """The step of a metrics.jsonl line; inf for the partial line a kill mid-append leaves (always
+    the last, and after the checkpoint that the run resumes from)."""
+    try:
+        return json.loads(line)["step"]
+    except json.JSONDecodeError:
+        return math.inf
+
+
+def _epoch_order(train_rows: torch.Tensor, seed: int, epoch: int) -> torch.Tensor:
+    """[N_train] the training rows in the order of `epoch`: a permutation that is a function of
+    (seed, epoch), so every rank and every resumption computes it alike."""
+    permutation = np.random.default_rng((seed, epoch)).permutation(len(train_rows))
+    return train_rows[torch.from_numpy(permutation).to(train_rows.device)]
+
+
+def evaluation_due(seconds_since: float, last_cost: float, budget: float) -> bool:
+    """Whether to evaluate and checkpoint now, `seconds_since` seconds of training after the last
+    time, which cost `last_cost` seconds: only if that keeps them within `budget` of the wall time,
+    i.e. after (1 - budget) / budget times their cost of training (19x at 5 %)."""
+    return seconds_since * budget >= last_cost * (1.0 - budget)
+
+
+def _mean_losses(log_sums: torch.Tensor, steps: int, place: Processes) -> tuple[list[float], bool]:
+    """[4] loss sums of `steps` steps on every rank and rank 0's say on evaluating now -> (the three
+    means over all ranks, the say), by one collective: every rank learns rank 0's verdict."""
+    if place.launched:
+        dist.all_reduce(log_sums)
+    sums = log_sums.tolist()
+    return [value / (steps * place.world_size) for value in sums[:3]], sums[3] > 0
+
+
+def _diverged(what: str, outputs: _RunDirectory | None, progress) -> UsageError:
+    """The error that stops a run whose loss or weights are no longer finite, saying which
+    checkpoint is the last good one (nothing non-finite is ever saved)."""
+    progress.close()  # so that the error is a line of its own, not the end of the bar's
+    kept = "no checkpoint had been written"
+    if outputs is not None:
+        outputs.close()
+        if outputs.saved_step is not None:
+            kept = f"{outputs.last} keeps step {outputs.saved_step}, the last good one"
+    return UsageError(f"training diverged: {what}; {kept}. Train again into a new --out with a lower --lr "
+                      "(or a --grad-clip)")
+
+
+def _evaluate_and_checkpoint(step: int, model: MTRVP, optimizer: torch.optim.Optimizer,
+                             scaler: torch.amp.GradScaler, best: dict, place: Processes, data: SplitData,
+                             holdout_rows: torch.Tensor, outputs: _RunDirectory | None, saved_config: dict,
+                             normalization: Normalization, progress) -> tuple[dict, dict]:
+    """Every rank joins the collectives (weights in sync, RNG states); rank 0 evaluates on the
+    holdout, logs the record and writes last.pt, and best.pt where this step is the best so far (or
+    always, without a holdout). Returns (this step's record, the best record so far). Weights that
+    are no longer finite stop the run before anything is written (`_diverged`)."""
+    fingerprint = _weights_fingerprint(model)
+    if not torch.isfinite(fingerprint).all():  # the same on every rank: the weights are in sync
+        raise _diverged(f"the weights are not finite after step {step}", outputs, progress)
+    spread = _weight_spread(fingerprint, place.world_size)
+    rng = rng_states(place)
+    if not place.master:
+        return {}, best
+    record = {"step": step}
+    if len(holdout_rows):
+        record.update(evaluate(model, data, holdout_rows))
+        if not best or record[BEST_METRIC] < best[BEST_METRIC]:
+            best = dict(record)
+    if place.launched:
+        record["ddp_weight_spread"] = spread
+    outputs.log(record)
+    checkpoint = checkpoint_state(model, optimizer, scaler, step, best, rng, saved_config, normalization,
+                                  data.encoder_metadata)
+    outputs.save(checkpoint, best=best.get("step") == step or not len(holdout_rows))
+    return record, best
+
+
+def evaluate(model: MTRVP, data: SplitData, rows: torch.Tensor) -> dict[str, float]:
+    """Holdout ADE@3s/5s against the log: top-1 and min over the top 5 and 10 modes."""
+    trajectories, probabilities = predict_rows(model, data, rows)
+    future = data.future[rows.to(data.future.device)].cpu().numpy()
+    return {f"holdout_{name}": float(values.mean())
+            for name, values in ade_against_log(trajectories, probabilities, future).items()}
+
+
+def _weights_fingerprint(model: MTRVP) -> torch.Tensor:
+    """[2] float64 sum and sum of squares of every weight: equal on ranks in sync, NaN or inf where
+    a weight is."""
+    return torch.stack([sum(p.detach().double().sum() for p in model.parameters()),
+                        sum(p.detach().double().square().sum() for p in model.parameters())])
+
+
+def _weight_spread(fingerprint: torch.Tensor, world_size: int) -> float:
+    """Largest difference between ranks of the weights' fingerprint (0 when in sync)."""
+    if world_size == 1:
+        return 0.0
+    low, high = fingerprint.clone(), fingerprint.clone()
+    dist.all_reduce(low, op=dist.ReduceOp.MIN)
+    dist.all_reduce(high, op=dist.ReduceOp.MAX)
+    return float((high - low).abs().max())

@@ -27,6 +27,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 TIMEOUT_S = 900  # one mutant's test run
 TRAIN = "tests/model/test_train.py"
+CHECKPOINT = "tests/model/test_checkpoint.py"
 PREPROCESS = "tests/pipeline/test_preprocess.py"
 SCORE = "tests/model/test_score.py"
 SUBMISSION_TEST = "test_the_submission_counts_the_frozen_encoders_and_names_the_pretrained_ones"
@@ -114,11 +115,11 @@ MUTANTS = [
     Mutant("blank_images_not_trained", "--blank-images trains on the real embeddings", "model/train.py",
            "data = data.with_blank_images()", "data = data",
            (f"{TRAIN}::test_blank_images_replace_the_embeddings_in_training_and_prediction",)),
-    Mutant("resume_without_rng", "a resumed run does not restore the RNG state", "model/train.py",
+    Mutant("resume_without_rng", "a resumed run does not restore the RNG state", "common/processes.py",
            'torch.set_rng_state(rng["cpu"])', "torch.get_rng_state()",
-           (f"{TRAIN}::test_a_run_killed_at_a_random_point_and_resumed_ends_bit_exact_like_an_uninterrupted_one",)),
+           (f"{CHECKPOINT}::test_a_run_killed_at_a_random_point_and_resumed_ends_bit_exact_like_an_uninterrupted_one",)),
     Mutant("ddp_same_share", "every DDP rank trains on the same share of the batch", "model/train.py",
-           "+ processes.rank * rank_batch", "+ 0 * rank_batch",
+           "+ place.rank * rank_batch", "+ 0 * rank_batch",
            (f"{TRAIN}::test_ddp_on_two_cpu_processes_matches_one_process",)),
     # --- the stage runner and the cache -----------------------------------------------------------
     Mutant("manifest_before_output", "the manifest entry is written before the output is renamed into place",

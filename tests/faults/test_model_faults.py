@@ -22,8 +22,8 @@ import torch
 import cli
 import model.train as training
 from model import score, submission
+from model.checkpoint import checkpoint_path
 from model.evaluation.metric_set import ScoringTargets
-from model.predict import checkpoint_path
 from pipeline.preprocess import PreprocessConfig, preprocess
 from tests.support.toy_cache import write_toy_cache
 
@@ -189,14 +189,14 @@ def test_a_full_disk_while_checkpointing_names_the_file_and_keeps_the_previous_c
             cli.main(_train_args(synthetic_cache, tmp_path / "run"))
     run = small_filesystem / "run"
     shutil.copytree(tmp_path / "run", run, ignore=shutil.ignore_patterns("best.pt"))
-    save = training._save
+    save = training.save_checkpoint
 
     def fill_then_save(checkpoint, path):
         if checkpoint["step"] == STEPS:
             _fill(small_filesystem)
         save(checkpoint, path)
 
-    monkeypatch.setattr(training, "_save", fill_then_save)
+    monkeypatch.setattr(training, "save_checkpoint", fill_then_save)
     status, errors = _main(capsys, *_train_args(synthetic_cache, run, "--resume"))
     assert (status, errors) == (1, [f"mtrvp train: error: {checkpoint_path(run, 'last')}: no space left on device"])
     assert _saved_step(run) == EVAL_EVERY

@@ -7,7 +7,7 @@ import pytest
 
 from common.errors import UsageError
 from model import demo, score
-from model.predict import SEED_DIR
+from model.checkpoint import SEED_DIR
 from tests.support.synthetic import SMALL_SYNTH
 
 # The demo's whole path on the test suite's small dataset, with runs a few steps long: this checks

@@ -16,8 +16,8 @@ from features.dataset import load_split
 from features.kinematics import read_kinematics
 from features.store import group_path, read_blank_embedding
 from model import score, submission
+from model.checkpoint import checkpoint_path, load_run
 from model.evaluation.select import select_modes
-from model.predict import checkpoint_path, load_run
 from model.report import html as report_html
 from model.report import plots
 from model.submission import SubmissionInfo, format_parameter_count, read_submission, write_submission

@@ -3,8 +3,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
-import random
 import subprocess
 import sys
 from pathlib import Path
@@ -20,10 +18,10 @@ import model.train as training
 from bench.train import one_thread
 from common.errors import UsageError
 from features.dataset import holdout_split, load_split
+from model.checkpoint import checkpoint_path, load_run
 from model.evaluation.baselines import BASELINES
 from model.evaluation.metrics import average_displacement_error
 from model.mtrvp import MTRVP, ModelConfig, Normalization
-from model.predict import checkpoint_path, load_run
 from model.train import (
     MIN_STD,
     TrainConfig,
@@ -35,36 +33,13 @@ from model.train import (
     wrap,
 )
 from tests.support.toy_cache import write_toy_cache
+from tests.support.training import REPO, SUBPROCESS_ENV, TINY, config, metrics, toy_training_cache
 from wod_e2e.schema import HORIZON_5S_STEPS
-
-REPO = Path(__file__).resolve().parents[2]
-TINY = dict(size="compact", d_model=32, n_heads=2, n_layers=1, d_feedforward=64, d_intent=16,
-            d_decoder=32, decoder_heads=2)
-# Two processes of one thread each: bit-exact CPU runs, and the DDP test's ranks do not fight
-# over the two cores.
-SUBPROCESS_ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
 
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    return write_toy_cache(tmp_path_factory.mktemp("toy"), sequences=30, frames_per_sequence=12,
-                           encoders={"vit": 16}).path
-
-
-def config(cache, out, **changes) -> TrainConfig:
-    base = dict(cache=str(cache), out=str(out), device="cpu", batch_size=32, lr=3e-3,
-                warmup_steps=20, holdout=0.25, eval_every=20, log_every=10, steps=60, seed=3,
-                dropout=0.0, **TINY)
-    return TrainConfig(**{**base, **changes})
-
-
-def metrics(run: Path) -> list[dict]:
-    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-
-
-def run_python(code: str, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", code, *args], cwd=REPO, env=SUBPROCESS_ENV,
-                          capture_output=True, text=True, timeout=300)
+    return toy_training_cache(tmp_path_factory.mktemp("toy"))
 
 
 def test_model_config_from_size_preset_and_overrides():
@@ -243,44 +218,6 @@ def test_prediction_refuses_embeddings_of_another_encoder(cache, tmp_path):
         run.predict(data)
 
 
-def test_an_existing_run_needs_resume_and_the_same_options(cache, tmp_path):
-    train(config(cache, tmp_path / "run", steps=20))
-    with pytest.raises(UsageError, match="already holds a run"):
-        train(config(cache, tmp_path / "run", steps=20))
-    with pytest.raises(UsageError, match=r"other options \(steps 20 -> 40; lr 0.003 -> 0.01\)"):
-        train(config(cache, tmp_path / "run", steps=40, lr=1e-2, resume=True))
-    with pytest.raises(UsageError, match="nothing to resume"):
-        train(config(cache, tmp_path / "fresh", resume=True))
-
-
-KILL_9 = """
-import contextlib, json, os, signal, sys
-from torch.optim.optimizer import register_optimizer_step_pre_hook
-import model.train as training
-
-config, kill_at = json.loads(sys.argv[1]), sys.argv[2]
-def die():
-    os.kill(os.getpid(), signal.SIGKILL)  # no cleanup, no flush: as a preempted job dies
-if kill_at == "mid-checkpoint":  # the second last.pt: all its bytes written, not yet renamed into place
-    atomic_file, saves = training.atomic_file, []
-    @contextlib.contextmanager
-    def dying(path):
-        with atomic_file(path) as tmp:
-            yield tmp
-            saves.append(path.name)
-            if saves.count("last.pt") == 2:
-                die()
-    training.atomic_file = dying
-else:  # before optimiser step number `kill_at`
-    steps = []
-    def count(optimizer, args, kwargs):
-        steps.append(None)
-        if len(steps) == int(kill_at):
-            die()
-    register_optimizer_step_pre_hook(count)
-training.train(training.TrainConfig(**config))
-"""
-
 TRAIN = """
 import json, os, sys
 import torch.distributed as dist
@@ -290,43 +227,6 @@ if "WORLD_SIZE" in os.environ:  # under torchrun: one process group for all the 
 for argument in sys.argv[1:]:
     train(TrainConfig(**json.loads(argument)))
 """
-
-
-@pytest.fixture(scope="module")
-def uninterrupted(cache, tmp_path_factory) -> TrainConfig:
-    """A run trained without interruption, dropout on (so that resuming must restore the RNG state too)."""
-    whole = config(cache, tmp_path_factory.mktemp("whole") / "run", dropout=0.1)
-    with one_thread():
-        train(whole)
-    return whole
-
-
-@pytest.mark.parametrize("kill_at", ["a random step", "mid-checkpoint"])
-def test_a_run_killed_at_a_random_point_and_resumed_ends_bit_exact_like_an_uninterrupted_one(
-        uninterrupted, tmp_path, kill_at):
-    # A random step after the first checkpoint (before it there is nothing to resume), or while the
-    # second last.pt is written. Only the killed run needs a process of its own.
-    interrupted = dataclasses.replace(uninterrupted, out=str(tmp_path / "killed"))
-    if kill_at == "mid-checkpoint":
-        argument, resumed_from = kill_at, interrupted.eval_every
-    else:
-        step = random.randint(interrupted.eval_every + 2, interrupted.steps)
-        argument, resumed_from = str(step), (step - 1) // interrupted.eval_every * interrupted.eval_every
-        kill_at = f"before step {step}"
-    killed = run_python(KILL_9, json.dumps(dataclasses.asdict(interrupted)), argument)
-    assert killed.returncode == -9, (kill_at, killed.stderr)
-    assert torch.load(checkpoint_path(interrupted.out, "last"), weights_only=True)["step"] == resumed_from, kill_at
-    with one_thread():
-        train(dataclasses.replace(interrupted, resume=True))
-
-    expected = torch.load(checkpoint_path(uninterrupted.out, "last"), weights_only=True)
-    actual = torch.load(checkpoint_path(interrupted.out, "last"), weights_only=True)
-    assert actual["step"] == expected["step"] == 60
-    for name, tensor in expected["model"].items():
-        assert torch.equal(actual["model"][name], tensor), (kill_at, name)
-    assert metrics(Path(interrupted.out)) == metrics(Path(uninterrupted.out)), kill_at
-    assert actual["best"] == expected["best"], kill_at
-    assert not [path for path in Path(interrupted.out).rglob("*") if ".tmp-" in path.name], kill_at
 
 
 def test_ddp_on_two_cpu_processes_matches_one_process(cache, tmp_path):

@@ -1,0 +1,144 @@
+"""A run's checkpoints: where they are, what they hold, how they are written, resumed from and
+loaded for prediction.
+
+    RUN/checkpoints/{best,last}.pt         one run (`checkpoint_path`)
+    RUN/seed-N/checkpoints/{best,last}.pt  `train --seeds`, one run per seed (`seed_runs`)
+
+A checkpoint holds all that resuming needs (model, optimiser, loss scaler, step, best so far,
+every rank's RNG state) and all that prediction needs (model config, normalisation, encoder
+metadata), under the keys `checkpoint_state` writes. It is written atomically (`save_checkpoint`):
+a full or read-only disk leaves the previous one whole. `resume_from` restores a run from one, on the
+same options and data only (the data compared by `data_fingerprint`, so the cache and the run may
+have moved); `load_run` loads one for scoring and submission.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+import os
+import pickle
+from pathlib import Path
+
+import torch
+
+from common.atomic import atomic_file
+from common.errors import BadInput, UsageError
+from common.processes import Processes, restore_rng_state
+from features.dataset import CHUNK_ROWS, SplitData
+from model.mtrvp import MTRVP, ModelConfig, Normalization
+from model.predict import TrainedRun
+
+CHECKPOINTS_DIR = "checkpoints"
+SEED_DIR = "seed-{}"  # `train --seeds` writes one run per seed, RUN/seed-N/
+CHECKPOINT_NAMES = ("best", "last")
+# May change between a run and its resumption: the paths are where the cache and the run are now
+# (the data is compared by its fingerprint instead).
+RESUME_FREE_FIELDS = ("resume", "device", "compile", "cache", "out", "token_placement")
+DATA_FINGERPRINT = "data"  # the saved train config's key for `data_fingerprint`
+
+
+def checkpoint_path(run_dir: str | os.PathLike, name: str) -> Path:
+    return Path(run_dir) / CHECKPOINTS_DIR / f"{name}.pt"
+
+
+def seed_runs(run_dir: str | os.PathLike) -> dict[int, Path]:
+    """{seed: RUN/seed-N} of a run trained with `train --seeds`, in seed order; {} for a single run."""
+    prefix = SEED_DIR.format("")
+    found = {int(path.name.removeprefix(prefix)): path for path in Path(run_dir).glob(f"{prefix}*")
+             if path.is_dir() and path.name.removeprefix(prefix).isdigit()}
+    return dict(sorted(found.items()))
+
+
+def checkpoint_state(model: MTRVP, optimizer: torch.optim.Optimizer, scaler: torch.amp.GradScaler, step: int,
+                     best: dict, rng: list[dict], train_config: dict, normalization: Normalization,
+                     encoder_metadata: dict[str, dict]) -> dict:
+    """What a checkpoint holds after `step`: the model, optimiser and loss scaler states, the best
+    holdout record so far and every rank's RNG states (`rng_states`), then the run's saved train
+    config (with its `DATA_FINGERPRINT`), model config, normalisation and encoder metadata."""
+    return {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
+            "step": step, "best": best, "rng": rng, "train_config": train_config,
+            "model_config": dataclasses.asdict(model.config), "normalization": normalization.state_dict(),
+            "encoder_metadata": encoder_metadata}
+
+
+def save_checkpoint(checkpoint: dict, path: Path) -> None:
+    """torch.save into memory, then the bytes to `path` atomically: a full or read-only disk fails
+    as an OSError naming `path` (torch's zip writer would fail mid-file with a RuntimeError about
+    stream positions), and the checkpoint that was there stays."""
+    buffer = io.BytesIO()
+    torch.save(checkpoint, buffer)
+    with atomic_file(path) as tmp:
+        tmp.write_bytes(buffer.getbuffer())
+
+
+def data_fingerprint(data: SplitData, encoders: tuple[str, ...], *parts: torch.Tensor) -> str:
+    """sha256 of what the run learns from and selects by: the names and the contents (past, intent,
+    future, embeddings) of the frames of each part (training rows, holdout rows), in order. Where
+    the cache lives or how its path was typed does not enter: a run resumes from anywhere, on the
+    same data only. With past frames, their rows (`SplitData.history`) of each part's frames too."""
+    digest = hashlib.sha256()
+    for rows in parts:
+        digest.update("\0".join(data.frame_names[rows.cpu().numpy()]).encode() + b"\1")
+        for chunk in rows.split(CHUNK_ROWS):
+            batch = data.batch(chunk.to(data.past.device), encoders)
+            history = () if data.history is None else (data.history[chunk.to(data.history.device)],)
+            for values in (batch.past, batch.intent, batch.future, *batch.embeddings.values(), *history):
+                digest.update(values.cpu().numpy().tobytes())
+    return digest.hexdigest()[:16]
+
+
+def resume_from(path: Path, model: MTRVP, optimizer: torch.optim.Optimizer, scaler: torch.amp.GradScaler,
+                train_config: dict, place: Processes, device: torch.device) -> tuple[int, dict]:
+    """Load a checkpoint into the model, the optimiser and the loss scaler and restore this rank's
+    RNG state, where it was trained as `train_config` says now; returns its step and the best
+    holdout record so far."""
+    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    _check_resumable(checkpoint["train_config"], train_config, path)
+    model.load_state_dict(checkpoint["model"])
+    optimizer.load_state_dict(checkpoint["optimizer"])
+    scaler.load_state_dict(checkpoint.get("scaler", {}))
+    restore_rng_state(checkpoint["rng"], place, device)
+    return checkpoint["step"], checkpoint["best"]
+
+
+def _check_resumable(saved: dict, current: dict, path: Path) -> None:
+    saved, current = json.loads(json.dumps(saved)), json.loads(json.dumps(current))  # a tuple saved is a list
+    if saved.get(DATA_FINGERPRINT) != current[DATA_FINGERPRINT]:
+        raise UsageError(f"{path} was trained on other data than --cache {current['cache']} holds (training "
+                         f"and holdout frames fingerprint {saved.get(DATA_FINGERPRINT)} -> "
+                         f"{current[DATA_FINGERPRINT]}): resume with the cache it was trained on, or train "
+                         "into a new --out")
+    changed = [f"{key} {saved.get(key)!r} -> {current[key]!r}" for key in current
+               if key not in (*RESUME_FREE_FIELDS, DATA_FINGERPRINT) and saved.get(key) != current[key]]
+    if changed:
+        raise UsageError(f"{path} was trained with other options ({'; '.join(changed)}): resume with "
+                         "the original options, or train into a new --out")
+
+
+def load_run(run_dir: str | os.PathLike, checkpoint: str | os.PathLike = "best",
+             device: str | torch.device = "cpu") -> TrainedRun:
+    """Load RUN/checkpoints/{best,last}.pt (or a checkpoint file) onto `device`."""
+    path = checkpoint_path(run_dir, checkpoint) if checkpoint in CHECKPOINT_NAMES else Path(checkpoint)
+    if not path.is_file():
+        seeds = seed_runs(run_dir)
+        if seeds and checkpoint in CHECKPOINT_NAMES:
+            raise UsageError(f"{run_dir} holds one run per seed ({', '.join(p.name for p in seeds.values())}): "
+                             f"give one of them, e.g. {next(iter(seeds.values()))}")
+        raise UsageError(f"no checkpoint {path}: `cli.py train --cache CACHE --out {run_dir}` makes one")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        model_config = ModelConfig(**state["model_config"])
+        normalization = Normalization.from_state_dict(state["normalization"])
+        model = MTRVP(model_config, normalization)
+        model.load_state_dict(state["model"])
+    except (pickle.UnpicklingError, RuntimeError, EOFError, KeyError, TypeError) as error:
+        # a file that is not torch.save's, one cut short, or a checkpoint of something else
+        raise BadInput("not a checkpoint of `cli.py train`", f"{type(error).__name__}: {error}".splitlines()[0],
+                       file=str(path)) from None
+    model.to(device).eval()
+    return TrainedRun(model=model, model_config=model_config, train_config=state["train_config"],
+                      normalization=normalization, encoder_metadata=state["encoder_metadata"],
+                      checkpoint=path, step=state["step"])

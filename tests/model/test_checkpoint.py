@@ -1,0 +1,118 @@
+from __future__ import annotations
+
+import dataclasses
+import json
+import random
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from bench.train import one_thread
+from common.errors import UsageError
+from features.dataset import holdout_split, load_split
+from model.checkpoint import checkpoint_path, data_fingerprint
+from model.train import TrainConfig, train
+from tests.support.training import REPO, SUBPROCESS_ENV, config, metrics, toy_training_cache
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return toy_training_cache(tmp_path_factory.mktemp("toy"))
+
+
+def run_python(code: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code, *args], cwd=REPO, env=SUBPROCESS_ENV,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_the_data_fingerprint_is_the_frames_not_where_the_cache_is(cache, tmp_path):
+    data = load_split(cache, "training", ("vit",))
+    train_rows, holdout_rows = holdout_split(data, 0.25, seed=3)
+    fingerprint = data_fingerprint(data, ("vit",), train_rows, holdout_rows)
+    moved = load_split(shutil.copytree(cache, tmp_path / "elsewhere"), "training", ("vit",))
+    assert data_fingerprint(moved, ("vit",), train_rows, holdout_rows) == fingerprint
+    other_split = holdout_split(data, 0.25, seed=4)
+    assert data_fingerprint(data, ("vit",), *other_split) != fingerprint
+    data.embeddings["vit"][train_rows[0]] += 1.0
+    assert data_fingerprint(data, ("vit",), train_rows, holdout_rows) != fingerprint
+
+
+def test_an_existing_run_needs_resume_and_the_same_options(cache, tmp_path):
+    train(config(cache, tmp_path / "run", steps=20))
+    with pytest.raises(UsageError, match="already holds a run"):
+        train(config(cache, tmp_path / "run", steps=20))
+    with pytest.raises(UsageError, match=r"other options \(steps 20 -> 40; lr 0.003 -> 0.01\)"):
+        train(config(cache, tmp_path / "run", steps=40, lr=1e-2, resume=True))
+    with pytest.raises(UsageError, match="nothing to resume"):
+        train(config(cache, tmp_path / "fresh", resume=True))
+
+
+KILL_9 = """
+import contextlib, json, os, signal, sys
+from torch.optim.optimizer import register_optimizer_step_pre_hook
+import model.checkpoint as checkpoint
+import model.train as training
+
+config, kill_at = json.loads(sys.argv[1]), sys.argv[2]
+def die():
+    os.kill(os.getpid(), signal.SIGKILL)  # no cleanup, no flush: as a preempted job dies
+if kill_at == "mid-checkpoint":  # the second last.pt: all its bytes written, not yet renamed into place
+    atomic_file, saves = checkpoint.atomic_file, []
+    @contextlib.contextmanager
+    def dying(path):
+        with atomic_file(path) as tmp:
+            yield tmp
+            saves.append(path.name)
+            if saves.count("last.pt") == 2:
+                die()
+    checkpoint.atomic_file = dying
+else:  # before optimiser step number `kill_at`
+    steps = []
+    def count(optimizer, args, kwargs):
+        steps.append(None)
+        if len(steps) == int(kill_at):
+            die()
+    register_optimizer_step_pre_hook(count)
+training.train(training.TrainConfig(**config))
+"""
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(cache, tmp_path_factory) -> TrainConfig:
+    """A run trained without interruption, dropout on (so that resuming must restore the RNG state too)."""
+    whole = config(cache, tmp_path_factory.mktemp("whole") / "run", dropout=0.1)
+    with one_thread():
+        train(whole)
+    return whole
+
+
+@pytest.mark.parametrize("kill_at", ["a random step", "mid-checkpoint"])
+def test_a_run_killed_at_a_random_point_and_resumed_ends_bit_exact_like_an_uninterrupted_one(
+        uninterrupted, tmp_path, kill_at):
+    # A random step after the first checkpoint (before it there is nothing to resume), or while the
+    # second last.pt is written. Only the killed run needs a process of its own.
+    interrupted = dataclasses.replace(uninterrupted, out=str(tmp_path / "killed"))
+    if kill_at == "mid-checkpoint":
+        argument, resumed_from = kill_at, interrupted.eval_every
+    else:
+        step = random.randint(interrupted.eval_every + 2, interrupted.steps)
+        argument, resumed_from = str(step), (step - 1) // interrupted.eval_every * interrupted.eval_every
+        kill_at = f"before step {step}"
+    killed = run_python(KILL_9, json.dumps(dataclasses.asdict(interrupted)), argument)
+    assert killed.returncode == -9, (kill_at, killed.stderr)
+    assert torch.load(checkpoint_path(interrupted.out, "last"), weights_only=True)["step"] == resumed_from, kill_at
+    with one_thread():
+        train(dataclasses.replace(interrupted, resume=True))
+
+    expected = torch.load(checkpoint_path(uninterrupted.out, "last"), weights_only=True)
+    actual = torch.load(checkpoint_path(interrupted.out, "last"), weights_only=True)
+    assert actual["step"] == expected["step"] == 60
+    for name, tensor in expected["model"].items():
+        assert torch.equal(actual["model"][name], tensor), (kill_at, name)
+    assert metrics(Path(interrupted.out)) == metrics(Path(uninterrupted.out)), kill_at
+    assert actual["best"] == expected["best"], kill_at
+    assert not [path for path in Path(interrupted.out).rglob("*") if ".tmp-" in path.name], kill_at
