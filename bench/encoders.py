@@ -18,8 +18,10 @@ import torch
 import transformers
 
 from bench.timing import interleaved, one_core, paired_ratio, timed
-from features.encoders import ENCODERS, TINY, PretrainedEncoder, load_encoder, save_random_checkpoint
+from features.encoder_names import ENCODERS, TINY
+from features.encoders import PretrainedEncoder, load_encoder
 from features.panorama import PANORAMA_SIZE
+from features.weights import save_random_checkpoint
 
 SEED = 0
 

@@ -43,9 +43,11 @@ from bench.train import SIMULATED_DIMS, write_simulated_cache
 from common.device import autocast_dtype, default_device
 from common.options import add_options, config_from_args, option
 from features.dataset import holdout_split, load_split
-from features.encoders import PretrainedEncoder, load_encoder, save_random_checkpoint, upload
+from features.encoders import PretrainedEncoder, load_encoder
 from features.manifest import entries
 from features.panorama import front_panorama
+from features.preprocessing import upload
+from features.weights import save_random_checkpoint
 from model.mtrvp import MTRVP, winner_takes_all_loss
 from model.score import ScoreConfig, score
 from model.submission import SubmitConfig, read_submission, submit

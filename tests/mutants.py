@@ -83,7 +83,7 @@ MUTANTS = [
            "return self.project(tokens.mean(-2, keepdim=True).expand_as(tokens).flatten(-2))[..., None, :]",
            ("tests/model/test_mtrvp.py::test_cells_make_one_image_token_in_which_every_cell_has_its_own_weights",)),
     Mutant("uint8_resize_bilinear", "the CPU's uint8 resize is bilinear whatever the checkpoint's processor says",
-           "features/encoders.py",
+           "features/preprocessing.py",
            "return F.interpolate(x, size=(height, width), mode=self.resample, antialias=True).float()",
            'return F.interpolate(x, size=(height, width), mode="bilinear", antialias=True).float()',
            ("tests/features/test_encoders.py::test_preprocessing_matches_the_hugging_face_processor",)),

@@ -235,7 +235,7 @@ def test_weights_that_are_nowhere_fail_at_once_with_one_line_saying_how_to_get_t
                                                                                     capsys, monkeypatch):
     import huggingface_hub
 
-    from features import encoders
+    from features import weights
 
     shard = _one_val_shard(synthetic_data, tmp_path)
     args = ("preprocess", "--data", shard.parent, "--cache", tmp_path / "cache", "--stages", "images",
@@ -255,7 +255,7 @@ def test_weights_that_are_nowhere_fail_at_once_with_one_line_saying_how_to_get_t
     started = time.monotonic()
     status, _, err = _main(capsys, *args, "mtrvp-tests/not-a-cached-model")
     assert status == 2 and len(err.splitlines()) == 1 and "the Hub cannot be reached" in err
-    assert time.monotonic() - started < encoders.HUB_PROBE_S + 20  # loading torch included; no retries for minutes
+    assert time.monotonic() - started < weights.HUB_PROBE_S + 20  # loading torch included; no retries for minutes
 
 
 def _val_and_test_shard(synthetic_data, directory: Path) -> Path:

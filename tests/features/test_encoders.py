@@ -9,17 +9,10 @@ import torch
 from transformers import AutoImageProcessor, ViTConfig, ViTForImageClassification
 
 from common.errors import UsageError
-from features.encoders import (
-    DEFAULT_CHECKPOINTS,
-    ENCODERS,
-    RANDOM_INIT_FILE,
-    THUMBNAIL_GRID,
-    TINY,
-    ThumbnailEncoder,
-    load_encoder,
-    save_random_checkpoint,
-)
+from features.encoder_names import DEFAULT_CHECKPOINTS, ENCODERS, THUMBNAIL_GRID, TINY
+from features.encoders import ThumbnailEncoder, load_encoder
 from features.panorama import PANORAMA_SIZE, reference_panorama
+from features.weights import RANDOM_INIT_FILE, save_random_checkpoint
 from tests.support.images import scene_jpeg
 from wod_e2e.schema import PANORAMA_CAMERAS
 
