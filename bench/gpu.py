@@ -48,7 +48,8 @@ from features.manifest import entries
 from features.panorama import front_panorama
 from features.preprocessing import upload
 from features.weights import save_random_checkpoint
-from model.mtrvp import MTRVP, winner_takes_all_loss
+from model.network.loss import winner_takes_all_loss
+from model.network.mtrvp import MTRVP
 from model.score import ScoreConfig, score
 from model.submission import SubmitConfig, read_submission, submit
 from model.train import TrainConfig, build_optimizer, compute_normalization, model_config, train

@@ -41,7 +41,8 @@ from features.dataset import Batch, SplitData, holdout_split, load_split
 from features.kinematics import kinematics_table, write_kinematics
 from features.store import write_embeddings, write_tokens
 from features.token_grid import DEFAULT_TOKEN_GRID, TokenGrid
-from model.mtrvp import IMAGE_TOKENS, MTRVP, winner_takes_all_loss
+from model.network.loss import winner_takes_all_loss
+from model.network.mtrvp import IMAGE_TOKENS, MTRVP
 from model.train import TrainConfig, build_optimizer, compute_normalization, model_config, train
 from wod_e2e.frames import Frame
 from wod_e2e.schema import FUTURE_STEPS, PAST_STEPS, Intent

@@ -28,7 +28,8 @@ from common.atomic import atomic_file
 from common.errors import BadInput, UsageError
 from common.processes import Processes, restore_rng_state
 from features.dataset import CHUNK_ROWS, SplitData
-from model.mtrvp import MTRVP, ModelConfig, Normalization
+from model.network.mtrvp import MTRVP, ModelConfig
+from model.network.normalization import Normalization
 from model.predict import TrainedRun
 
 CHECKPOINTS_DIR = "checkpoints"

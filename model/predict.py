@@ -19,7 +19,8 @@ import torch
 
 from common.errors import UsageError
 from features.dataset import SplitData
-from model.mtrvp import MTRVP, ContextAttention, ModelConfig, Normalization
+from model.network.mtrvp import MTRVP, ContextAttention, ModelConfig
+from model.network.normalization import Normalization
 
 PREDICT_BATCH_SIZE = 1024
 

@@ -67,17 +67,9 @@ from model.checkpoint import (
     save_checkpoint,
 )
 from model.evaluation.metrics import ade_against_log
-from model.mtrvp import (
-    DECODERS,
-    IMAGE_TOKENS,
-    INTENT_ENCODINGS,
-    MTRVP,
-    SIZES,
-    VARIANTS,
-    ModelConfig,
-    Normalization,
-    winner_takes_all_loss,
-)
+from model.network.loss import winner_takes_all_loss
+from model.network.mtrvp import DECODERS, IMAGE_TOKENS, INTENT_ENCODINGS, MTRVP, SIZES, VARIANTS, ModelConfig
+from model.network.normalization import Normalization
 from model.predict import predict_rows
 from wod_e2e.schema import FUTURE_STEPS, PAST_COLUMNS, SPLITS
 

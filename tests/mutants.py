@@ -31,6 +31,7 @@ CHECKPOINT = "tests/model/test_checkpoint.py"
 PREPROCESS = "tests/pipeline/test_preprocess.py"
 SCORE = "tests/model/test_score.py"
 SUBMISSION_TEST = "test_the_submission_counts_the_frozen_encoders_and_names_the_pretrained_ones"
+NORMALIZATION_TEST = "tests/model/network/test_normalization.py"
 WEIGHT_DECAY_TEST = "test_adamw_decays_matrices_and_embeddings_by_lr_times_weight_decay_and_nothing_else"
 
 
@@ -69,19 +70,21 @@ MUTANTS = [
            'put("rfs", bootstrap.interval(values["rfs"]))', ("tests/model/evaluation/test_metric_set.py",)),
     # --- the network ---------------------------------------------------------------------------
     Mutant("embedding_normalisation_skipped", "the embedding normalisation is skipped inside the model",
-           "model/mtrvp.py", "return (values.float() - mean) / std  # [B, D]", "return values.float()  # [B, D]",
-           ("tests/model/test_mtrvp.py",)),
-    Mutant("past_normalisation_skipped", "the past-state normalisation is skipped", "model/mtrvp.py",
-           "return (past - self.past_mean) / self.past_std", "return past", ("tests/model/test_mtrvp.py",)),
+           "model/network/normalization.py", "return (values.float() - mean) / std  # [B, D]",
+           "return values.float()  # [B, D]", (NORMALIZATION_TEST,)),
+    Mutant("past_normalisation_skipped", "the past-state normalisation is skipped", "model/network/normalization.py",
+           "return (past - self.past_mean) / self.past_std", "return past", (NORMALIZATION_TEST,)),
     Mutant("future_not_denormalised", "the waypoints are returned in normalised units, not metres",
-           "model/mtrvp.py", "return normalised * self.future_std + self.future_mean", "return normalised",
-           ("tests/model/test_mtrvp.py",)),
-    Mutant("winner_is_the_worst_mode", "winner-takes-all regresses the farthest mode", "model/mtrvp.py",
-           "winner = ade.argmin(dim=1)", "winner = ade.argmax(dim=1)", ("tests/model/test_mtrvp.py",)),
+           "model/network/normalization.py", "return normalised * self.future_std + self.future_mean",
+           "return normalised", (NORMALIZATION_TEST,)),
+    Mutant("winner_is_the_worst_mode", "winner-takes-all regresses the farthest mode", "model/network/loss.py",
+           "winner = ade.argmin(dim=1)", "winner = ade.argmax(dim=1)", ("tests/model/network/test_loss.py",)),
     Mutant("cells_share_their_weights", "the cells token sees every cell as their mean: where a cell is is lost",
-           "model/mtrvp.py", "return self.project(tokens.flatten(-2))[..., None, :]  # [..., T C] -> [..., 1, width]",
+           "model/network/inputs.py",
+           "return self.project(tokens.flatten(-2))[..., None, :]  # [..., T C] -> [..., 1, width]",
            "return self.project(tokens.mean(-2, keepdim=True).expand_as(tokens).flatten(-2))[..., None, :]",
-           ("tests/model/test_mtrvp.py::test_cells_make_one_image_token_in_which_every_cell_has_its_own_weights",)),
+           ("tests/model/network/test_inputs.py::"
+            "test_cells_make_one_image_token_in_which_every_cell_has_its_own_weights",)),
     Mutant("uint8_resize_bilinear", "the CPU's uint8 resize is bilinear whatever the checkpoint's processor says",
            "features/preprocessing.py",
            "return F.interpolate(x, size=(height, width), mode=self.resample, antialias=True).float()",

@@ -123,7 +123,7 @@ def _sample(scores: np.ndarray | None, rated: np.ndarray, ade: np.ndarray, count
 class AttentionSource:
     """What the frame views need to draw where a run's decoder looks."""
 
-    of_rows: Callable  # rows [M] -> model.mtrvp.ContextAttention of those frames (TrainedRun.attention)
+    of_rows: Callable  # rows [M] -> model.network.mtrvp.ContextAttention of those frames (TrainedRun.attention)
     layout: dict | None  # the image tokens' (their "row" and "column" lists), None for one embedding
     mode_queries: bool  # --decoder modes: the attention is the top-1 mode's query's
     blank_images: bool  # the run sees blank images whatever the cameras show

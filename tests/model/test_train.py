@@ -21,7 +21,8 @@ from features.dataset import holdout_split, load_split
 from model.checkpoint import checkpoint_path, load_run
 from model.evaluation.baselines import BASELINES
 from model.evaluation.metrics import average_displacement_error
-from model.mtrvp import MTRVP, ModelConfig, Normalization
+from model.network.mtrvp import MTRVP, ModelConfig
+from model.network.normalization import Normalization
 from model.train import (
     MIN_STD,
     TrainConfig,
@@ -160,7 +161,7 @@ def test_the_mode_decoder_is_recorded_and_the_run_predicts_with_it(cache, tmp_pa
     saved = json.loads((tmp_path / "modes" / "config.json").read_text())
     assert saved["train"]["decoder"] == saved["model"]["decoder"] == "modes"
     run = load_run(tmp_path / "modes", "last")  # score, predict and submit load it so
-    assert run.model_config.decoder == "modes" and run.model.mode_queries.shape == (modes, 32)
+    assert run.model_config.decoder == "modes" and run.model.decoder.mode_queries.shape == (modes, 32)
     trajectories, probabilities = run.predict(load_split(cache, "training", run.encoders))
     assert trajectories.shape[1:] == (modes, 20, 2) and np.isfinite(trajectories).all()
     np.testing.assert_allclose(probabilities.sum(1), 1.0, rtol=1e-5)
@@ -390,8 +391,8 @@ def test_adamw_decays_matrices_and_embeddings_by_lr_times_weight_decay_and_nothi
         else:  # biases and norm gains are not decayed
             assert torch.equal(decayed[name], weights), name
     coupled = _weights_after_one_step(cache, tmp_path / "adam", optimizer="adam", lr=lr, weight_decay=weight_decay)
-    matrix = plain["trajectory_head.weight"]
-    assert (matrix - coupled["trajectory_head.weight"]).abs().max() < 3 * lr
+    matrix = plain["decoder.trajectory_head.weight"]
+    assert (matrix - coupled["decoder.trajectory_head.weight"]).abs().max() < 3 * lr
     assert (lr * weight_decay * matrix).abs().max() > 100 * lr  # so the two optimisers are told apart
 
 

@@ -6,7 +6,7 @@ import pytest
 
 from features.token_grid import TokenGrid
 from model.evaluation.metric_set import ScoringTargets
-from model.mtrvp import ContextAttention
+from model.network.mtrvp import ContextAttention
 from model.report import html, plots
 from wod_e2e.frames import Calibration, parse_frame
 from wod_e2e.schema import CameraName
