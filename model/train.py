@@ -180,16 +180,17 @@ class TrainConfig:
             raise UsageError(f"--holdout is a fraction in [0, 1), got {self.holdout}")
         if not 0 < self.eval_budget < 1:
             raise UsageError(f"--eval-budget is a fraction of the wall time, between 0 and 1; got {self.eval_budget}")
-        if self.image_tokens == "cells" and self.variant == "fusion":
-            raise UsageError("--image-tokens cells makes one image token, over which Vision Fusion's attention "
-                             "is a constant: use --image-tokens grid with --variant fusion")
+        network = model_config(self)
+        try:
+            network.check()
+        except ValueError as error:
+            raise UsageError(str(error)) from None
         for offset in self.image_history:
             history_steps(offset)
         if len(set(self.image_history)) != len(self.image_history):
             raise UsageError(f"--image-history repeats an offset: {self.image_history}")
         if len(set(self.seeds)) != len(self.seeds):
             raise UsageError(f"--seeds repeats a seed: {self.seeds}")
-        network = model_config(self)
         for width, heads in (("d_model", "n_heads"), ("d_decoder", "decoder_heads")):
             if getattr(network, width) % getattr(network, heads):
                 raise UsageError(f"{_flag(width)} {getattr(network, width)} must be a multiple of {_flag(heads)} "
@@ -205,8 +206,6 @@ def model_config(config: TrainConfig, data: SplitData | None = None) -> ModelCon
     the loaded data (left empty without it)."""
     if config.size not in SIZES:
         raise UsageError(f"--size must be one of {list(SIZES)}, got {config.size!r}")
-    if config.variant not in VARIANTS:
-        raise UsageError(f"--variant must be one of {list(VARIANTS)}, got {config.variant!r}")
     overrides = {name: getattr(config, name) for name in MODEL_SIZE_FIELDS if getattr(config, name) is not None}
     result = ModelConfig(variant=config.variant, image_encoder=config.image_encoder, modes=config.modes,
                          intent=config.intent, image_tokens=config.image_tokens, decoder=config.decoder,

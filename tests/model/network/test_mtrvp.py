@@ -7,7 +7,9 @@ import math
 import pytest
 import torch
 
+from common.errors import UsageError
 from model.network.mtrvp import MTRVP, SIZES, VARIANTS, ModelConfig
+from model.train import TrainConfig
 from tests.support.networks import (
     DIMS,
     GRID_LAYOUTS,
@@ -70,6 +72,10 @@ def test_a_config_no_network_is_built_from_is_refused_by_the_config_once_with_it
     with pytest.raises(ValueError) as built:
         MTRVP(config, normalization())
     assert str(built.value) == str(refused.value)
+    # `train` refuses it before anything loads with the same line, as a usage error (exit 2)
+    with pytest.raises(UsageError) as trained:
+        TrainConfig(cache="cache", out="run", **options).validate()
+    assert str(trained.value) == str(refused.value)
 
 
 def _attention_by_hand(module: torch.nn.MultiheadAttention, query: torch.Tensor, keys: torch.Tensor) -> torch.Tensor:
