@@ -184,5 +184,12 @@ def run(config: BenchConfig) -> dict:
     return results
 
 
+CONFIGS = (BenchConfig,)  # `mtrvp bench` (cli.py): its options, the fields of these
+
+
+def command(config: BenchConfig, progress: bool) -> None:
+    run(config)
+
+
 if __name__ == "__main__":
     main()

@@ -116,3 +116,10 @@ def format_comparison(result: dict) -> str:
     lines.append(f"(95 % intervals: a bootstrap over {result['split']} sequences; "
                  "RFS is the mean over clusters, as the leaderboard's)")
     return "\n".join(lines)
+
+
+CONFIGS = (CompareConfig,)  # `mtrvp compare` (cli.py): its options, the fields of these
+
+
+def command(config: CompareConfig, progress: bool) -> None:
+    print(format_comparison(compare_runs(config)))

@@ -349,3 +349,10 @@ def headline(summary: dict) -> str:
     lines.append(VISION_CLAIM)
     lines.append(f"report: {summary['report']} ({summary['seconds']:.0f} s)")
     return "\n".join(lines)
+
+
+CONFIGS = (DemoConfig,)  # `mtrvp demo` (cli.py): its options, the fields of these
+
+
+def command(config: DemoConfig, progress: bool) -> None:
+    print(headline(run_demo(config)))

@@ -262,3 +262,17 @@ def headline(result: dict) -> str:
         if reason in result:
             lines.append(f"WARNING: {result[reason]}")
     return "\n".join(lines)
+
+
+CONFIGS = (ScoreConfig,)  # `mtrvp score` (cli.py): its options, the fields of these
+
+
+def command(config: ScoreConfig, progress: bool) -> None:
+    if config.submission is not None:
+        if config.select != "argmax":
+            raise UsageError(f"--select {config.select} chooses among a run's modes; a submission holds one "
+                             "trajectory per frame")
+        result = score_submission(config.cache, config.submission, config.split, config.out)
+    else:
+        result = score(config)
+    print(headline(result))

@@ -215,3 +215,14 @@ def submit(config: SubmitConfig) -> dict:
 def _first_source_file(cache: Path) -> str:
     table = read_kinematics(cache, TEST_SPLIT, columns=["source_file"])
     return table.column("source_file")[0].as_py()
+
+
+CONFIGS = (SubmitConfig,)  # `mtrvp submit` (cli.py): its options, the fields of these
+
+
+def command(config: SubmitConfig, progress: bool) -> None:
+    summary = submit(config)
+    missing = f", {len(summary['missing'])} listed frames missing" if summary["missing"] else ""
+    print(f"wrote {summary['path']}: {summary['frames']} frames in {summary['shards']} shards{missing}; "
+          f"num_model_parameters {summary['num_model_parameters']}, "
+          f"uses_public_model_pretraining {summary['uses_public_model_pretraining']}")

@@ -634,3 +634,12 @@ def _weight_spread(fingerprint: torch.Tensor, world_size: int) -> float:
     dist.all_reduce(low, op=dist.ReduceOp.MIN)
     dist.all_reduce(high, op=dist.ReduceOp.MAX)
     return float((high - low).abs().max())
+
+
+CONFIGS = (TrainConfig,)  # `mtrvp train` (cli.py): its options, the fields of these
+
+
+def command(config: TrainConfig, progress: bool) -> None:
+    for summary in train_seeds(config, progress):
+        if summary is not None:  # None on the ranks of a DDP job other than rank 0
+            print(format_summary(summary))

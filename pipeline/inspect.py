@@ -240,9 +240,24 @@ def format_summary(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def print_summary(paths, progress: bool, decode: str = "first") -> None:
+    """Print the summary of the shards among `paths`; any problem makes the command fail (exit 1) after it."""
+    result = summarize_shards(paths, progress=progress, decode=decode)
+    print(format_summary(result))
+    if result["problems"]:
+        raise BadInput("problems found", f"{len(result['problems'])} in {result['shards']} shards, listed above")
+
+
 def _camera_name(camera: int) -> str:
     return schema.CameraName(camera).name if camera in schema.CameraName._value2member_map_ else str(camera)
 
 
 def _size(width_height: tuple[int, int] | None) -> str:
     return "missing" if width_height is None else f"{width_height[0]}x{width_height[1]}"
+
+
+CONFIGS = (InspectConfig,)  # `mtrvp inspect` (cli.py): its options, the fields of these
+
+
+def command(config: InspectConfig, progress: bool) -> None:
+    print_summary(config.shards, progress, config.decode)

@@ -466,3 +466,10 @@ def format_summary(summary: dict) -> str:
                         f"frames lost, {tally['lost_bytes']} bytes unreadable)")
         lines.append(f"  {stage:<18} {tally['rows']:>8} frames in {tally['outputs']} outputs, skipped: {skipped}")
     return "\n".join(lines) + note
+
+
+CONFIGS = (PreprocessConfig,)  # `mtrvp preprocess` (cli.py): its options, the fields of these
+
+
+def command(config: PreprocessConfig, progress: bool) -> None:
+    print(format_summary(preprocess(config, progress=progress)))

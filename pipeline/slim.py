@@ -200,3 +200,10 @@ def format_summary(summary: dict) -> str:
             f"{summary['input_bytes'] / 1e9:.3f} GB -> {summary['output_bytes'] / 1e9:.3f} GB "
             f"({100 * share:.0f} %), {summary['saved_bytes'] / 1e9:.3f} GB saved, {mb_per_s:.0f} MB/s; "
             f"side files {', '.join(summary['side_files']) or 'none'} -> {summary['out']}")
+
+
+CONFIGS = (SlimConfig,)  # `mtrvp slim` (cli.py): its options, the fields of these
+
+
+def command(config: SlimConfig, progress: bool) -> None:
+    print(format_summary(slim(config, progress=progress)))

@@ -101,7 +101,7 @@ def test_every_config_field_is_an_option_with_its_help(capsys):
         with pytest.raises(SystemExit):
             cli.main([name, "--help"])
         text = "".join(capsys.readouterr().out.split())  # argparse wraps lines, even at hyphens
-        for cls in command.configs():
+        for cls in command.module().CONFIGS:
             for field in dataclasses.fields(cls):
                 flag = field.name if field.metadata["positional"] else "--" + field.name.replace("_", "-")
                 assert flag in text, f"{name}: {cls.__name__}.{field.name} has no option"

@@ -352,15 +352,6 @@ def default_workers() -> int:
     return min(os.cpu_count() or 1, 8)
 
 
-@dataclasses.dataclass
-class SynthJob:
-    """Where and how to write a dataset; none of it changes the files."""
-
-    out: Path = option(help="directory to write the dataset into")
-    workers: int = option(default_workers(), "processes making the sequences; the files are the same for any number")
-    inspect: bool = option(False, "summarise the written shards afterwards")
-
-
 def generate(out_dir: str | os.PathLike, config: SynthConfig = SynthConfig(), progress: bool = True,
              workers: int | None = None) -> dict:
     """Write the three splits and the two side files into `out_dir` (created; must hold no shards).

@@ -8,12 +8,12 @@ status 1 or 2, nothing already written lost, no process left behind.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import subprocess
 import sys
 import time
-import types
 from pathlib import Path
 
 import numpy as np
@@ -89,10 +89,11 @@ def test_ctrl_c_prints_one_line_and_no_worker_traceback(tmp_path):
 
 
 def test_ctrl_c_while_the_command_loads_is_one_line(monkeypatch, capsys):
-    def interrupted(name):  # Ctrl-C while the command's config module is imported, as a real one lands
+    def interrupted():  # Ctrl-C while the command's module is imported, as a real one lands
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cli, "importlib", types.SimpleNamespace(import_module=interrupted))
+    monkeypatch.setitem(cli.COMMANDS, "preprocess", dataclasses.replace(cli.COMMANDS["preprocess"],
+                                                                        module=interrupted))
     try:
         status = cli.main(["preprocess", "--data", "DATA", "--cache", "CACHE"])
     except KeyboardInterrupt:  # caught here: escaping, it would stop the whole test session
