@@ -12,7 +12,6 @@ absolute times do not, so compare those within one run only.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -23,24 +22,25 @@ from pathlib import Path
 import torch
 
 from bench import baselines, encoders, gpu, metrics, panorama, preprocess, slim, synth, token_cost, train
-from common.options import add_options, config_from_args, option
+from common.options import option, parse_config
 
 
 def run_all(quick: bool) -> dict:
     """Each benchmark's own figures, keyed by benchmark."""
     return {
-        "synth": synth.main(["--quick"] if quick else []),
-        "preprocess": preprocess.main(["--records", "48" if quick else "120",
-                                       "--timing-records", "48" if quick else "480",
-                                       "--repeats", "3" if quick else "5"]),
-        "token_cost": token_cost.main(["--records", "24" if quick else "48", "--repeats", "2" if quick else "3"]),
-        "panorama": panorama.main(["--frames", "3" if quick else "6", "--repeats", "3" if quick else "7"]),
-        "encoders": encoders.main([]),
-        "train": train.main(["--steps", "50" if quick else "100", "--repeats", "2" if quick else "5",
-                             "--frames-in-memory", "0" if quick else "400000"]),
-        "metrics": metrics.main(["--frames", "20000" if quick else "100000"]),
-        "slim": slim.main(["--records", "20" if quick else "60", "--repeats", "2" if quick else "3"]),
-        "baselines": baselines.main(["--sequences", "100" if quick else "300"]),
+        "synth": synth.run(synth.SynthBench(quick=quick)),
+        "preprocess": preprocess.run(preprocess.PreprocessBench(records=48 if quick else 120,
+                                                                timing_records=48 if quick else 480,
+                                                                repeats=3 if quick else 5)),
+        "token_cost": token_cost.run(token_cost.TokenCostBench(records=24 if quick else 48,
+                                                               repeats=2 if quick else 3)),
+        "panorama": panorama.run(panorama.PanoramaBench(frames=3 if quick else 6, repeats=3 if quick else 7)),
+        "encoders": encoders.run(encoders.EncodersBench()),
+        "train": train.run(train.TrainBench(steps=50 if quick else 100, repeats=2 if quick else 5,
+                                            frames_in_memory=0 if quick else 400_000)),
+        "metrics": metrics.run(metrics.MetricsBench(frames=20_000 if quick else 100_000)),
+        "slim": slim.run(slim.SlimBench(records=20 if quick else 60, repeats=2 if quick else 3)),
+        "baselines": baselines.run(baselines.BaselinesBench(sequences=100 if quick else 300)),
     }
 
 
@@ -152,17 +152,10 @@ class BenchConfig:
                                      "gpu_results.json with --gpu)")
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_options(parser, BenchConfig)
-    return run(config_from_args(BenchConfig, parser.parse_args(argv)))
-
-
 def run(config: BenchConfig) -> dict:
     """Every benchmark, the table printed, the JSON copy written; returns what was measured."""
     if config.gpu:
-        return gpu.run(gpu.GpuConfig(quick=config.quick, json=config.json or Path("gpu_results.json")))
+        return gpu.run(gpu.GpuBench(quick=config.quick, json=config.json or Path("gpu_results.json")))
     commit = measured_commit()
     results = run_all(config.quick)
     rows = table(results)
@@ -182,6 +175,10 @@ def run(config: BenchConfig) -> dict:
     path.write_text(json.dumps(results, indent=1, default=str))
     print(f"\nJSON copy: {path}")
     return results
+
+
+def main(argv: list[str] | None = None) -> dict:
+    return run(parse_config(BenchConfig, argv, "python -m bench", __doc__))
 
 
 CONFIGS = (BenchConfig,)  # `mtrvp bench` (cli.py): its options, the fields of these

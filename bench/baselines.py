@@ -10,7 +10,6 @@ mean over clusters); ADE@5s is against the logged future, as the real figures ar
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import tempfile
 from pathlib import Path
@@ -18,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from common.options import option, parse_config
 from features.kinematics import kinematics_table
 from model.evaluation.baselines import BASELINES
 from model.evaluation.metric_set import ScoringTargets, metric_set
@@ -29,6 +29,12 @@ from wod_e2e.tfrecord import read_records
 # The real val split (WOD-E2E.md): constant-velocity style extrapolation and the logged future.
 REAL = {"constant_velocity": {"ade_5s_top1": (2.5, 2.8), "rfs": (7.0, 7.2)}, "logged future": {"rfs": (8.1, 8.2)}}
 LOGGED = "logged future"
+
+
+@dataclasses.dataclass
+class BaselinesBench:
+    sequences: int = option(300, "val sequences (one rated frame each)")
+    seed: int = option(0, "seed of the synthetic val split")
 
 
 def synthetic_val(sequences: int, seed: int, out: Path) -> ScoringTargets:
@@ -54,16 +60,11 @@ def score_baselines(table: pa.Table) -> dict[str, dict]:
     return results
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m bench.baselines", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sequences", type=int, default=300, help="val sequences (one rated frame each)")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
+def run(config: BaselinesBench) -> dict:
     with tempfile.TemporaryDirectory() as scratch:
-        table = synthetic_val(args.sequences, args.seed, Path(scratch) / "synth")
+        table = synthetic_val(config.sequences, config.seed, Path(scratch) / "synth")
     results = score_baselines(table)
-    print(f"synthetic val, seed {args.seed}: {table.num_rows} frames of {args.sequences} sequences")
+    print(f"synthetic val, seed {config.seed}: {table.num_rows} frames of {config.sequences} sequences")
     print(f"{'':<24}{'ADE@3s':>8}{'ADE@5s':>8}{'ADE@5s rater':>14}{'RFS':>7}{'RFS frames':>12}{'in region':>11}"
           f"   real val")
     for name, m in results.items():
@@ -71,8 +72,12 @@ def main(argv: list[str] | None = None) -> dict:
                          for key, (lo, hi) in REAL.get(name, {}).items())
         print(f"{name:<24}{m['ade_3s_top1']:8.3f}{m['ade_5s_top1']:8.3f}{m['ade_5s_rater']:14.3f}{m['rfs']:7.3f}"
               f"{m['rfs_frame_mean']:12.3f}{m['trust_region_rate']:11.2f}   {real}")
-    return {"sequences": args.sequences, "seed": args.seed, "frames": table.num_rows,
+    return {"sequences": config.sequences, "seed": config.seed, "frames": table.num_rows,
             "results": {name: {k: v for k, v in m.items() if not isinstance(v, dict)} for name, m in results.items()}}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    return run(parse_config(BaselinesBench, argv, "python -m bench.baselines", __doc__))
 
 
 if __name__ == "__main__":

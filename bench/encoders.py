@@ -8,7 +8,7 @@ which cost what the pretrained checkpoints cost, so users can see the price of s
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import statistics
 import tempfile
 from pathlib import Path
@@ -18,12 +18,22 @@ import torch
 import transformers
 
 from bench.timing import interleaved, one_core, paired_ratio, timed
+from common.options import option, parse_config
 from features.encoder_names import ENCODERS, TINY
 from features.encoders import PretrainedEncoder, load_encoder
 from features.panorama import PANORAMA_SIZE
 from features.weights import save_random_checkpoint
 
 SEED = 0
+
+
+@dataclasses.dataclass
+class EncodersBench:
+    base: bool = option(False, "real-size architectures with random weights")
+    batch: int = option(8, "panoramas a batch")
+    batches: int = option(3, "timed batches, after one untimed")
+    threads: int = option(1, "torch CPU threads")
+    device: str = option("cpu", "where the encoders run: cpu, cuda, cuda:N")
 
 
 def frames_per_second(run, frames: int, batches: int) -> tuple[float, float]:
@@ -66,29 +76,22 @@ def resize_speedup(encoder: PretrainedEncoder, panoramas: np.ndarray, repeats: i
     return paired_ratio(seconds["float"], seconds["uint8"])
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--base", action="store_true", help="real-size architectures with random weights")
-    parser.add_argument("--batch", type=int, default=8)
-    parser.add_argument("--batches", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
-    parser.add_argument("--device", default="cpu")
-    args = parser.parse_args(argv)
-    torch.set_num_threads(args.threads)
+def run(config: EncodersBench) -> dict:
+    torch.set_num_threads(config.threads)
     transformers.utils.logging.disable_progress_bar()  # keep the table readable
-    size = "base" if args.base else TINY
+    size = "base" if config.base else TINY
 
     # Throughput does not depend on the pictures; random panoramas keep the benchmark self-contained.
     panoramas = np.random.default_rng(SEED).integers(
-        0, 256, (args.batch, PANORAMA_SIZE, PANORAMA_SIZE, 3), dtype=np.uint8)
+        0, 256, (config.batch, PANORAMA_SIZE, PANORAMA_SIZE, 3), dtype=np.uint8)
     with tempfile.TemporaryDirectory() as scratch:
-        encoders = {name: build(name, size, Path(scratch), args.device) for name in ENCODERS}
-        results = {name: measure(encoder, panoramas, args.batches) for name, encoder in encoders.items()}
-    resizes = {name: resize_speedup(encoder, panoramas, 2 * args.batches + 1) for name, encoder in encoders.items()
-               if isinstance(encoder, PretrainedEncoder)} if args.device == "cpu" else {}
+        encoders = {name: build(name, size, Path(scratch), config.device) for name in ENCODERS}
+        results = {name: measure(encoder, panoramas, config.batches) for name, encoder in encoders.items()}
+    resizes = {name: resize_speedup(encoder, panoramas, 2 * config.batches + 1) for name, encoder in encoders.items()
+               if isinstance(encoder, PretrainedEncoder)} if config.device == "cpu" else {}
 
-    print(f"{size} encoders on {args.device} ({args.threads} torch threads), batches of {args.batch} "
-          f"{PANORAMA_SIZE}x{PANORAMA_SIZE} panoramas, {args.batches} timed batches")
+    print(f"{size} encoders on {config.device} ({config.threads} torch threads), batches of {config.batch} "
+          f"{PANORAMA_SIZE}x{PANORAMA_SIZE} panoramas, {config.batches} timed batches")
     print(f"{'encoder':10} {'params':>12} {'dim':>5} {'dtype':>9} {'frames/s median':>16} {'best':>9} "
           f"{'ms/frame':>9} {'of which preprocessing':>23}")
     for name, row in results.items():
@@ -97,8 +100,12 @@ def main(argv: list[str] | None = None) -> dict:
     for name, speedup in resizes.items():
         print(f"{name}: the CPU's uint8 resize of its input, against the float passes (1 core, paired): "
               + ("none, it takes the panorama at its size" if speedup is None else f"{speedup:.1f}x"))
-    return {"size": size, "device": args.device, "threads": args.threads, "batch": args.batch, "encoders": results,
-            "resize_speedup": resizes}
+    return {"size": size, "device": config.device, "threads": config.threads, "batch": config.batch,
+            "encoders": results, "resize_speedup": resizes}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    return run(parse_config(EncodersBench, argv, "python -m bench.encoders", __doc__))
 
 
 if __name__ == "__main__":

@@ -22,7 +22,6 @@ small frames, a compact network) runs the same code anywhere in a minute or two;
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -41,7 +40,7 @@ import torch
 from bench.preprocess import realistic_shards
 from bench.train import SIMULATED_DIMS, write_simulated_cache
 from common.device import autocast_dtype, default_device
-from common.options import add_options, config_from_args, option
+from common.options import option, parse_config
 from features.dataset import holdout_split, load_split
 from features.encoders import PretrainedEncoder, load_encoder
 from features.manifest import entries
@@ -103,7 +102,7 @@ SCORE_BATCH = 8  # the short run that score and submit read
 
 
 @dataclasses.dataclass
-class GpuConfig:
+class GpuBench:
     quick: bool = option(False, "tiny encoders, small frames, a compact network: the same code in a minute or two")
     json: Path = option(Path("gpu_results.json"), "where to write the JSON copy")
     device: str | None = option(None, "cuda or cuda:N (default: cuda when available, else the CPU)")
@@ -362,7 +361,7 @@ def panoramas_of(data: Path, count: int) -> np.ndarray:
     return np.stack(frames[:count])
 
 
-def run(config: GpuConfig) -> dict:
+def run(config: GpuBench) -> dict:
     """Every part of the check, the table printed, the JSON copy written; returns what was measured."""
     sizes = QUICK if config.quick else FULL
     device = torch.device(config.device or default_device())
@@ -434,10 +433,7 @@ def table(results: dict) -> list[tuple[str, str]]:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m bench.gpu", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_options(parser, GpuConfig)
-    return run(config_from_args(GpuConfig, parser.parse_args(argv)))
+    return run(parse_config(GpuBench, argv, "python -m bench.gpu", __doc__))
 
 
 if __name__ == "__main__":

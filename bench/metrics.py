@@ -6,18 +6,26 @@ frames with many modes, and of the ragged-rater padding alone, plus the peak mem
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import statistics
 import tracemalloc
 
 import numpy as np
 
 from bench.timing import timed
+from common.options import option, parse_config
 from model.evaluation.metrics import pad_raters, rater_feedback_score
 from wod_e2e.schema import FUTURE_STEPS, RATERS_PER_FRAME, STATE_HZ
 
 SEED = 0
 RATER_LENGTHS = (7, 21)  # real raters have 7 to 21 waypoints, mostly 21
+
+
+@dataclasses.dataclass
+class MetricsBench:
+    frames: int = option(100_000, "random frames")
+    modes: int = option(20, "predicted trajectories a frame")
+    repeats: int = option(3, "timed runs, after one untimed")
 
 
 def random_frames(num_frames: int, num_modes: int, rng: np.random.Generator):
@@ -35,30 +43,28 @@ def random_frames(num_frames: int, num_modes: int, rng: np.random.Generator):
     return predictions, probabilities, raters, scores, speeds
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--frames", type=int, default=100_000)
-    parser.add_argument("--modes", type=int, default=20)
-    parser.add_argument("--repeats", type=int, default=3)
-    args = parser.parse_args(argv)
-
+def run(config: MetricsBench) -> dict:
     predictions, probabilities, raters, scores, speeds = random_frames(
-        args.frames, args.modes, np.random.default_rng(SEED))
+        config.frames, config.modes, np.random.default_rng(SEED))
     rates = {}
-    for name, run in (("pad_raters", lambda: pad_raters(raters, scores)),
-                      ("rater_feedback_score", lambda: rater_feedback_score(
-                          predictions, probabilities, raters, scores, speeds))):
-        seconds = timed(run, args.repeats)
-        rates[name] = args.frames / statistics.median(seconds)
-        print(f"{name:>22}: {args.frames / statistics.median(seconds):>12,.0f} frames/s median, "
-              f"{args.frames / min(seconds):>12,.0f} best ({args.frames} frames, {args.modes} modes, "
-              f"{args.repeats} runs)")
+    for name, call in (("pad_raters", lambda: pad_raters(raters, scores)),
+                       ("rater_feedback_score", lambda: rater_feedback_score(
+                           predictions, probabilities, raters, scores, speeds))):
+        seconds = timed(call, config.repeats)
+        rates[name] = config.frames / statistics.median(seconds)
+        print(f"{name:>22}: {config.frames / statistics.median(seconds):>12,.0f} frames/s median, "
+              f"{config.frames / min(seconds):>12,.0f} best ({config.frames} frames, {config.modes} modes, "
+              f"{config.repeats} runs)")
     tracemalloc.start()
     rater_feedback_score(predictions, probabilities, raters, scores, speeds)
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     print(f"{'peak memory':>22}: {peak / 2**20:,.0f} MiB in one rater_feedback_score call")
-    return {"frames": args.frames, "modes": args.modes, "frames_per_s": rates, "peak_mib": peak / 2**20}
+    return {"frames": config.frames, "modes": config.modes, "frames_per_s": rates, "peak_mib": peak / 2**20}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    return run(parse_config(MetricsBench, argv, "python -m bench.metrics", __doc__))
 
 
 if __name__ == "__main__":

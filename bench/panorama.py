@@ -14,7 +14,7 @@ bench/timing.py: one pinned core, interleaved repetitions, medians of paired rat
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import statistics
 
 import cv2
@@ -23,6 +23,7 @@ import torch
 
 from bench.photographs import REAL_CAMERA_KB, photographic_frames
 from bench.timing import interleaved, one_core, paired_ratio
+from common.options import option, parse_config
 from features.panorama import PANORAMA_SIZE, decode_camera, front_panorama, reference_panorama
 from pipeline.synth.release import SynthConfig, synthesize_sequence
 from wod_e2e.schema import PANORAMA_CAMERAS
@@ -32,6 +33,12 @@ OURS = "front_panorama"
 FLOOR = "decode only, 1/8 (entropy floor)"
 QUALITY_TARGET_DB = 30.0  # minimum PSNR to the definition, on photographs
 SPEED_TARGET = 2.5  # naive / front_panorama, one core
+
+
+@dataclasses.dataclass
+class PanoramaBench:
+    frames: int = option(6, "frames of each kind, photographs and synthetic")
+    repeats: int = option(7, "interleaved rounds")
 
 
 def synthetic_frames(count: int) -> list[dict[int, bytes]]:
@@ -70,19 +77,15 @@ def measure(frames: list[dict[int, bytes]], repeats: int) -> dict:
             "floor_speedup": paired_ratio(seconds[NAIVE], seconds[FLOOR]), "timings_ms": ms}
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--frames", type=int, default=6)
-    parser.add_argument("--repeats", type=int, default=7)
-    args = parser.parse_args(argv)
+def run(config: PanoramaBench) -> dict:
     cv2.setNumThreads(1)  # one thread, as each stage 1 worker process runs
     torch.set_num_threads(1)
 
-    photographs, names = photographic_frames(args.frames)
-    results = {"photographs": measure(photographs, args.repeats) | {"sources": names},
-               "synthetic": measure(synthetic_frames(args.frames), args.repeats)}
-    print(f"{args.frames} frames of each kind, 3 cameras 972x1079 (real: ~{REAL_CAMERA_KB} KB), panorama "
-          f"{PANORAMA_SIZE}x{PANORAMA_SIZE}, one core, {args.repeats} interleaved rounds; photographs from "
+    photographs, names = photographic_frames(config.frames)
+    results = {"photographs": measure(photographs, config.repeats) | {"sources": names},
+               "synthetic": measure(synthetic_frames(config.frames), config.repeats)}
+    print(f"{config.frames} frames of each kind, 3 cameras 972x1079 (real: ~{REAL_CAMERA_KB} KB), panorama "
+          f"{PANORAMA_SIZE}x{PANORAMA_SIZE}, one core, {config.repeats} interleaved rounds; photographs from "
           f"{', '.join(names)}")
     print(f"{'ms/frame, median':44}" + "".join(f"{kind:>13}" for kind in results))
     for name in results["photographs"]["timings_ms"]:
@@ -95,6 +98,10 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"target on photographs: >= {SPEED_TARGET}x at >= {QUALITY_TARGET_DB:.0f} dB: "
           f"{'met' if ours['speedup'] >= SPEED_TARGET and ours['psnr_min_db'] >= QUALITY_TARGET_DB else 'MISSED'}")
     return results
+
+
+def main(argv: list[str] | None = None) -> dict:
+    return run(parse_config(PanoramaBench, argv, "python -m bench.panorama", __doc__))
 
 
 if __name__ == "__main__":

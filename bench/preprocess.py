@@ -17,7 +17,7 @@ follow bench/timing.py: one pinned core, interleaved repetitions, medians of pai
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import statistics
 import struct
 import subprocess
@@ -26,6 +26,7 @@ import tempfile
 from pathlib import Path
 
 from bench.timing import PEAK_RSS, interleaved, one_core, paired_ratio
+from common.options import option, parse_config
 from features.encoder_names import TINY_CHECKPOINTS
 from features.manifest import entries
 from pipeline.preprocess import PreprocessConfig, preprocess
@@ -40,6 +41,15 @@ BARE_NO_CRC = "bare loop: read + full protobuf parse, no CRCs"
 STAGE2 = "stage 2 through preprocess (kinematics, Parquet)"
 READ_ONLY = "read_records alone: both CRCs, no parse"  # the most any reader that checks them can reach
 ENCODERS = ("thumbnail", "vit", "clip", "dino")
+
+
+@dataclasses.dataclass
+class PreprocessBench:
+    records: int = option(120, "records of each shard stage 1 and the memory part read")
+    timing_records: int = option(480, "records of the shard that 1 and 2 time: real shards hold 750-1,600 frames, "
+                                      "and preprocess's fixed cost a shard (about 7 ms) weighs on a short one")
+    distinct: int = option(6, "distinct synthetic frames the shards cycle through")
+    repeats: int = option(5, "interleaved rounds of 1 and 2")
 
 
 def realistic_shards(directory: Path, records: int, distinct: int, shards: int = 2,
@@ -115,25 +125,15 @@ def peak_rss_mb(data: Path, cache: Path, stages: str, encoders: str) -> float:
     return int(output.strip().splitlines()[-1]) / 2**20
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--records", type=int, default=120,
-                        help="records of each shard stage 1 and the memory part read")
-    parser.add_argument("--timing-records", type=int, default=480,
-                        help="records of the shard that 1 and 2 time: real shards hold 750-1,600 frames, and "
-                             "preprocess's fixed cost a shard (about 7 ms) weighs on a short one")
-    parser.add_argument("--distinct", type=int, default=6)
-    parser.add_argument("--repeats", type=int, default=5)
-    args = parser.parse_args(argv)
-
+def run(config: PreprocessBench) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         data = tmp / "data"
         data.mkdir()
-        realistic_shards(data, args.records, args.distinct)
+        realistic_shards(data, config.records, config.distinct)
         timing = tmp / "timing"  # one shard, read by 1 and 2
         timing.mkdir()
-        shard = realistic_shards(timing, args.timing_records, args.distinct, shards=1)[0]
+        shard = realistic_shards(timing, config.timing_records, config.distinct, shards=1)[0]
         megabytes = shard.stat().st_size / 1e6
         stage2_config = PreprocessConfig(data=timing, cache=tmp / "cache2", stages=("kinematics",), workers=0,
                                          force=True)
@@ -144,23 +144,23 @@ def main(argv: list[str] | None = None) -> dict:
                 BARE_NO_CRC: lambda: bare_loop(shard, False),
                 STAGE2: lambda: preprocess(stage2_config, progress=False),
                 READ_ONLY: lambda: read_only(shard),
-            }, args.repeats)
+            }, config.repeats)
         stage1 = {name: _stage_rate(data, tmp / f"cache1-{name}", stages=("images",), encoders=(name,),
                                     **TINY_CHECKPOINTS, workers=1) for name in ENCODERS}
 
         long = tmp / "long"
         long.mkdir()
-        realistic_shards(long, 2 * args.records, args.distinct, shards=1)
+        realistic_shards(long, 2 * config.records, config.distinct, shards=1)
         memory = {(stage, size): peak_rss_mb(directory, tmp / f"mem-{stage}-{size}", stage, "thumbnail,vit")
                   for stage in ("kinematics", "images") for size, directory in (("1x", data), ("2x", long))}
 
-    rates = {name: args.timing_records / statistics.median(values) for name, values in seconds.items()}
+    rates = {name: config.timing_records / statistics.median(values) for name, values in seconds.items()}
     ratios = {name: paired_ratio(seconds[BARE], values) for name, values in seconds.items()}
-    print(f"{args.timing_records} records, {megabytes / args.timing_records:.2f} MB each ({megabytes:.0f} MB), "
-          f"one core, {args.repeats} interleaved rounds")
+    print(f"{config.timing_records} records, {megabytes / config.timing_records:.2f} MB each ({megabytes:.0f} MB), "
+          f"one core, {config.repeats} interleaved rounds")
     print(f"{'':56} {'records/s':>10} {'MB/s':>8} {'/ bare':>7}")
     for name, rate in rates.items():
-        print(f"{name:56} {rate:10.1f} {rate * megabytes / args.timing_records:8.0f} {ratios[name]:7.2f}")
+        print(f"{name:56} {rate:10.1f} {rate * megabytes / config.timing_records:8.0f} {ratios[name]:7.2f}")
     print(f"read_records + parse_frame / bare loop with CRCs: {ratios[OURS]:.2f}x (target >= 1.0)")
     print(f"stage 2 (kinematics) through preprocess / bare loop with CRCs: {ratios[STAGE2]:.2f}x (target >= 1.8)")
     print("stage 1 frames/s on this CPU (one decoding worker + the encoder in the main process, tiny models):")
@@ -169,11 +169,15 @@ def main(argv: list[str] | None = None) -> dict:
     print("peak RSS (MB) of a run in one process, shard of 1x and 2x the records:")
     for stage in ("kinematics", "images"):
         print(f"  {stage:10} {memory[(stage, '1x')]:8.0f} {memory[(stage, '2x')]:8.0f}")
-    return {"record_mb": megabytes / args.timing_records, "timing_records": args.timing_records,
+    return {"record_mb": megabytes / config.timing_records, "timing_records": config.timing_records,
             "records_per_s": rates, "over_bare": ratios,
             "ours_over_bare": ratios[OURS], "stage2_frames_per_s": rates[STAGE2],
             "stage2_over_bare": ratios[STAGE2], "stage1_frames_per_s": stage1,
             "peak_rss_mb": {f"{stage}_{size}": mb for (stage, size), mb in memory.items()}}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    return run(parse_config(PreprocessBench, argv, "python -m bench.preprocess", __doc__))
 
 
 if __name__ == "__main__":

@@ -8,7 +8,6 @@ share of the bytes the copy keeps, on full-size synthetic frames (a real frame: 
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import shutil
 import statistics
@@ -16,12 +15,19 @@ import tempfile
 import time
 from pathlib import Path
 
+from common.options import option, parse_config
 from pipeline import slim
 from pipeline.synth import release
 from wod_e2e.tfrecord import read_records, write_records
 
 REAL_FRONT_SHARE = 0.44  # the front three cameras' share of a real frame's bytes (WOD-E2E.md)
 DISTINCT_FRAMES = 3  # full-size frames rendered; the shard repeats them
+
+
+@dataclasses.dataclass
+class SlimBench:
+    records: int = option(60, "records in the shard")
+    repeats: int = option(3, "alternating repetitions of each measurement")
 
 
 def _shard(directory: Path, records: int) -> Path:
@@ -38,23 +44,18 @@ def _seconds(work) -> float:
     return time.perf_counter() - start
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m bench.slim", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--records", type=int, default=60, help="records in the shard")
-    parser.add_argument("--repeats", type=int, default=3, help="alternating repetitions of each measurement")
-    args = parser.parse_args(argv)
+def run(config: SlimBench) -> dict:
     with tempfile.TemporaryDirectory() as scratch:
         data = Path(scratch) / "data"
         data.mkdir()
-        shard = _shard(data, args.records)
+        shard = _shard(data, config.records)
         megabytes = shard.stat().st_size / 1e6
         times = {"slim": [], "bare read": [], "file copy": []}
-        for k in range(args.repeats):
+        for k in range(config.repeats):
             out = Path(scratch) / f"out{k}"
-            config = slim.SlimConfig(data=data, out=out, workers=1)
+            copy_config = slim.SlimConfig(data=data, out=out, workers=1)
             copy = Path(scratch) / f"copy{k}"
-            times["slim"].append(_seconds(lambda config=config: slim.slim(config, progress=False)))
+            times["slim"].append(_seconds(lambda copy_config=copy_config: slim.slim(copy_config, progress=False)))
             times["bare read"].append(_seconds(lambda: sum(len(p) for _, p in read_records(shard))))
             times["file copy"].append(_seconds(lambda copy=copy: shutil.copyfile(shard, copy)))
         kept = (out / shard.name).stat().st_size / shard.stat().st_size
@@ -66,6 +67,10 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"  slim / bare read: {ratio:.2f}x (median of paired runs); the copy keeps {kept:.3f} of the bytes "
           f"(real frames: {REAL_FRONT_SHARE})")
     return {"shard_mb": megabytes, "mb_per_s": rates, "slim_over_bare_read": ratio, "kept_share": kept}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    return run(parse_config(SlimBench, argv, "python -m bench.slim", __doc__))
 
 
 if __name__ == "__main__":

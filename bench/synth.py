@@ -12,7 +12,6 @@ so compare figures from the same run.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import statistics
 import tempfile
@@ -21,6 +20,7 @@ from pathlib import Path
 
 from bench import vision_probe as synth_probe
 from bench.timing import interleaved, one_core, paired_ratio
+from common.options import option, parse_config
 from model.demo import DEMO_SYNTH
 from pipeline.synth import release
 from wod_e2e.schema import CAMERA_SIZES, PANORAMA_CAMERAS, CameraName
@@ -29,6 +29,12 @@ REAL_FRAME_MB = 2.27  # a real WOD-E2E frame, eight JPEGs (WOD-E2E.md)
 REAL_CAMERA_KB = 330  # a real 972x1079 camera JPEG
 FULL_SIZE_FRAMES = 4  # frames of the scale-1.0 sequence (after one to warm the vehicle up)
 CAMERA_RATIO_SEQUENCES = 8  # demo sequences per round of the camera ratio: two vehicles' worth
+
+
+@dataclasses.dataclass
+class SynthBench:
+    quick: bool = option(False, "a quarter of the demo dataset")
+    keep: Path | None = option(None, "generate into this (empty) directory and keep it")
 
 
 def demo_dataset(config: release.SynthConfig, out: Path) -> dict:
@@ -76,26 +82,22 @@ def front_cameras_ratio(config: release.SynthConfig, repeats: int) -> dict:
             "speedup": paired_ratio(seconds["eight"], seconds["front"])}
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m bench.synth", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true", help="a quarter of the demo dataset")
-    parser.add_argument("--keep", type=Path, help="generate into this (empty) directory and keep it")
-    args = parser.parse_args(argv)
-    config = DEMO_SYNTH  # the demo's dataset: the three front cameras rendered
-    if args.quick:
-        config = dataclasses.replace(config, training_sequences=config.training_sequences // 4,
-                                     val_sequences=config.val_sequences // 4, test_sequences=config.test_sequences // 4)
+def run(config: SynthBench) -> dict:
+    dataset = DEMO_SYNTH  # the demo's dataset: the three front cameras rendered
+    if config.quick:
+        dataset = dataclasses.replace(dataset, training_sequences=dataset.training_sequences // 4,
+                                      val_sequences=dataset.val_sequences // 4,
+                                      test_sequences=dataset.test_sequences // 4)
     with tempfile.TemporaryDirectory() as scratch:
-        out = args.keep or Path(scratch) / "synth"
-        results = {"config": dataclasses.asdict(config), "demo": demo_dataset(config, out)}
+        out = config.keep or Path(scratch) / "synth"
+        results = {"config": dataclasses.asdict(dataset), "demo": demo_dataset(dataset, out)}
         results["vision"] = synth_probe.vision_gain(out)
-    results["full_size"] = full_size_frame(config.seed)
-    results["front_cameras"] = front_cameras_ratio(release.SynthConfig(), repeats=3 if args.quick else 7)
+    results["full_size"] = full_size_frame(dataset.seed)
+    results["front_cameras"] = front_cameras_ratio(release.SynthConfig(), repeats=3 if config.quick else 7)
 
     demo, full, vision = results["demo"], results["full_size"], results["vision"]
     print(f"demo dataset: {sum(demo['sequences'].values())} sequences, {sum(demo['frames'].values())} frames "
-          f"in {demo['seconds']:.1f} s ({demo['frames_per_s']:.1f} frames/s) at scale {config.image_scale}")
+          f"in {demo['seconds']:.1f} s ({demo['frames_per_s']:.1f} frames/s) at scale {dataset.image_scale}")
     for split in demo["mb"]:
         print(f"  {split:<9} {demo['sequences'][split]:4d} sequences {demo['frames'][split]:5d} frames "
               f"{demo['mb'][split]:8.1f} MB")
@@ -109,6 +111,10 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"vision check on {vision['frames']} training frames: ridge ADE@5s {vision['ade_5s_states']:.3f} m "
           f"from states, {vision['ade_5s_with_images']:.3f} m with the thumbnail ({100 * vision['gain']:.1f} % lower)")
     return results
+
+
+def main(argv: list[str] | None = None) -> dict:
+    return run(parse_config(SynthBench, argv, "python -m bench.synth", __doc__))
 
 
 if __name__ == "__main__":

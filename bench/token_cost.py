@@ -17,13 +17,14 @@ what they cost once, in CPU time and bytes, is reported beside.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import statistics
 import tempfile
 from pathlib import Path
 
 from bench.preprocess import ENCODERS, realistic_shards
 from bench.timing import interleaved, one_core, paired_ratio
+from common.options import option, parse_config
 from features.encoder_names import TINY_CHECKPOINTS
 from features.store import token_groups
 from features.token_grid import DEFAULT_TOKEN_GRID, NO_TOKENS
@@ -31,6 +32,13 @@ from pipeline.preprocess import PreprocessConfig, preprocess
 
 TARGET = 0.95  # stage 1's frames/s with tokens over without
 GRIDS = (DEFAULT_TOKEN_GRID, NO_TOKENS)
+
+
+@dataclasses.dataclass
+class TokenCostBench:
+    records: int = option(48, "R: the short shard's records (the long one: 2R)")
+    distinct: int = option(6, "distinct synthetic frames the shards cycle through")
+    repeats: int = option(3, "interleaved rounds")
 
 
 def cache_bytes(cache: Path) -> int:
@@ -44,55 +52,52 @@ def token_bytes_per_frame(cache: Path) -> int:
     return sum(2 * len(group.attrs["camera"]) * group.attrs["dimension"] for group in groups)
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m bench.token_cost", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--records", type=int, default=48, help="R: the short shard's records (the long one: 2R)")
-    parser.add_argument("--distinct", type=int, default=6, help="distinct synthetic frames the shards cycle through")
-    parser.add_argument("--repeats", type=int, default=3, help="interleaved rounds")
-    args = parser.parse_args(argv)
-
+def run(config: TokenCostBench) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        lengths = {"short": args.records, "long": 2 * args.records}
+        lengths = {"short": config.records, "long": 2 * config.records}
         caches = {(grid, length): tmp / f"cache-{grid}-{length}" for grid in GRIDS for length in lengths}
         for length, records in lengths.items():
             (tmp / length).mkdir()
-            realistic_shards(tmp / length, records, args.distinct, shards=1)
+            realistic_shards(tmp / length, records, config.distinct, shards=1)
         configs = {(grid, length): PreprocessConfig(data=tmp / length, cache=cache, stages=("images",),
                                                     encoders=ENCODERS, **TINY_CHECKPOINTS, token_grid=grid,
                                                     workers=0, force=True)
                    for (grid, length), cache in caches.items()}
         with one_core():
-            seconds = interleaved({key: lambda config=config: preprocess(config, progress=False)
-                                   for key, config in configs.items()}, args.repeats)
+            seconds = interleaved({key: lambda stage1=stage1: preprocess(stage1, progress=False)
+                                   for key, stage1 in configs.items()}, config.repeats)
         written = {key: cache_bytes(cache) for key, cache in caches.items()}
         payload = token_bytes_per_frame(caches[DEFAULT_TOKEN_GRID, "long"])
 
     # CPU seconds of R more frames, per round
     marginal = {grid: [long - short for long, short in zip(seconds[grid, "long"], seconds[grid, "short"])]
                 for grid in GRIDS}
-    rates = {grid: args.records / statistics.median(values) for grid, values in marginal.items()}
+    rates = {grid: config.records / statistics.median(values) for grid, values in marginal.items()}
     ratio = paired_ratio(marginal[NO_TOKENS], marginal[DEFAULT_TOKEN_GRID])
     extra = {length: written[DEFAULT_TOKEN_GRID, length] - written[NO_TOKENS, length] for length in lengths}
-    per_frame = (extra["long"] - extra["short"]) / args.records
-    per_shard = extra["short"] - args.records * per_frame
+    per_frame = (extra["long"] - extra["short"]) / config.records
+    per_shard = extra["short"] - config.records * per_frame
     # CPU seconds the tokens cost once a run and shard (their groups, the blank panorama's tokens)
     once = statistics.median(
         (seconds[DEFAULT_TOKEN_GRID, "short"][k] - marginal[DEFAULT_TOKEN_GRID][k])
-        - (seconds[NO_TOKENS, "short"][k] - marginal[NO_TOKENS][k]) for k in range(args.repeats))
-    print(f"stage 1, encoders {', '.join(ENCODERS)} (tiny), one core, shards of {args.records} and "
-          f"{2 * args.records} full-size frames, {args.repeats} interleaved rounds")
+        - (seconds[NO_TOKENS, "short"][k] - marginal[NO_TOKENS][k]) for k in range(config.repeats))
+    print(f"stage 1, encoders {', '.join(ENCODERS)} (tiny), one core, shards of {config.records} and "
+          f"{2 * config.records} full-size frames, {config.repeats} interleaved rounds")
     for grid in GRIDS:
-        print(f"  --token-grid {grid:5} {rates[grid]:8.1f} frames/s  (CPU s of {args.records} more frames: "
+        print(f"  --token-grid {grid:5} {rates[grid]:8.1f} frames/s  (CPU s of {config.records} more frames: "
               + " ".join(f"{s:.2f}" for s in marginal[grid]) + ")")
     print(f"  with tokens / without: {ratio:.3f}x (target >= {TARGET}: near zero cost); once a shard: "
           f"{once:+.2f} CPU s")
     print(f"  the tokens add {per_frame:,.0f} B a frame (their values: {payload:,} B) and {per_shard:,.0f} B a shard")
-    return {"records": args.records, "repeats": args.repeats, "encoders": list(ENCODERS), "grid": DEFAULT_TOKEN_GRID,
-            "frames_per_s": {"tokens": rates[DEFAULT_TOKEN_GRID], "none": rates[NO_TOKENS]}, "ratio": ratio,
-            "extra_seconds_per_shard": once, "extra_bytes_per_frame": per_frame, "token_bytes_per_frame": payload,
-            "extra_bytes_per_shard": per_shard}
+    return {"records": config.records, "repeats": config.repeats, "encoders": list(ENCODERS),
+            "grid": DEFAULT_TOKEN_GRID, "frames_per_s": {"tokens": rates[DEFAULT_TOKEN_GRID], "none": rates[NO_TOKENS]},
+            "ratio": ratio, "extra_seconds_per_shard": once, "extra_bytes_per_frame": per_frame,
+            "token_bytes_per_frame": payload, "extra_bytes_per_shard": per_shard}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    return run(parse_config(TokenCostBench, argv, "python -m bench.token_cost", __doc__))
 
 
 if __name__ == "__main__":

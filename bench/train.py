@@ -20,7 +20,6 @@ times a CPU).
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import json
@@ -37,6 +36,7 @@ import torch
 
 from bench.timing import PEAK_RSS, interleaved, one_core, paired_ratio
 from common.device import default_device
+from common.options import option, parse_config
 from features.dataset import Batch, SplitData, holdout_split, load_split
 from features.kinematics import kinematics_table, write_kinematics
 from features.store import write_embeddings, write_tokens
@@ -55,6 +55,17 @@ SIMULATED_DIMS = {"vit": 768, "clip": 512, "dino": 768}
 WARMUP_STEPS = 30
 FRAMES_PER_SHARD = 10_000
 FRAMES_PER_SEQUENCE = 200  # 20 s at 10 Hz, as WOD-E2E's sequences
+
+
+@dataclasses.dataclass
+class TrainBench:
+    size: str = option("compact", "network size preset, as train's --size")
+    variant: str = option("mtrvp", "network variant, as train's --variant")
+    batch_size: int = option(64, "training batch")
+    steps: int = option(100, "training steps of each run")
+    repeats: int = option(5, "pairs of runs, loop and bare step; rounds of the grid against the embedding")
+    frames_in_memory: int = option(400_000, "frames of the simulated cache the memory part loads (0: no memory part)")
+    device: str = option(default_device(), "cpu, cuda or cuda:N")
 
 
 def write_simulated_cache(cache: Path, frames: int, dims: dict[str, int], seed: int = SEED,
@@ -203,40 +214,32 @@ def load_memory(frames: int) -> dict:
     return {**loaded, "import_rss": _run_json(IMPORT_ONLY)["peak_rss"]}
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--size", default="compact")
-    parser.add_argument("--variant", default="mtrvp")
-    parser.add_argument("--batch-size", type=int, default=64)
-    parser.add_argument("--steps", type=int, default=100)
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--frames-in-memory", type=int, default=400_000)
-    parser.add_argument("--device", default=default_device())
-    args = parser.parse_args(argv)
-
+def run(config: TrainBench) -> dict:
     with tempfile.TemporaryDirectory() as work:
         cache = Path(work) / "cache"
         write_simulated_cache(cache, THROUGHPUT_FRAMES, {"vit": SIMULATED_DIMS["vit"]},
                               grid=TokenGrid.parse(DEFAULT_TOKEN_GRID))
-        config = TrainConfig(cache=str(cache), out="", size=args.size, variant=args.variant,
-                             batch_size=args.batch_size, steps=args.steps, holdout=0.0,
-                             eval_every=args.steps, device=args.device)
+        train_config = TrainConfig(cache=str(cache), out="", size=config.size, variant=config.variant,
+                                   batch_size=config.batch_size, steps=config.steps, holdout=0.0,
+                                   eval_every=config.steps, device=config.device)
         # Warm up first (thread pools, allocator, kernel selection), outside both measurements.
-        bare_samples_per_second(dataclasses.replace(config, steps=WARMUP_STEPS))
+        bare_samples_per_second(dataclasses.replace(train_config, steps=WARMUP_STEPS))
         # Pairs, back to back: on a shared machine the load changes from one minute to the next, so
         # each ratio compares two runs that saw about the same load.
         loop, bare = [], []
-        for repeat in range(args.repeats):
-            bare.append(bare_samples_per_second(config))
-            loop.append(loop_samples_per_second(dataclasses.replace(config, out=str(Path(work) / f"run{repeat}"))))
-        tokens = image_tokens_cost(cache, config, args.repeats) if torch.device(args.device).type == "cpu" else None
+        for repeat in range(config.repeats):
+            bare.append(bare_samples_per_second(train_config))
+            out = str(Path(work) / f"run{repeat}")
+            loop.append(loop_samples_per_second(dataclasses.replace(train_config, out=out)))
+        tokens = (image_tokens_cost(cache, train_config, config.repeats) if torch.device(config.device).type == "cpu"
+                  else None)
     ratios = [a / b for a, b in zip(loop, bare)]
-    result = {"size": args.size, "variant": args.variant, "batch_size": args.batch_size,
-              "device": args.device, "threads": torch.get_num_threads(),
+    result = {"size": config.size, "variant": config.variant, "batch_size": config.batch_size,
+              "device": config.device, "threads": torch.get_num_threads(),
               "bare_samples_per_second": max(bare), "loop_samples_per_second": max(loop),
               "ratio": statistics.median(ratios), "ratio_of_best": max(loop) / max(bare)}
-    print(f"{args.size} {args.variant}, batch {args.batch_size}, {args.device}, {result['threads']} threads, "
-          f"{args.repeats} pairs of {args.steps} steps")
+    print(f"{config.size} {config.variant}, batch {config.batch_size}, {config.device}, {result['threads']} threads, "
+          f"{config.repeats} pairs of {config.steps} steps")
     print(f"{'':>28}{'best samples/s':>16}  every run")
     print(f"{'bare step, pre-built batch':>28}{max(bare):>16,.0f}  " + " ".join(f"{v:,.0f}" for v in bare))
     print(f"{'whole training loop':>28}{max(loop):>16,.0f}  " + " ".join(f"{v:,.0f}" for v in loop))
@@ -245,14 +248,14 @@ def main(argv: list[str] | None = None) -> dict:
     if tokens is not None:
         result["image_tokens"] = tokens
         rates = tokens["samples_per_second"]
-        print(f"training step, one pinned core, 1 thread, {args.repeats} interleaved rounds of {args.steps} steps:")
+        print(f"training step, one pinned core, 1 thread, {config.repeats} interleaved rounds of {config.steps} steps:")
         for kind, rate in rates.items():
             print(f"{f'--image-tokens {kind}':>28}{rate:>16,.0f}  CPU s: "
                   + " ".join(f"{v:.2f}" for v in tokens["cpu_seconds"][kind]))
         print(f"{'grid / embedding':>28}{tokens['ratio']:>16.3f}  median of the rounds' ratios "
               f"({tokens['grid']} tokens of {SIMULATED_DIMS['vit']}, resident)")
-    if args.frames_in_memory:
-        memory = load_memory(args.frames_in_memory)
+    if config.frames_in_memory:
+        memory = load_memory(config.frames_in_memory)
         result["memory"] = memory
         dims = "+".join(f"{name} {dim}" for name, dim in SIMULATED_DIMS.items())
         print(f"{'SplitData bytes':>28}{memory['nbytes'] / 2**30:>15.2f}G  {memory['frames']:,} frames, "
@@ -260,6 +263,10 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{'peak RSS while loading':>28}{memory['peak_rss'] / 2**30:>15.2f}G  "
               f"(of which {memory['import_rss'] / 2**30:.2f}G is importing torch, zarr, pyarrow)")
     return result
+
+
+def main(argv: list[str] | None = None) -> dict:
+    return run(parse_config(TrainBench, argv, "python -m bench.train", __doc__))
 
 
 if __name__ == "__main__":

@@ -20,15 +20,16 @@ on a held-out fifth of the training sequences.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
 import tempfile
+from pathlib import Path
 from typing import Iterable
 
 import numpy as np
 
+from common.options import option, parse_config
 from features.encoders import ThumbnailEncoder
 from features.panorama import front_panorama
 from wod_e2e.frames import Frame, parse_frame
@@ -124,6 +125,14 @@ GRIDS = ("3x1", "6x1", "3x2", "6x2", "12x2", "6x4", "12x4")  # camera-aligned, C
 PENALTIES = (1.0, 10.0, 100.0, 1e3, 1e4, 1e5)  # the image block's, chosen on a held-out fifth
 VIT_B_WIDTH = 768  # ViT-B/16@384's token width: what the cache stores per token for the real encoder
 FULL_DATASET_FRAMES = 726_000  # every frame of the release (../shared/WOD-E2E.md)
+
+
+@dataclasses.dataclass
+class VisionProbeBench:
+    data: Path = option(help="a (synthetic) WOD-E2E directory with training and val splits", positional=True)
+    grids: tuple[str, ...] = option(GRIDS, "token grids to compare, COLUMNSxROWS")
+    vit: str = option("tiny", "the ViT checkpoint (default: the demo's tiny random one)")
+    backbones: str | None = option(None, "where the tiny checkpoint is saved (default: a temporary dir)")
 
 
 @dataclasses.dataclass
@@ -228,20 +237,12 @@ def grid_probe(directory: str | os.PathLike, encoder, grids: tuple[str, ...] = G
             "features": results}
 
 
-def main(argv: list[str] | None = None) -> dict:
+def run(config: VisionProbeBench) -> dict:
     from features.encoders import load_encoder  # torch and transformers: only for this probe
 
-    parser = argparse.ArgumentParser(prog="python -m bench.vision_probe", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("data", help="a (synthetic) WOD-E2E directory with training and val splits")
-    parser.add_argument("--grids", nargs="+", default=list(GRIDS), help="token grids to compare, COLUMNSxROWS")
-    parser.add_argument("--vit", default="tiny", help="the ViT checkpoint (default: the demo's tiny random one)")
-    parser.add_argument("--backbones", default=None,
-                        help="where the tiny checkpoint is saved (default: a temporary dir)")
-    args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as scratch:
-        encoder = load_encoder("vit", args.vit, "cpu", args.backbones or scratch)
-        result = grid_probe(args.data, encoder, tuple(args.grids))
+        encoder = load_encoder("vit", config.vit, "cpu", config.backbones or scratch)
+        result = grid_probe(config.data, encoder, config.grids)
     print(f"states alone: ADE@5s {result['ade_5s_states']:.3f} m ({result['frames']} frames)")
     print(f"{'feature':<12}{'tokens':>7}{'KB/frame ViT-B':>16}{'GB 726k':>9}{'ADE@5s':>9}{'gain':>8}")
     for name, row in result["features"].items():
@@ -249,6 +250,10 @@ def main(argv: list[str] | None = None) -> dict:
               f"{row['ade_5s']:>9.3f}{100 * row['gain']:>7.1f}%")
     print(json.dumps(result))
     return result
+
+
+def main(argv: list[str] | None = None) -> dict:
+    return run(parse_config(VisionProbeBench, argv, "python -m bench.vision_probe", __doc__))
 
 
 if __name__ == "__main__":

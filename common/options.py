@@ -2,9 +2,10 @@
 
 Every command's options are the fields of its config dataclasses: a field declared with `option()`
 states its default, its help text and how it is given on the command line, and `add_options` builds
-the parser from the dataclass (for `cli.py` and the benchmarks alike). A field without a default is a
-required option. Types come from the annotations: `Path`, `str`, `int`, `float`, `bool` (a
-`--flag/--no-flag` pair), `X | None`, and `tuple[X, ...]` (given as `A B` or `A,B`).
+the parser from the dataclass (for `cli.py` and the benchmarks alike; `parse_config` is the whole
+command line of a module run as `python -m`). A field without a default is a required option. Types
+come from the annotations: `Path`, `str`, `int`, `float`, `bool` (a `--flag/--no-flag` pair),
+`X | None`, and `tuple[X, ...]` (given as `A B` or `A,B`).
 """
 
 from __future__ import annotations
@@ -63,6 +64,15 @@ def add_options(parser: argparse.ArgumentParser, cls) -> None:
 def config_from_args(cls, args: argparse.Namespace):
     """The config dataclass `cls` filled from parsed arguments."""
     return cls(**{field.name: getattr(args, field.name) for field in dataclasses.fields(cls)})
+
+
+def parse_config(cls, argv: list[str] | None, prog: str, description: str):
+    """The config dataclass `cls` from the command line `argv` (default: sys.argv[1:]) of a module run
+    as `python -m` (`prog`), whose `--help` prints `description` (its docstring) as it is written."""
+    parser = argparse.ArgumentParser(prog=prog, description=description,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_options(parser, cls)
+    return config_from_args(cls, parser.parse_args(argv))
 
 
 class _Items(argparse.Action):

@@ -8,7 +8,7 @@ from bench import gpu
 def test_the_gpu_check_runs_on_a_cpu_and_says_what_it_cannot_measure(synthetic_data, tmp_path, capsys):
     # --quick on the CPU: the same code as on a GPU, with tiny encoders and small frames, so that the
     # prepared check cannot rot before someone with a GPU runs it.
-    results = gpu.run(gpu.GpuConfig(quick=True, json=tmp_path / "gpu.json", device="cpu", workers=0,
+    results = gpu.run(gpu.GpuBench(quick=True, json=tmp_path / "gpu.json", device="cpu", workers=0,
                                     data=synthetic_data))
     printed = capsys.readouterr().out
     assert json.loads((tmp_path / "gpu.json").read_text())["stage1"]["runs"].keys() == results["stage1"]["runs"].keys()
