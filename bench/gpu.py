@@ -27,8 +27,6 @@ import json
 import os
 import platform
 import statistics
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -38,6 +36,7 @@ import numpy as np
 import torch
 
 from bench.preprocess import realistic_shards
+from bench.timing import in_child
 from bench.train import SIMULATED_DIMS, write_simulated_cache
 from common.device import autocast_dtype, default_device
 from common.options import option, parse_config
@@ -58,7 +57,6 @@ from wod_e2e.frames import parse_frame
 from wod_e2e.shards import find_shards
 from wod_e2e.tfrecord import read_records
 
-REPO = Path(__file__).resolve().parents[1]
 NO_CUDA = "no CUDA device"
 DEVICE_ENCODERS = ("vit", "clip", "dino")
 BUSY_SAMPLE_SECONDS = 0.1
@@ -219,26 +217,10 @@ def precision(checkpoints: dict[str, str], panoramas: np.ndarray, device: torch.
     return rows
 
 
-TRAIN_SCRIPT = """
-import json, sys
-from model.train import TrainConfig, train
-summary = train(TrainConfig(**json.loads(sys.argv[1])))
-if summary is not None:
-    print("SUMMARY " + json.dumps(summary))
-"""
-
-
-def _train_process(config: TrainConfig, work: Path) -> dict:
-    """The training summary of `torchrun --nproc_per_node=1`: DDP with one process."""
-    script = work / "train_script.py"
-    script.write_text(TRAIN_SCRIPT)
-    launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=1"]
-    result = subprocess.run([*launcher, str(script), json.dumps(dataclasses.asdict(config))], cwd=REPO,
-                            env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True)
-    if result.returncode:
-        raise RuntimeError(f"training under torchrun failed:\n{result.stderr[-3000:]}")
-    line = next(line for line in result.stdout.splitlines() if line.startswith("SUMMARY "))
-    return json.loads(line.removeprefix("SUMMARY "))
+def _train_process(config: TrainConfig) -> dict:
+    """The training summary of `torchrun --nproc_per_node=1`: DDP with one process (bench/child.py)."""
+    return in_child("train", json.dumps(dataclasses.asdict(config)),
+                    launcher=("-m", "torch.distributed.run", "--standalone", "--nproc_per_node=1"))
 
 
 def step_split(config: TrainConfig, device: torch.device, warmup: int, steps: int) -> dict[str, float]:
@@ -302,7 +284,7 @@ def training(work: Path, sizes: Sizes, device: torch.device) -> dict:
     config = TrainConfig(cache=str(cache), out="", batch_size=sizes.train_batch, steps=sizes.train_steps,
                          device=str(device), **sizes.network)
     one = train(dataclasses.replace(config, out=str(work / "run-one")))
-    ddp = _train_process(dataclasses.replace(config, out=str(work / "run-torchrun")), work)
+    ddp = _train_process(dataclasses.replace(config, out=str(work / "run-torchrun")))
     return {"size": sizes.network["size"], "batch_size": sizes.train_batch, "steps": sizes.train_steps,
             "backend": "nccl" if device.type == "cuda" else "gloo",
             "one_process": _training_figures(one), "torchrun_one_process": _training_figures(ddp),

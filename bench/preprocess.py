@@ -20,12 +20,10 @@ from __future__ import annotations
 import dataclasses
 import statistics
 import struct
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
-from bench.timing import PEAK_RSS, interleaved, one_core, paired_ratio
+from bench.timing import in_child, interleaved, one_core, paired_ratio
 from common.options import option, parse_config
 from features.encoder_names import TINY_CHECKPOINTS
 from features.manifest import entries
@@ -111,18 +109,11 @@ def _stage_rate(data: Path, cache: Path, **overrides) -> float:
     return last["rows"] / last["seconds"]
 
 
-# The child reports its own peak (bench/timing.py).
-_REPORT_PEAK = f"import sys, cli; code = cli.main(sys.argv[1:]); print({PEAK_RSS}); sys.exit(code)"
-
-
 def peak_rss_mb(data: Path, cache: Path, stages: str, encoders: str) -> float:
     """Peak resident memory of a preprocess run in a fresh process (everything in that process)."""
-    command = [sys.executable, "-c", _REPORT_PEAK, "preprocess", "--data", str(data), "--cache", str(cache),
-               "--stages", stages, "--encoders", encoders, "--workers", "0", "--force", "--quiet",
-               "--vit", "tiny", "--device", "cpu"]
-    output = subprocess.run(command, capture_output=True, text=True, check=True,
-                            cwd=Path(__file__).resolve().parents[1]).stdout
-    return int(output.strip().splitlines()[-1]) / 2**20
+    arguments = ("--data", str(data), "--cache", str(cache), "--stages", stages, "--encoders", encoders,
+                 "--workers", "0", "--force", "--vit", "tiny", "--device", "cpu")
+    return in_child("preprocess", *arguments)["peak_rss"] / 2**20
 
 
 def run(config: PreprocessBench) -> dict:

@@ -4,21 +4,24 @@ CPU time (user + sys) rather than wall time, and the claim the median of the rep
 ratios. Load that comes and goes then hits both sides of a pair alike, and a process waiting for the
 core costs no CPU time.
 
-A memory peak is measured in a fresh child process, which prints `PEAK_RSS`, its own.
+A memory peak is measured in a fresh process, which reports its own: `in_child` runs a job of
+bench/child.py (also under torchrun, for a DDP run).
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 from typing import Callable, Iterator
 
-# A Python expression: this process's peak resident bytes, its VmHWM. Not getrusage's ru_maxrss,
-# which a child keeps from its parent over exec: under `mtrvp bench`, whose process had grown to
-# 5 GB, a load that peaks at 3.1 GB reported 5.3.
-PEAK_RSS = "int([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1]) * 1024"
+REPO = Path(__file__).resolve().parents[1]
 
 
 def timed(run: Callable[[], object], repeats: int) -> list[float]:
@@ -63,3 +66,15 @@ def interleaved(cases: dict[str, Callable[[], object]], repeats: int) -> dict[st
 def paired_ratio(numerator: list[float], denominator: list[float]) -> float:
     """The median over the rounds of numerator / denominator."""
     return statistics.median(a / b for a, b in zip(numerator, denominator, strict=True))
+
+
+def in_child(job: str, *args: str, launcher: tuple[str, ...] = ()) -> dict:
+    """What `python -m bench.child JOB ARGS` reports (bench/child.py): its figures and `peak_rss`, the
+    fresh process's peak. `launcher`: the Python arguments of a program that runs it (torchrun's)."""
+    with tempfile.TemporaryDirectory() as scratch:
+        result = Path(scratch) / "result.json"
+        finished = subprocess.run([sys.executable, *launcher, "-m", "bench.child", job, str(result), *args], cwd=REPO,
+                                  env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True)
+        if finished.returncode:
+            raise RuntimeError(f"bench.child {job} failed:\n{finished.stderr[-3000:]}")
+        return json.loads(result.read_text())

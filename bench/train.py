@@ -22,10 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import statistics
-import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterator
@@ -34,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench.timing import PEAK_RSS, interleaved, one_core, paired_ratio
+from bench.timing import in_child, interleaved, one_core, paired_ratio
 from common.device import default_device
 from common.options import option, parse_config
 from features.dataset import Batch, SplitData, holdout_split, load_split
@@ -186,32 +183,14 @@ def image_tokens_cost(cache: Path, config: TrainConfig, repeats: int) -> dict:
             "cpu_seconds": seconds}
 
 
-# Each in a fresh process, which reports its own peak (bench/timing.py).
-IMPORT_ONLY = f"""
-import json
-import features.dataset
-print(json.dumps({{"peak_rss": {PEAK_RSS}}}))
-"""
-LOAD = f"""
-import json, sys
-from features.dataset import load_split
-data = load_split(sys.argv[1], "training", sys.argv[2].split(","))
-print(json.dumps({{"frames": len(data), "nbytes": data.nbytes(), "peak_rss": {PEAK_RSS}}}))
-"""
-
-
-def _run_json(code: str, *args: str) -> dict:
-    result = subprocess.run([sys.executable, "-c", code, *args], check=True, capture_output=True, text=True)
-    return json.loads(result.stdout)
-
-
 def load_memory(frames: int) -> dict:
     """Peak RSS of a process that loads a simulated cache of `frames` frames with three encoders,
-    beside the SplitData's own bytes and the peak of a process that only imports the modules."""
+    beside the SplitData's own bytes and the peak of a process that only imports the modules (each
+    in a fresh process: bench/child.py)."""
     with tempfile.TemporaryDirectory() as cache:
         write_simulated_cache(Path(cache), frames, SIMULATED_DIMS)
-        loaded = _run_json(LOAD, cache, ",".join(SIMULATED_DIMS))
-    return {**loaded, "import_rss": _run_json(IMPORT_ONLY)["peak_rss"]}
+        loaded = in_child("load", cache, ",".join(SIMULATED_DIMS))
+    return {**loaded, "import_rss": in_child("import")["peak_rss"]}
 
 
 def run(config: TrainBench) -> dict:
