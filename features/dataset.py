@@ -26,12 +26,14 @@ Also here: the holdout split by sequence (`holdout_split`), which decides the tr
 
 from __future__ import annotations
 
+import collections
+import concurrent.futures
 import dataclasses
 import logging
 import math
 import os
 import sys
-from typing import Sequence
+from typing import Iterable, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -42,13 +44,16 @@ import zarr
 from common.errors import BadInput, UsageError
 from features import manifest
 from features.kinematics import KINEMATICS_DIR, read_kinematics
-from features.store import encoder_metadata, read_blank_embedding, read_embeddings, token_groups
+from features.store import TokenFile, encoder_metadata, read_blank_embedding, read_embeddings, token_files, token_groups
 from wod_e2e.schema import FRAME_HZ, FUTURE_STEPS, PAST_COLUMNS, PAST_STEPS
 
 CHUNK_ROWS = 65536  # whole-split scans (statistics, finite checks) go this many rows at a time
 TOKEN_CHUNK_ROWS = 4096  # the same for image tokens, [T, C] each
 TOKEN_PLACEMENTS = ("auto", "device", "stream")
 RESIDENT_FRACTION = 0.5  # auto: tokens go to the device when they take at most this much of its free memory
+PREFETCH_BATCHES = 4  # batches whose streamed tokens are read ahead of the step that uses them
+READ_THREADS = 2  # threads reading them: a read waits on the disk more than on the CPU
+HISTORY = "history"  # `SplitData.read_streamed`'s key for the past frames' tokens
 DUPLICATE_FRAME = "duplicate frame"
 NON_FINITE = "non-finite value"
 
@@ -75,10 +80,27 @@ class Batch:
 
     def to(self, device: torch.device | str) -> Batch:
         def move(value: torch.Tensor | None) -> torch.Tensor | None:
-            return None if value is None else value.to(device, non_blocking=True)
+            return None if value is None else moved(value, device)
         return Batch(move(self.past), move(self.intent), move(self.future),
                      {name: move(e) for name, e in self.embeddings.items()},
                      {name: move(t) for name, t in self.tokens.items()}, move(self.history), move(self.history_present))
+
+
+def moved(tensor: torch.Tensor, device: torch.device | str) -> torch.Tensor:
+    """`tensor` on `device`. The copy overlaps the host's next work only towards a GPU from pinned
+    memory; any other copy (a GPU's result to the host above all) is complete when this returns,
+    so that it is never read before it has arrived."""
+    device = torch.device(device)
+    asynchronous = device.type == "cuda" and tensor.device.type == "cpu" and tensor.is_pinned()
+    return tensor.to(device, non_blocking=asynchronous)
+
+
+def _view_to(tensor: torch.Tensor, device: torch.device | str) -> torch.Tensor:
+    """`tensor` [N, ...] on `device`; a blank view (every row the same row, stride 0) stays a view
+    of its one row there instead of becoming N copies."""
+    if tensor.dim() and tensor.stride(0) == 0:
+        return tensor[0].to(device).expand_as(tensor)
+    return tensor.to(device)
 
 
 def _available_bytes(device: torch.device) -> int:
@@ -93,18 +115,19 @@ def _available_bytes(device: torch.device) -> int:
 @dataclasses.dataclass
 class ImageTokens:
     """One encoder's image tokens for a split's N frames, row i = frame i: `values` [N, T, C] float16
-    where they are held (on some device, or a blank expanded view), else read from the cache's
-    arrays per batch (`shard` and `local`: where frame i is)."""
+    where they are held (on some device, or a blank expanded view), else read from the cache per
+    batch: frame i is row `local[i]` of `sources[source[i]]`, one of the cache's shard files
+    (`features.store.TokenFile`, read directly) or, where its files cannot be read so, a Zarr array."""
 
     layout: dict  # the store's: grid, dimension, and per token camera, row, column
     blank: torch.Tensor  # [T, C] float16, an all-black panorama's
     values: torch.Tensor | None = None  # [N, T, C] float16, where resident
-    arrays: list[zarr.Array] = dataclasses.field(default_factory=list)  # each shard's [n, T, C]
-    shard: np.ndarray | None = None  # [N] int64 index into arrays
+    sources: list[TokenFile | zarr.Array] = dataclasses.field(default_factory=list)  # each [m, T, C]
+    source: np.ndarray | None = None  # [N] int64 index into sources
     local: np.ndarray | None = None  # [N] int64 row in it
 
     def __len__(self) -> int:
-        return len(self.values) if self.values is not None else len(self.shard)
+        return len(self.values) if self.values is not None else len(self.source)
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -119,18 +142,24 @@ class ImageTokens:
     def resident(self) -> bool:
         return self.values is not None
 
+    def read(self, rows: np.ndarray) -> np.ndarray:
+        """[B, T, C] float16 of the frames at `rows` [B] int64, read from the cache (not resident)."""
+        out = np.empty((len(rows), *self.blank.shape), dtype=np.float16)
+        sources = self.source[rows]
+        for source in np.unique(sources):
+            where = np.flatnonzero(sources == source)
+            local, inverse = np.unique(self.local[rows[where]], return_inverse=True)  # sorted reads
+            origin = self.sources[source]
+            values = (origin.read(local) if isinstance(origin, TokenFile)
+                      else origin.get_orthogonal_selection((local, slice(None), slice(None))))
+            out[where] = values[inverse]
+        return out
+
     def gather(self, index: torch.Tensor) -> torch.Tensor:
         """[B, T, C] float16 of the frames at `index` [B] int64, on the device of `index`."""
         if self.values is not None:
             return self.values.index_select(0, index.to(self.values.device)).to(index.device)
-        rows = index.cpu().numpy()
-        out = np.empty((len(rows), *self.blank.shape), dtype=np.float16)
-        shards = self.shard[rows]
-        for shard in np.unique(shards):
-            where = np.flatnonzero(shards == shard)
-            local, inverse = np.unique(self.local[rows[where]], return_inverse=True)  # sorted reads
-            out[where] = self.arrays[shard].get_orthogonal_selection((local, slice(None), slice(None)))[inverse]
-        return torch.from_numpy(out).to(index.device, non_blocking=True)
+        return moved(torch.from_numpy(self.read(index.cpu().numpy())), index.device)
 
     def to(self, device: torch.device | str, placement: str = "auto") -> ImageTokens:
         """Resident on `device` (placement "device", or "auto" where they take at most
@@ -139,7 +168,7 @@ class ImageTokens:
             raise UsageError(f"token placement must be one of {', '.join(TOKEN_PLACEMENTS)}, got {placement!r}")
         device = torch.device(device)
         if self.values is not None:
-            return dataclasses.replace(self, values=self.values.to(device), blank=self.blank.to(device))
+            return dataclasses.replace(self, values=_view_to(self.values, device), blank=self.blank.to(device))
         fits = self.nbytes <= RESIDENT_FRACTION * _available_bytes(device)
         if placement == "stream" or (placement == "auto" and not fits):
             return dataclasses.replace(self, blank=self.blank.to(device))
@@ -147,7 +176,7 @@ class ImageTokens:
         for start in range(0, len(self), TOKEN_CHUNK_ROWS):
             rows = torch.arange(start, min(start + TOKEN_CHUNK_ROWS, len(self)))
             values[start:start + len(rows)] = self.gather(rows).to(device)
-        return dataclasses.replace(self, values=values, blank=self.blank.to(device), arrays=[], shard=None,
+        return dataclasses.replace(self, values=values, blank=self.blank.to(device), sources=[], source=None,
                                    local=None)
 
     def blanked(self) -> ImageTokens:
@@ -158,7 +187,7 @@ class ImageTokens:
         """The tokens of the frames at `kept` [M] only."""
         if self.values is not None:
             return dataclasses.replace(self, values=self.values[torch.from_numpy(kept).to(self.values.device)])
-        return dataclasses.replace(self, shard=self.shard[kept], local=self.local[kept])
+        return dataclasses.replace(self, source=self.source[kept], local=self.local[kept])
 
 
 @dataclasses.dataclass
@@ -192,12 +221,16 @@ class SplitData:
     def __len__(self) -> int:
         return len(self.frame_names)
 
-    def batch(self, index: torch.Tensor, encoders: Sequence[str] | None = None,
-              tokens: Sequence[str] = (), history_encoder: str | None = None) -> Batch:
+    def batch(self, index: torch.Tensor, encoders: Sequence[str] | None = None, tokens: Sequence[str] = (),
+              history_encoder: str | None = None, read: dict[str, torch.Tensor] | None = None) -> Batch:
         """The frames at `index` [B] int64 (on the tensors' device), with the given embeddings (all
         without a list) and the given encoders' tokens; with `history_encoder`, that encoder's
-        images (its tokens where they are asked for, else its embeddings) of the past frames."""
+        images (its tokens where they are asked for, else its embeddings) of the past frames.
+        Tokens that are not resident come from `read` (`read_streamed` of these frames, done ahead
+        of time by a `BatchStream`), else they are read from the cache now."""
         names = self.embeddings if encoders is None else encoders
+        if read is None and self.streams(tokens, history_encoder):
+            read = self.read_streamed(index.cpu().numpy(), tokens, history_encoder)
         history = present = None
         if history_encoder is not None:
             if self.history is None:
@@ -205,13 +238,40 @@ class SplitData:
             rows = self.history.index_select(0, index)  # [B, H]
             present = rows >= 0
             safe = rows.clamp(min=0).flatten()  # a missing frame gathers row 0, which its mask hides
-            values = (self.tokens[history_encoder].gather(safe) if history_encoder in tokens
-                      else self.embeddings[history_encoder].index_select(0, safe))
+            if history_encoder not in tokens:
+                values = self.embeddings[history_encoder].index_select(0, safe)  # [B H, D]
+            elif self.tokens[history_encoder].resident:
+                values = self.tokens[history_encoder].gather(safe)  # [B H, T, C]
+            else:
+                values = moved(read[HISTORY], index.device)
             history = values.view(*rows.shape, *values.shape[1:])  # [B, H, D] or [B, H, T, C]
         return Batch(self.past.index_select(0, index), self.intent.index_select(0, index),
                      self.future.index_select(0, index),
                      {name: self.embeddings[name].index_select(0, index) for name in names},
-                     {name: self.tokens[name].gather(index) for name in tokens}, history, present)
+                     {name: self.tokens[name].gather(index) if self.tokens[name].resident
+                      else moved(read[name], index.device) for name in tokens}, history, present)
+
+    def streams(self, tokens: Sequence[str], history_encoder: str | None = None) -> bool:
+        """Whether a batch of these tokens (and past frames) reads from the cache."""
+        wanted = {*tokens, *((history_encoder,) if history_encoder in tokens else ())}
+        return any(not self.tokens[name].resident for name in wanted)
+
+    def read_streamed(self, rows: np.ndarray, tokens: Sequence[str], history_encoder: str | None = None,
+                      pin: bool = False, history: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+        """The tokens of the frames at `rows` [B] int64 that are read from the cache, as host tensors
+        (in pinned memory where `pin`, for an asynchronous copy to a GPU): encoder -> [B, T, C], and
+        HISTORY -> [B H, T, C], the past frames' of `history_encoder` (a missing one: row 0's), whose
+        rows come from `history`, a host copy of `self.history` [N, H] (taken here if not given)."""
+        def host(values: np.ndarray) -> torch.Tensor:
+            tensor = torch.from_numpy(values)
+            return tensor.pin_memory() if pin else tensor
+
+        read = {name: host(self.tokens[name].read(rows)) for name in tokens if not self.tokens[name].resident}
+        if history_encoder in tokens and not self.tokens[history_encoder].resident:
+            history = self.history.cpu().numpy() if history is None else history
+            past_rows = history[rows].clip(min=0).reshape(-1)  # [B H]
+            read[HISTORY] = host(self.tokens[history_encoder].read(past_rows))
+        return read
 
     def with_image_history(self, offsets: Sequence[float]) -> SplitData:
         """The same frames with `history` [N, H]: for each offset (seconds), the row of the frame of
@@ -250,7 +310,7 @@ class SplitData:
         tensors = {field.name: getattr(self, field.name).to(device) for field in dataclasses.fields(self)
                    if isinstance(getattr(self, field.name), torch.Tensor)}
         return dataclasses.replace(
-            self, **tensors, embeddings={k: v.to(device) for k, v in self.embeddings.items()},
+            self, **tensors, embeddings={k: _view_to(v, device) for k, v in self.embeddings.items()},
             blank_embeddings={k: v.to(device) for k, v in self.blank_embeddings.items()},
             tokens={k: v.to(device, token_placement) for k, v in self.tokens.items()})
 
@@ -263,6 +323,55 @@ class SplitData:
         strings = sum(map(sys.getsizeof, self.frame_names)) + self.frame_names.nbytes
         return (sum(storages.values()) + strings + self.scenario_cluster.nbytes
                 + self.rater_trajectories.nbytes + self.rater_scores.nbytes)
+
+
+class BatchStream:
+    """`SplitData.batch` of each index of `steps` (host int64 arrays, one a step), in order, on
+    `device`. The tokens read from the cache (not resident) are read PREFETCH_BATCHES steps ahead by
+    READ_THREADS threads, into pinned memory for a GPU, so that no step waits for the disk, and the
+    index goes to the device without a synchronisation. A context manager: leaving it stops the
+    reads still queued."""
+
+    def __init__(self, data: SplitData, steps: Iterable[np.ndarray], device: torch.device | str,
+                 encoders: Sequence[str] | None = None, tokens: Sequence[str] = (),
+                 history_encoder: str | None = None):
+        self.data, self.device = data, torch.device(device)
+        self.encoders, self.tokens, self.history_encoder = encoders, tuple(tokens), history_encoder
+        self.steps = iter(steps)
+        self.pin = self.device.type == "cuda"
+        streams = data.streams(self.tokens, history_encoder)
+        self.pool = concurrent.futures.ThreadPoolExecutor(READ_THREADS) if streams else None
+        self.history = data.history.cpu().numpy() if streams and data.history is not None else None
+        self.pending: collections.deque = collections.deque()
+        for _ in range(PREFETCH_BATCHES):
+            self._read_ahead()
+
+    def _read_ahead(self) -> None:
+        rows = next(self.steps, None)
+        if rows is not None:
+            read = None if self.pool is None else self.pool.submit(
+                self.data.read_streamed, rows, self.tokens, self.history_encoder, self.pin, self.history)
+            self.pending.append((rows, read))
+
+    def __iter__(self) -> BatchStream:
+        return self
+
+    def __next__(self) -> Batch:
+        if not self.pending:
+            raise StopIteration
+        rows, read = self.pending.popleft()
+        self._read_ahead()
+        index = torch.from_numpy(rows)
+        index = moved(index.pin_memory() if self.pin else index, self.device)
+        return self.data.batch(index, self.encoders, self.tokens, self.history_encoder,
+                               read=None if read is None else read.result())
+
+    def __enter__(self) -> BatchStream:
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(cancel_futures=True)
 
 
 def _fixed_lists(column: pa.ChunkedArray, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -380,12 +489,18 @@ def _image_tokens(cache, encoder: str, split: str, positions: np.ndarray) -> Ima
     """The tokens of the encoder's frames at `positions` [N] (rows of its shards' groups, concatenated
     in `read_embeddings` order), to be read from the cache."""
     groups = token_groups(cache, encoder, split)
-    arrays = [group["tokens"] for group in groups]
-    starts = np.cumsum([0] + [array.shape[0] for array in arrays])
-    shard = np.searchsorted(starts, positions, side="right") - 1
+    sources, starts = [], [0]  # each source's first row among the concatenated groups
+    for group in groups:
+        array = group["tokens"]
+        files = token_files(array)
+        for piece in files if files is not None else [array]:
+            sources.append(piece)
+            starts.append(starts[-1] + (piece.rows if isinstance(piece, TokenFile) else piece.shape[0]))
+    starts = np.asarray(starts)
+    source = np.searchsorted(starts, positions, side="right") - 1
     layout = {key: value for key, value in groups[0].attrs.items() if key != "rows"}
-    return ImageTokens(layout, torch.from_numpy(groups[0]["blank"][:]), arrays=arrays, shard=shard.astype(np.int64),
-                       local=(positions - starts[shard]).astype(np.int64))
+    return ImageTokens(layout, torch.from_numpy(groups[0]["blank"][:]), sources=sources,
+                       source=source.astype(np.int64), local=(positions - starts[source]).astype(np.int64))
 
 
 def history_steps(offset: float) -> int:

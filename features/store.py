@@ -17,18 +17,25 @@ group the same way, so a cache made before tokens existed gains them without rew
 Tokens are read a batch of frames at a time, for training sets too big for memory: `tokens` keeps
 each frame in its own chunk, gathered into shards (files) of ROWS_PER_CHUNK frames by Zarr's
 sharding codec, uncompressed, so that reading frame i reads its T x C x 2 bytes at a known offset.
+`token_files` finds those bytes in each shard file, once it has checked in the shard's own index
+(its crc32c included) that the chunks lie there in row order, uncompressed: gathering 64 random
+frames is then one read of each frame's bytes (about 1 ms), where Zarr's reader, which handles
+every chunk on its own, takes about 35 ms (`python -m bench.scale` measures both).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 
+import crc32c
 import numpy as np
 import zarr
+from zarr.codecs import BytesCodec, Crc32cCodec, ShardingCodec, ShardingCodecIndexLocation
 
 from common.atomic import commit, discard, naming, temporary_path
-from common.errors import UsageError
+from common.errors import BadInput, UsageError
 from features import manifest
 
 FEATURES_DIR = "features"
@@ -132,6 +139,71 @@ def token_groups(cache: str | os.PathLike, encoder: str, split: str) -> list[zar
         raise UsageError(f"{Path(cache) / FEATURES_DIR / encoder} mixes token grids ({len(layouts)}); rerun "
                          "preprocess with one --token-grid and --force")
     return tokens
+
+
+@dataclasses.dataclass(frozen=True)
+class TokenFile:
+    """One shard file of a tokens array, whose chunks (one frame each) lie uncompressed in row order
+    from `offset`: frame r's T x C float16 values are the `row_bytes` at offset + r * row_bytes."""
+
+    path: Path
+    offset: int
+    rows: int
+    row_shape: tuple[int, ...]  # (T, C)
+
+    @property
+    def row_bytes(self) -> int:
+        return int(np.prod(self.row_shape)) * np.dtype(EMBEDDING_DTYPE).itemsize
+
+    def read(self, rows: np.ndarray) -> np.ndarray:
+        """[B, T, C] float16 of the rows [B] (sorted reads are sequential): one open, a pread a row."""
+        out = np.empty((len(rows), *self.row_shape), dtype=EMBEDDING_DTYPE)
+        flat = out.reshape(len(rows), -1).view(np.uint8)
+        fd = os.open(self.path, os.O_RDONLY)
+        try:
+            for i, row in enumerate(rows.tolist()):
+                if not 0 <= row < self.rows or os.preadv(fd, [flat[i]], self.offset + row * self.row_bytes) != self.row_bytes:
+                    raise BadInput("bad tokens file", f"row {row} of {self.rows} cannot be read whole", file=str(self.path))
+        finally:
+            os.close(fd)
+        return out
+
+
+def token_files(tokens: zarr.Array) -> list[TokenFile] | None:
+    """A tokens array [n, T, C] as its shard files (rows ROWS_PER_CHUNK * k onwards in file k), or None
+    where they do not hold the chunks as `write_tokens` lays them out (uncompressed, contiguous, in
+    row order, checked against each shard's own index and its crc32c; a local store): then it is
+    read through Zarr."""
+    codecs = tokens.metadata.codecs
+    sharding = codecs[0] if len(codecs) == 1 and isinstance(codecs[0], ShardingCodec) else None
+    if (sharding is None or sharding.index_location != ShardingCodecIndexLocation.end
+            or [type(c) for c in sharding.codecs] != [BytesCodec]
+            or [type(c) for c in sharding.index_codecs] != [BytesCodec, Crc32cCodec]
+            or not isinstance(tokens.store, zarr.storage.LocalStore) or tokens.dtype != EMBEDDING_DTYPE
+            or tokens.chunks != (1, *tokens.shape[1:])):
+        return None
+    per_shard, row_shape = tokens.shards[0], tuple(tokens.shape[1:])
+    row_bytes = int(np.prod(row_shape)) * np.dtype(EMBEDDING_DTYPE).itemsize
+    index_bytes = per_shard * 16 + 4  # (offset, length) uint64 per chunk, then the index's crc32c
+    root = Path(tokens.store.root) / tokens.path
+    files = []
+    for first in range(0, tokens.shape[0], per_shard):
+        rows = min(per_shard, tokens.shape[0] - first)
+        path = root / tokens.metadata.chunk_key_encoding.encode_chunk_key((first // per_shard, 0, 0))
+        size = path.stat().st_size if path.is_file() else 0
+        if size < index_bytes:
+            return None
+        with open(path, "rb") as f:
+            f.seek(size - index_bytes)
+            raw = f.read(index_bytes)
+        if crc32c.crc32c(raw[:-4]) != int.from_bytes(raw[-4:], "little"):
+            return None
+        index = np.frombuffer(raw[:-4], dtype="<u8").reshape(per_shard, 2)[:rows]  # [rows, (offset, length)]
+        start = int(index[0, 0])
+        if not ((index[:, 1] == row_bytes).all() and (index[:, 0] == start + row_bytes * np.arange(rows)).all()):
+            return None
+        files.append(TokenFile(path, start, rows, row_shape))
+    return files
 
 
 def _layout_key(attributes) -> str:

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from common.errors import BadInput, UsageError
-from features.dataset import holdout_split, load_split
+from features import store
+from features.dataset import BatchStream, holdout_split, load_split
 from features.kinematics import kinematics_table, write_kinematics
 from features.store import write_embeddings
 from tests.support.toy_cache import toy_frame, write_toy_cache
@@ -73,6 +74,47 @@ def test_tokens_are_read_per_batch_or_held_on_the_device_alike(tmp_path, toy):
     np.testing.assert_array_equal(blank.numpy(), np.broadcast_to(with_tokens.blank_tokens["vit"], (5, 6, 4)))
     with pytest.raises(UsageError, match="no 'vit' image tokens for split 'training'.*preprocess"):
         load_split(toy.path, "training", ["vit"], tokens=["vit"])  # the module's toy cache has none
+
+
+def test_tokens_are_read_from_the_shard_files_as_zarr_reads_them(tmp_path, monkeypatch):
+    # Frames over two of Zarr's shard files (ROWS_PER_CHUNK lowered), the last one partial.
+    monkeypatch.setattr(store, "ROWS_PER_CHUNK", 8)
+    write_toy_cache(tmp_path, sequences=5, frames_per_sequence=7, encoders={"vit": 4}, token_grid="3x2", shards=2)
+    tokens = load_split(tmp_path, "training", ["vit"], tokens=["vit"]).tokens["vit"]
+    assert tokens.sources and all(isinstance(source, store.TokenFile) for source in tokens.sources)
+    assert sorted(source.rows for source in tokens.sources) == [1, 2, 8, 8, 8, 8]  # 18 and 17 frames a group
+    arrays = [group["tokens"] for group in store.token_groups(tmp_path, "vit", "training")]
+    by_zarr = np.concatenate([array[:] for array in arrays])  # the groups' rows in load_split's order
+    rows = np.array([34, 0, 9, 9, 17, 18, 26])
+    np.testing.assert_array_equal(tokens.read(rows), by_zarr[rows])
+    # A file whose index no longer says so (here: its crc32c) is read through Zarr instead.
+    first = tokens.sources[0].path
+    raw = bytearray(first.read_bytes())
+    raw[-1] ^= 0xFF
+    first.write_bytes(bytes(raw))
+    assert store.token_files(arrays[0]) is None
+
+
+def test_a_batch_stream_gives_the_batches_of_its_steps_with_the_tokens_read_ahead(tmp_path):
+    write_toy_cache(tmp_path, sequences=6, frames_per_sequence=5, encoders={"vit": 4}, token_grid="3x2")
+    data = load_split(tmp_path, "training", ["vit"], tokens=["vit"]).with_image_history([0.1])
+    steps = [np.array([3, 1, 4]), np.array([1, 5, 9]), np.array([2, 6, 5]), np.array([29, 0, 17])] * 2
+    with BatchStream(data, steps, "cpu", ["vit"], ["vit"], "vit") as stream:
+        streamed = list(stream)
+    assert len(streamed) == len(steps)
+    for rows, batch in zip(steps, streamed):
+        expected = data.batch(torch.from_numpy(rows), ["vit"], ["vit"], "vit")
+        for name in ("past", "intent", "future", "history", "history_present"):
+            torch.testing.assert_close(getattr(batch, name), getattr(expected, name), rtol=0, atol=0)
+        torch.testing.assert_close(batch.tokens["vit"], expected.tokens["vit"], rtol=0, atol=0)
+
+
+def test_blank_images_keep_one_row_wherever_the_split_is_moved(tmp_path):
+    write_toy_cache(tmp_path, sequences=6, frames_per_sequence=5, encoders={"vit": 4}, token_grid="3x2")
+    data = load_split(tmp_path, "training", ["vit"], tokens=["vit"]).with_blank_images()
+    moved = data.to("cpu", token_placement="device")  # blank first, then placed: nothing read, nothing copied
+    assert moved.embeddings["vit"].stride(0) == 0 and moved.tokens["vit"].values.stride(0) == 0
+    assert not moved.streams(["vit"])
 
 
 def test_blank_images_replace_every_embedding(toy):
