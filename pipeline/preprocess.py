@@ -213,6 +213,12 @@ class _ShardRun:
         """The encoders whose embeddings or tokens this shard writes."""
         return set(self.image_outputs) | set(self.token_outputs)
 
+    def release(self) -> None:
+        """Drop what the shard's outputs were made of (host and device), once they are committed."""
+        self.tables, self.names, self.thumbnails = [], [], []
+        self.skipped_kinematics, self.skipped_images = [], []
+        self.batches = None
+
     def add(self, result: ChunkResult) -> None:
         if result.kinematics is not None:
             self.tables.append(result.kinematics)
@@ -260,13 +266,17 @@ def _contiguous_runs(records: list[tuple[int, int, int]]) -> list[list[tuple[int
     return runs
 
 
-def _chunks(runs: list[_ShardRun], indexes: list[concurrent.futures.Future], config: PreprocessConfig,
+def _chunks(runs: list[_ShardRun], indexing: concurrent.futures.Executor, config: PreprocessConfig,
             thumbnail_grid: int | None, clusters: dict, bar: tqdm) -> Iterator[Chunk]:
     """Every shard's chunks, in order, as one stream; a shard without records gets one empty chunk,
-    so that it is committed in its turn like the others."""
+    so that it is committed in its turn like the others. The shards are indexed INDEXING_THREADS
+    ahead of the stream (each index is dropped once its chunks are made): never all of them."""
     skip = config.on_error == "skip"
-    for run, index in zip(runs, indexes):
-        records, run.index_errors = index.result()
+    ahead = collections.deque(indexing.submit(_index, run.shard.path) for run in runs[:INDEXING_THREADS])
+    for position, run in enumerate(runs):
+        records, run.index_errors = ahead.popleft().result()
+        if position + INDEXING_THREADS < len(runs):
+            ahead.append(indexing.submit(_index, runs[position + INDEXING_THREADS].shard.path))
         if run.index_errors and not skip:
             records = []  # the shard fails when committed, after the shards before it are
         run.records = len(records)
@@ -299,8 +309,7 @@ def _process_shards(plans: list[tuple[Shard, list[_Output]]], config: Preprocess
     frames = 0
     indexing = concurrent.futures.ThreadPoolExecutor(min(INDEXING_THREADS, len(runs)))
     try:
-        indexes = [indexing.submit(_index, run.shard.path) for run in runs]
-        stream = _chunks(runs, indexes, config, thumbnail.grid if thumbnail else None, clusters, bar)
+        stream = _chunks(runs, indexing, config, thumbnail.grid if thumbnail else None, clusters, bar)
         committed = time.perf_counter()
         for chunk, result in workers.map(stream, frames_in_flight=FRAMES_IN_FLIGHT_BATCHES * config.batch_size):
             run = by_path[chunk.path]
@@ -310,6 +319,7 @@ def _process_shards(plans: list[tuple[Shard, list[_Output]]], config: Preprocess
             if run.chunks_left == 0:
                 bar.set_postfix_str(run.shard.name)
                 _commit(run, config, encoders, blanks, tallies, seconds=time.perf_counter() - committed)
+                run.release()
                 frames += run.records
                 committed = time.perf_counter()
     finally:

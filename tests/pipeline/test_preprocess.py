@@ -1,3 +1,4 @@
+import gc
 import os
 import shutil
 import signal
@@ -5,6 +6,7 @@ import socket
 import subprocess
 import sys
 import time
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +17,7 @@ import torch
 from common.errors import BadInput, UsageError
 from features import manifest
 from features.encoder_names import ENCODERS, TINY_CHECKPOINTS
-from features.encoders import load_encoder
+from features.encoders import EncoderBatches, load_encoder
 from features.kinematics import KINEMATICS_DIR, KINEMATICS_SCHEMA, read_kinematics, table_path
 from features.panorama import front_panorama
 from features.store import TOKENS_GROUP, group_path, read_blank_embedding, read_embeddings, shard_groups
@@ -221,6 +223,43 @@ def _corrupt_record(path: Path, record: int) -> int:
     data[offset + 12 + length // 2] ^= 0xFF
     path.write_bytes(bytes(data))
     return offset
+
+
+def test_nothing_of_a_committed_shard_is_still_referenced(synthetic_data, tmp_path, monkeypatch):
+    # Every shard's results (kinematics tables, thumbnails, panoramas, the encoders' outputs) are
+    # watched by weak references; when a shard is committed, those of every shard before it must be gone.
+    watched: dict[str, list[weakref.ref]] = {}
+    add, finish, commit = preprocess_module._ShardRun.add, EncoderBatches.finish, preprocess_module._commit
+    committed, alive_at_commit = [], []
+
+    def watched_add(run, result):
+        objects = [result.kinematics, result.thumbnails, result.panoramas]
+        watched.setdefault(run.shard.name, []).extend(weakref.ref(o) for o in objects if o is not None)
+        add(run, result)
+
+    def watched_finish(batches):
+        embeddings, tokens = finish(batches)
+        for lists in (batches.embeddings, batches.tokens):  # the device tensors it gathered
+            for tensors in lists.values():
+                watched.setdefault(current[0], []).extend(weakref.ref(tensor) for tensor in tensors)
+        return embeddings, tokens
+
+    current = [None]
+
+    def watched_commit(run, *args, **kwargs):
+        gc.collect()
+        alive_at_commit.append(sum(ref() is not None for name in committed for ref in watched.get(name, [])))
+        current[0] = run.shard.name
+        commit(run, *args, **kwargs)
+        committed.append(run.shard.name)
+
+    monkeypatch.setattr(preprocess_module._ShardRun, "add", watched_add)
+    monkeypatch.setattr(EncoderBatches, "finish", watched_finish)
+    monkeypatch.setattr(preprocess_module, "_commit", watched_commit)
+    _run(synthetic_data, tmp_path / "cache", encoders=("thumbnail", "vit"), vit="tiny")
+    assert len(committed) == len(find_shards(synthetic_data)) >= 4
+    assert all(watched[name] for name in committed)  # there was something to watch in every shard
+    assert alive_at_commit == [0] * len(committed)
 
 
 def test_bad_record_stops_with_one_line_or_is_skipped_and_recorded(synthetic_data, tmp_path):
