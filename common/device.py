@@ -4,7 +4,8 @@ A device SPEC is the same for every rank of a node and is mapped to the rank's o
 (the rank's place is common/processes.py):
 
     cpu       every rank on the CPU
-    cuda      local rank r on GPU r
+    cuda      local rank r on GPU r; every rank on GPU 0 where each sees only one GPU (Slurm's
+              --gpus-per-task=1, a Kubernetes pod per rank: CUDA_VISIBLE_DEVICES names its own)
     cuda:N    local rank r on GPU N + r: a job that starts at GPU N (two 4-process jobs share an
               8-GPU node with --device cuda:0 and --device cuda:4)
     None      cuda when torch sees a GPU, else cpu
@@ -50,8 +51,8 @@ def rank_device(spec: str | None, place: Processes | None = None):
         return torch.device("cpu")
     if not torch.cuda.is_available():
         raise UsageError(f"device {spec!r} asked for, but torch sees no CUDA device here")
-    gpu = int(match[2] or 0) + place.local_rank
-    count = torch.cuda.device_count()
+    first, count = int(match[2] or 0), torch.cuda.device_count()
+    gpu = first if count == 1 else first + place.local_rank  # one visible GPU: this rank's own
     if gpu >= count:
         raise UsageError(f"device {spec!r} on local rank {place.local_rank} is GPU {gpu}, but this machine "
                          f"has {count} (GPUs 0-{count - 1})")

@@ -31,6 +31,17 @@ def test_cuda_maps_the_local_rank_to_its_gpu_and_makes_it_current(eight_gpus):
         rank_device("cuda:7", place)
 
 
+def test_a_rank_that_sees_one_gpu_uses_it(eight_gpus, monkeypatch):
+    # Slurm --gpus-per-task=1 or a pod per rank: every rank's CUDA_VISIBLE_DEVICES names one GPU.
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    for local_rank in range(4):
+        place = Processes(rank=local_rank, local_rank=local_rank, world_size=4, local_world_size=4, launched=True)
+        assert rank_device("cuda", place) == torch.device("cuda", 0)
+        assert rank_device("cuda:0", place) == torch.device("cuda", 0)
+    with pytest.raises(UsageError, match="'cuda:1' on local rank 1 is GPU 1, but this machine has 1"):
+        rank_device("cuda:1", Processes(rank=1, local_rank=1, world_size=2, local_world_size=2, launched=True))
+
+
 def test_cpu_and_bad_specs(monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     assert rank_device(None, processes(TORCHRUN)) == torch.device("cpu")
