@@ -90,6 +90,7 @@ RATER_SCORES = {"preferred": (6.0, 10.0, 2.0, 1.5), "alternative": (3.0, 9.0, 2.
 PREFERRED_SPEED = (0.9, 1.06)  # the preferred rater's cruise speed relative to the logged driver's
 PREFERRED_BRAKING = (0.8, 1.25)  # ... its planned braking deceleration relative to the driver's
 PREFERRED_LATERAL_M = 0.4  # ... and its offset from the route, up to this either way
+LENGTH_STREAM = 2  # the random stream a sequence's length is drawn from, apart from its world's
 SEQUENCES_PER_VEHICLE = 4  # consecutive sequences of a split are logged by one vehicle (one calibration)
 _STEPS_PER_STATE = round(1.0 / (schema.STATE_HZ * SIM_DT_S))
 _STEPS_PER_FRAME = round(1.0 / (schema.FRAME_HZ * SIM_DT_S))
@@ -105,11 +106,15 @@ class SynthConfig:
     training_sequences: int = option(900, "sequences in the training split")
     val_sequences: int = option(100, "sequences in the val split (one rated frame each)")
     test_sequences: int = option(24, "sequences in the test split (futures withheld)")
-    frames_per_sequence: int = option(3, "frames kept per sequence")
+    frames_per_sequence: int = option(3, "frames kept per sequence (its longest, with --length-spread)")
+    length_spread: int = option(0, "sequences keep from frames-per-sequence minus this many frames to "
+                                   "frames-per-sequence, as the release's clips differ in length")
     frame_stride: int = option(10, "frame indices kept: 0, stride, 2 * stride, ... (the real data has every index)")
     training_shards: int = option(4, "TFRecord shards of the training split")
     val_shards: int = option(2, "TFRecord shards of the val split")
     test_shards: int = option(2, "TFRecord shards of the test split")
+    unrated_val_sequences: int = option(0, "val sequences without a rated frame (the release has one)")
+    twice_rated_val_sequences: int = option(0, "val sequences with two rated frames (the release has one)")
     image_scale: float = option(0.25, "camera image size relative to the real one (1.0 = 972x1079 front cameras)")
     jpeg_quality: int = option(95, "JPEG quality of the camera images (1-100)")
     cameras: tuple[str, ...] = option(tuple(c.name for c in schema.CameraName),
@@ -123,6 +128,21 @@ class SynthConfig:
 
     def shards(self, split: str) -> int:
         return {"training": self.training_shards, "val": self.val_shards, "test": self.test_shards}[split]
+
+    def frames_of(self, split: str, index: int) -> int:
+        """How many frames sequence `index` of `split` keeps: frames_per_sequence, or with a length
+        spread a draw of its own (so that the other draws, and the default data, stay the same)."""
+        if not self.length_spread:
+            return self.frames_per_sequence
+        rng = np.random.default_rng([self.seed, schema.SPLITS.index(split), index, LENGTH_STREAM])
+        return self.frames_per_sequence - int(rng.integers(self.length_spread + 1))
+
+    def rated_frames_of(self, index: int) -> int:
+        """How many rated frames val sequence `index` has: none for the first unrated_val_sequences,
+        two for the next twice_rated_val_sequences, one for the rest."""
+        if index < self.unrated_val_sequences:
+            return 0
+        return 2 if index < self.unrated_val_sequences + self.twice_rated_val_sequences else 1
 
     @property
     def frames_span_s(self) -> float:
@@ -138,6 +158,13 @@ class SynthConfig:
         if self.frames_per_sequence < 1 or self.frame_stride < 1:
             raise UsageError(f"frames per sequence and frame stride must be >= 1, got "
                              f"{self.frames_per_sequence} and {self.frame_stride}")
+        if not 0 <= self.length_spread < self.frames_per_sequence:
+            raise UsageError(f"--length-spread must be in [0, frames per sequence), got {self.length_spread}")
+        if self.twice_rated_val_sequences and self.frames_per_sequence - self.length_spread < 2:
+            raise UsageError("a sequence rated twice needs at least two frames: raise --frames-per-sequence")
+        if min(self.unrated_val_sequences, self.twice_rated_val_sequences) < 0 or (
+                self.unrated_val_sequences + self.twice_rated_val_sequences > self.val_sequences):
+            raise UsageError("unrated and twice-rated val sequences must be >= 0 and at most --val-sequences together")
         if not 0.05 <= self.image_scale <= 1.0:
             raise UsageError(f"image scale must be in [0.05, 1], got {self.image_scale}")
         if not 1 <= self.jpeg_quality <= 100:
@@ -287,11 +314,13 @@ def synthesize_sequence(config: SynthConfig, split: str, index: int,
     track = drive(world, world.style, world.route, 0, len(world.clock))
     vehicle = resources.vehicle(split, index)
     lighting = render.random_lighting(rng)
-    frame_indices = config.frame_stride * np.arange(config.frames_per_sequence)
+    kept = config.frames_of(split, index)
+    frame_indices = config.frame_stride * np.arange(kept)
     steps = round(LEAD_IN_S / SIM_DT_S) + _STEPS_PER_FRAME * frame_indices
     renderer = render.Renderer(world, vehicle, lighting, track.xy[steps], rng, resources.noise_bank,
                                      config.jpeg_quality)
-    rated = config.frames_per_sequence // 2  # the one val frame with rater trajectories
+    # the val frames with rater trajectories: the middle one (and the one after it, or none)
+    rated = set(range(kept // 2, kept // 2 + config.rated_frames_of(index))) if split == "val" else set()
     frames = []
     for k, (frame_index, step) in enumerate(zip(frame_indices, steps)):
         future = None
@@ -300,7 +329,7 @@ def synthesize_sequence(config: SynthConfig, split: str, index: int,
             future[:, :2] = _to_ego(future_positions(track, step), track, step)
         raters, scores = [], []
         if split == "val":
-            raters, scores = _rater_trajectories(world, track, step, rng) if k == rated else _placeholders()
+            raters, scores = _rater_trajectories(world, track, step, rng) if k in rated else _placeholders()
         pose = (float(track.xy[step, 0]), float(track.xy[step, 1]), float(track.yaw[step]))
         images = renderer.encode(renderer.render(step, pose))
         frames.append(SynthFrame(frame_name(sequence_id, int(frame_index)), _intent(world, track, step),
@@ -333,7 +362,7 @@ def _sequence_records(config: SynthConfig, split: str, index: int) -> _SequenceR
     sequence = synthesize_sequence(config, split, index, _worker_resources)
     return _SequenceRecords(sequence.sequence_id, sequence.scenario, sequence.cluster,
                             [encode_record(frame.encode()) for frame in sequence.frames],
-                            config.frame_stride * (config.frames_per_sequence - 1))
+                            config.frame_stride * (len(sequence.frames) - 1))
 
 
 def _synthesized(config: SynthConfig, tasks: list[tuple[str, int]], workers: int) -> Iterator[_SequenceRecords]:
@@ -396,13 +425,14 @@ def generate(out_dir: str | os.PathLike, config: SynthConfig = SynthConfig(), pr
             if split == "test":
                 submission[sequence.sequence_id] = sequence.last_frame_index
             summary["scenarios"][sequence.scenario] = summary["scenarios"].get(sequence.scenario, 0) + 1
+            summary["frames"][split] = summary["frames"].get(split, 0) + len(sequence.records)
         for f in files.values():
             f.close()
         for split in schema.SPLITS:
             shards = config.shards(split)
             summary["sequences"][split] = config.sequences(split)
             summary["shards"][split] = shards
-            summary["frames"][split] = config.sequences(split) * config.frames_per_sequence
+            summary["frames"].setdefault(split, 0)
             summary["bytes"][split] = 0
             for shard in range(shards):
                 # Copies, not views of the mapped spool: the spool is the final file's temporary

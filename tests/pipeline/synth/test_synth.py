@@ -161,6 +161,30 @@ def test_val_has_one_rated_frame_per_sequence_and_placeholders_elsewhere(small):
         assert all(not raw.preference_trajectories for records in shards[split].values() for raw, _ in records)
 
 
+QUIRKS = dataclasses.replace(SMALL, training_sequences=2, test_sequences=3, val_sequences=5, length_spread=4,
+                             unrated_val_sequences=1, twice_rated_val_sequences=1, image_scale=0.05)
+
+
+def test_the_releases_quirks_a_sequence_without_a_rated_frame_one_with_two_and_clips_of_other_lengths(tmp_path):
+    summary = release.generate(tmp_path, QUIRKS, progress=False)
+    frames = {split: [parse_frame(payload) for shard in find_shards(tmp_path, (split,))
+                      for _, payload in read_records(shard.path)] for split in schema.SPLITS}
+    lengths = {split: {} for split in schema.SPLITS}
+    for split, parsed in frames.items():
+        for frame in parsed:
+            lengths[split][frame.sequence_id] = lengths[split].get(frame.sequence_id, 0) + 1
+        assert summary["frames"][split] == len(parsed)
+    every = [length for by_sequence in lengths.values() for length in by_sequence.values()]
+    assert min(every) >= QUIRKS.frames_per_sequence - QUIRKS.length_spread and len(set(every)) > 1
+    rated = {sequence: 0 for sequence in lengths["val"]}
+    for frame in frames["val"]:
+        rated[frame.sequence_id] += bool(len(frame.rater_scores))
+    assert sorted(rated.values()) == [0, 1, 1, 1, 2]
+    # the test split's listed frame is each sequence's last, whatever its length
+    listed = json.loads((tmp_path / schema.SUBMISSION_FRAMES_FILE).read_text())
+    assert listed == {sequence: QUIRKS.frame_stride * (length - 1) for sequence, length in lengths["test"].items()}
+
+
 RATED = dataclasses.replace(SMALL, seed=5, val_sequences=40, frames_per_sequence=1, image_scale=0.05)
 
 
