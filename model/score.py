@@ -39,6 +39,9 @@ EVALUATED_BLANK = "trained with images, evaluated blank"
 TRAINED_BLANK = "trained and evaluated blank"
 # What makes the figures differ from the leaderboard's: the terminal shows each as a WARNING line.
 WARNINGS = ("partial_coverage", "rfs_clusters_missing")
+# What the terminal and the report say in a line: a figure that cannot be had, or what the split's
+# rated frames are (the release has a val sequence without one and one with two).
+NOTES = ("ade_unavailable", "rfs_unavailable", "rated_frames_per_sequence")
 HEADLINE_KEYS = ("ade_3s_top1", "ade_5s_top1", "ade_5s_top5", "ade_5s_rater", "rfs", "trust_region_rate")
 
 
@@ -178,7 +181,7 @@ def _write_run_report(path: Path, config: ScoreConfig, run, run_dir: Path, resul
                      f"{result['seeds'][0]}'s.")
     if result["select"] != "argmax":
         notes.append(f"Top-1 is each frame's mode chosen by --select {result['select']}, not its most probable one.")
-    notes.extend(result[reason] for reason in ("rfs_unavailable", *WARNINGS) if reason in result)
+    notes.extend(result[reason] for reason in (*NOTES, *WARNINGS) if reason in result)
     sections = html.results_sections(rows)
     if "images_vs_blank" in result:
         sections.append(("Does the model use the cameras?", html.comparisons_table(
@@ -255,7 +258,7 @@ def headline(result: dict) -> str:
             unit = " m" if key.startswith("ade") else ""
             lines.append(f"images vs evaluated blank, {key}: {describe(Interval(**comparison['difference']), unit)}")
     lines.append("(in brackets: 95 % intervals, a bootstrap over sequences)")
-    for reason in ("ade_unavailable", "rfs_unavailable"):
+    for reason in NOTES:
         if reason in result:
             lines.append(f"note: {result[reason]}")
     for reason in WARNINGS:

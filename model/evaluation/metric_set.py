@@ -12,6 +12,8 @@ submission file), they are scored by this one function, so the numbers are compa
     rfs_all_modes                   probability-weighted over all modes, leaderboard-averaged
     rfs_by_cluster                  {cluster: {"rfs", "n", "low", "high"}} (top-1)
     rfs_clusters_missing            present when rated frames lack a scenario cluster: how many
+    sequences_by_rated_frames       {count: sequences}: how many sequences have 0, 1, 2 ... rated frames
+    rated_frames_per_sequence       present when some have other than one: what that does to RFS
     trust_region_rate               share of rated frames whose top-1 is inside a trust region
     by_intent                       {intent: {"n", ade keys}} against the log
     intervals                       {key: [low, high]}: the 95 % interval of each figure above
@@ -25,6 +27,7 @@ frames with its interval.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import os
 
@@ -202,6 +205,17 @@ def summarize(values: dict[str, np.ndarray], targets: ScoringTargets, bootstrap:
         result["rfs_by_cluster"] = {
             cluster: {"rfs": interval.value, "n": count, "low": interval.low, "high": interval.high}
             for cluster, (interval, count) in bootstrap.per_cluster(values["rfs"], targets.cluster).items()}
+        per_sequence = collections.Counter(collections.Counter(targets.sequence_id[rated]).values())
+        per_sequence[0] = len(set(targets.sequence_id)) - len(set(targets.sequence_id[rated]))
+        result["sequences_by_rated_frames"] = {str(count): per_sequence[count] for count in sorted(per_sequence)
+                                               if per_sequence[count]}
+        if set(result["sequences_by_rated_frames"]) != {"1"}:
+            # the release has such sequences: one without a rated frame, one with two (WOD-E2E.md)
+            result["rated_frames_per_sequence"] = (
+                f"{result['n_rated_frames']} rated frames in {len(set(targets.sequence_id))} sequences: "
+                + ", ".join(f"{n} with {count}" for count, n in result["sequences_by_rated_frames"].items())
+                + "; RFS averages rated frames (a sequence rated twice counts twice, one rated never only "
+                  "in ADE), and the bootstrap resamples sequences with all their frames")
         unclustered = int((rated & (targets.cluster == NO_CLUSTER)).sum())
         if unclustered:
             result["rfs_clusters_missing"] = (

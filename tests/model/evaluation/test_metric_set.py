@@ -54,6 +54,18 @@ def test_perfect_predictions_score_the_raters_and_zero_ade():
     assert result["by_intent"]["GO_STRAIGHT"]["n"] == 2 and result["by_intent"]["GO_LEFT"]["n"] == 1
 
 
+def test_a_sequence_rated_twice_or_never_is_counted_and_said():
+    rater = _straight(10.0)
+    frames = [_frame("a-1", 1, 10.0, rater, [rater], [9.0]), _frame("a-2", 1, 10.0, rater, [rater], [7.0]),
+              _frame("b-1", 1, 10.0, rater), _frame("c-1", 1, 10.0, rater, [rater], [8.0])]
+    result = metric_set(np.stack([rater] * 4)[:, None], np.ones((4, 1)), _targets(frames, {}))
+    assert result["sequences_by_rated_frames"] == {"0": 1, "1": 1, "2": 1}
+    assert result["n_rated_frames"] == 3 and result["rfs_frame_mean"] == pytest.approx(8.0)
+    assert "3 rated frames in 3 sequences: 1 with 0, 1 with 1, 1 with 2" in result["rated_frames_per_sequence"]
+    one_each = metric_set(np.stack([rater] * 2)[:, None], np.ones((2, 1)), _targets([frames[0], frames[3]], {}))
+    assert one_each["sequences_by_rated_frames"] == {"1": 2} and "rated_frames_per_sequence" not in one_each
+
+
 def test_ade_by_intent_averages_each_intents_own_frames():
     truth = _straight(8.0)
     straight, left, right = schema.Intent.GO_STRAIGHT, schema.Intent.GO_LEFT, schema.Intent.GO_RIGHT
