@@ -68,6 +68,18 @@ def write_entry(cache: str | os.PathLike, stage: str, input_path: Path, input_id
     return entry
 
 
+def output_key(cache: str | os.PathLike, stage: str, input_name: str, output: Path) -> str:
+    """What one output's content is known by, without reading it: its entry's input identity, config
+    hash, rows and skips; for an output the manifest does not know, its own size and mtime."""
+    entry = read_entry(cache, stage, input_name)
+    if entry is not None:
+        known = [entry["input"], entry["config_hash"], entry["rows"], len(entry["skipped"])]
+    else:
+        stat = (output / "zarr.json" if output.is_dir() else output).stat()
+        known = [input_name, stat.st_size, stat.st_mtime_ns]
+    return config_hash({"stage": stage, "known": known})
+
+
 def input_path(cache: str | os.PathLike, input_name: str) -> Path | None:
     """Where the shard an output came from was read, so that its frames can be read back."""
     for path in sorted((Path(cache) / MANIFEST_DIR).glob(f"*/{input_name}.json")):

@@ -42,11 +42,11 @@ from common.errors import BadInput, UsageError
 from common.options import option
 from common.processes import cores_per_rank, processes
 from common.progress import progress_bar
-from features import manifest
+from features import manifest, statistics
 from features.encoder_names import CHECKPOINT_SPEC, DEFAULT_CHECKPOINTS, ENCODERS, THUMBNAIL_GRID
 from features.kinematics import kinematics_table, table_path, write_kinematics
 from features.panorama import PANORAMA_SIZE
-from features.store import group_path, tokens_path, write_embeddings, write_tokens
+from features.store import EMBEDDING_DTYPE, group_path, tokens_path, write_embeddings, write_tokens
 from features.token_grid import DEFAULT_TOKEN_GRID, NO_TOKENS, TokenGrid
 from pipeline.decode import RECORDS_PER_CHUNK, Chunk, ChunkResult, WorkerPool, skip_entry
 from pipeline.lock import cache_lock
@@ -343,6 +343,7 @@ def _commit(run: _ShardRun, config: PreprocessConfig, encoders: dict, blanks: di
         write_kinematics(config.cache, shard.name, table)
         manifest.write_entry(config.cache, "kinematics", shard.path, run.identity, output.config, output.path,
                              table.num_rows, run.skipped_kinematics, seconds)
+        statistics.record(config.cache, "kinematics", shard.name, statistics.kinematics_sums(table))
         _count(tallies["kinematics"], table.num_rows, run.skipped_kinematics)
     embeddings, tokens = run.batches.finish() if run.batches is not None else ({}, {})  # waits for the device
     if IN_WORKERS in run.encoders_needed:
@@ -354,12 +355,16 @@ def _commit(run: _ShardRun, config: PreprocessConfig, encoders: dict, blanks: di
                          encoders[name].metadata | {"identity": encoders[name].identity})
         manifest.write_entry(config.cache, output.stage, shard.path, run.identity, output.config, output.path,
                              len(run.names), run.skipped_images, seconds)
+        stored = np.asarray(embeddings[name], dtype=EMBEDDING_DTYPE).reshape(len(run.names), -1)  # what the cache holds
+        statistics.record(config.cache, output.stage, shard.name, {"embeddings": statistics.Sums.of(stored)})
         _count(tallies[output.stage], len(run.names), run.skipped_images)
     for name, output in run.token_outputs.items():
         write_tokens(config.cache, name, shard.name, run.names, tokens[name], blanks[name][1],
                      output.config["layout"])
         manifest.write_entry(config.cache, output.stage, shard.path, run.identity, output.config, output.path,
                              len(run.names), run.skipped_images, seconds)
+        stored = np.asarray(tokens[name], dtype=EMBEDDING_DTYPE).reshape(len(run.names), -1)
+        statistics.record(config.cache, output.stage, shard.name, {"tokens": statistics.Sums.of(stored)})
         _count(tallies[output.stage], len(run.names), run.skipped_images)
 
 

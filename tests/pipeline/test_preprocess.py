@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from common.errors import BadInput, UsageError
-from features import manifest
+from features import manifest, outputs, statistics
 from features.encoder_names import ENCODERS, TINY_CHECKPOINTS
 from features.encoders import EncoderBatches, load_encoder
 from features.kinematics import KINEMATICS_DIR, KINEMATICS_SCHEMA, read_kinematics, table_path
@@ -125,6 +125,18 @@ def test_tokens_are_the_pooled_patch_tokens_with_their_cameras(synthetic_data, s
     patches = hidden.last_hidden_state[0, 1:].reshape(24, 24, -1).numpy()
     np.testing.assert_allclose(vit_encoder.encode_tokens(panoramas[:1], grid)[0, 0],
                                patches[:12, :4].mean(axis=(0, 1)), rtol=1e-4, atol=1e-5)
+
+
+def test_the_sums_preprocess_records_are_those_of_the_outputs_it_wrote(synthetic_cache):
+    stages = ["kinematics", *(f"{kind}/{encoder}" for kind in ("images", "tokens") for encoder in ENCODERS)]
+    for stage in stages:
+        for name in outputs.split_inputs(synthetic_cache, "val", stage):
+            recorded = statistics._recorded(synthetic_cache, stage, name)
+            assert recorded is not None, (stage, name)  # recorded at commit, not left for the first training
+            for field, sums in statistics._computed(synthetic_cache, stage, name).items():
+                assert recorded[field].count == sums.count
+                np.testing.assert_allclose(recorded[field].total, sums.total, rtol=1e-9, err_msg=f"{stage} {field}")
+                np.testing.assert_allclose(recorded[field].squares, sums.squares, rtol=1e-9)
 
 
 def test_a_cache_without_tokens_gains_them_alone(synthetic_data, tmp_path):
