@@ -50,7 +50,7 @@ from model.network.loss import winner_takes_all_loss
 from model.network.mtrvp import MTRVP
 from model.score import ScoreConfig, score
 from model.submission import SubmitConfig, read_submission, submit
-from model.train import TrainConfig, build_optimizer, compute_normalization, model_config, train
+from model.train import TrainConfig, build_optimizer, cache_normalization, model_config, train
 from pipeline.preprocess import PreprocessConfig, preprocess
 from pipeline.synth.release import SynthConfig, generate
 from wod_e2e.frames import parse_frame
@@ -230,7 +230,8 @@ def step_split(config: TrainConfig, device: torch.device, warmup: int, steps: in
     rows, _ = holdout_split(data, config.holdout, config.seed)
     rows = rows.to(device)
     torch.manual_seed(config.seed)
-    model = MTRVP(model_config(config, data), compute_normalization(data, rows)).to(device)
+    network = model_config(config, data)
+    model = MTRVP(network, cache_normalization(config.cache, config.split, network, data)).to(device)
     optimizer = build_optimizer(model, config)
     precision = autocast_dtype(device)
     scaler = torch.amp.GradScaler(device.type, enabled=precision == torch.float16)

@@ -40,7 +40,7 @@ from features.store import write_embeddings, write_tokens
 from features.token_grid import DEFAULT_TOKEN_GRID, TokenGrid
 from model.network.loss import winner_takes_all_loss
 from model.network.mtrvp import IMAGE_TOKENS, MTRVP
-from model.train import TrainConfig, build_optimizer, compute_normalization, model_config, train
+from model.train import TrainConfig, build_optimizer, cache_normalization, model_config, train
 from wod_e2e.frames import Frame
 from wod_e2e.schema import FUTURE_STEPS, PAST_STEPS, Intent
 
@@ -115,7 +115,8 @@ class Training:
         device = torch.device(config.device)
         data = data.to(device, config.token_placement)
         torch.manual_seed(config.seed)
-        model = MTRVP(model_config(config, data), compute_normalization(data, train_rows)).to(device)
+        network = model_config(config, data)
+        model = MTRVP(network, cache_normalization(config.cache, config.split, network, data)).to(device)
         return cls(config, data, train_rows[torch.randperm(len(train_rows))].to(device), model,
                    build_optimizer(model, config))
 

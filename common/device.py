@@ -10,6 +10,9 @@ A device SPEC is the same for every rank of a node and is mapped to the rank's o
               8-GPU node with --device cuda:0 and --device cuda:4)
     None      cuda when torch sees a GPU, else cpu
 
+Several runs of one command (`train --seeds`, the demo's runs) take one device each where a
+process launched alone may use several (`run_devices`).
+
 torch is imported inside the functions that need it: the kinematics stage never does.
 """
 
@@ -36,6 +39,18 @@ def check_device_spec(spec: str) -> re.Match:
     if match is None or (match[1] == "cpu" and match[2] is not None):
         raise UsageError(f"device {spec!r}: choose cpu, cuda or cuda:N")
     return match
+
+
+def run_devices(spec: str | None) -> list[str]:
+    """The devices that runs of one command may each take one of, for a device SPEC on a process
+    launched alone: every GPU for `cuda` (or no SPEC where there is one), else the one asked for."""
+    import torch
+
+    spec = spec or default_device()
+    match = check_device_spec(spec)
+    if match[1] == "cuda" and match[2] is None and torch.cuda.is_available():
+        return [f"cuda:{gpu}" for gpu in range(torch.cuda.device_count())]
+    return [spec]
 
 
 def rank_device(spec: str | None, place: Processes | None = None):

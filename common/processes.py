@@ -99,12 +99,33 @@ def rng_states(place: Processes) -> list[dict]:
     return states
 
 
-def restore_rng_state(states: list[dict], place: Processes, device) -> None:
+def rank_seed(seed: int, rank: int, step: int = 0) -> int:
+    """The seed of rank `rank`'s random stream (its dropout) from `step` on, a function of the run's
+    seed: each rank draws its own, and rank 0's at step 0 is the one a single process uses."""
+    import numpy as np
+
+    return int(np.random.SeedSequence((seed, rank) if step == 0 else (seed, rank, step)).generate_state(1)[0])
+
+
+def restore_rng_state(states: list[dict], place: Processes, device, new_seed: int) -> None:
     """Restore this rank's RNG states from every rank's (`rng_states`); its GPU's where it computes
-    on one."""
+    on one. Saved by another number of processes (a run resumed on other GPUs), rank 0 takes the
+    saved rank 0's and each other rank starts a stream of its own from `new_seed`: the run goes on
+    reproducibly, though not bit for bit as it would have on the old number."""
     import torch
 
+    if len(states) != place.world_size and place.rank > 0:
+        torch.manual_seed(new_seed)
+        return
     rng = states[place.rank]
     torch.set_rng_state(rng["cpu"])
     if "cuda" in rng and device.type == "cuda":
         torch.cuda.set_rng_state(rng["cuda"], device)
+
+
+def barrier(place: Processes) -> None:
+    """Wait for every rank of a torchrun job here (nothing alone)."""
+    if place.launched:
+        import torch.distributed as dist
+
+        dist.barrier()

@@ -86,3 +86,32 @@ def process_pool(workers: int, initializer: Callable | None = None,
         yield pool
     finally:
         pool.shutdown(cancel_futures=True)
+
+
+_claimed_device: str | None = None  # in a worker of `device_pool`: the device it holds
+
+
+def _claim(devices, initializer: Callable | None, initargs: tuple) -> None:
+    global _claimed_device
+    _claimed_device = devices.get()
+    if initializer is not None:
+        initializer(*initargs)
+
+
+def claimed_device() -> str:
+    """In a worker of `device_pool`, the device it holds."""
+    if _claimed_device is None:
+        raise RuntimeError("claimed_device() outside a device_pool worker")
+    return _claimed_device
+
+
+@contextlib.contextmanager
+def device_pool(devices: list[str], initializer: Callable | None = None,
+                initargs: tuple = ()) -> Iterator[concurrent.futures.ProcessPoolExecutor]:
+    """One spawned worker per device of `devices` (a device may be named more than once), each
+    holding its own for all the jobs it runs (`claimed_device`), then calling `initializer(*initargs)`."""
+    free = SPAWN.Queue()
+    for device in devices:
+        free.put(device)
+    with process_pool(len(devices), _claim, (free, initializer, initargs)) as pool:
+        yield pool

@@ -162,8 +162,10 @@ class TokenFile:
         fd = os.open(self.path, os.O_RDONLY)
         try:
             for i, row in enumerate(rows.tolist()):
-                if not 0 <= row < self.rows or os.preadv(fd, [flat[i]], self.offset + row * self.row_bytes) != self.row_bytes:
-                    raise BadInput("bad tokens file", f"row {row} of {self.rows} cannot be read whole", file=str(self.path))
+                read = os.preadv(fd, [flat[i]], self.offset + row * self.row_bytes) if 0 <= row < self.rows else 0
+                if read != self.row_bytes:
+                    raise BadInput("bad tokens file", f"row {row} of {self.rows} cannot be read whole",
+                                   file=str(self.path))
         finally:
             os.close(fd)
         return out

@@ -8,14 +8,15 @@ A checkpoint holds all that resuming needs (model, optimiser, loss scaler, step,
 every rank's RNG state) and all that prediction needs (model config, normalisation, encoder
 metadata), under the keys `checkpoint_state` writes. It is written atomically (`save_checkpoint`):
 a full or read-only disk leaves the previous one whole. `resume_from` restores a run from one, on the
-same options and data only (the data compared by `data_fingerprint`, so the cache and the run may
-have moved); `load_run` loads one for scoring and submission.
+same options and data only: the data is known by `data_fingerprint`, what the cache's manifest
+records of the outputs the run reads (features/outputs.py), so the cache and the run may have moved
+and nothing is read to tell. It may resume on another device or number of processes (module
+docstring of model/train.py says what that changes). `load_run` loads one for scoring and submission.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import io
 import json
 import os
@@ -26,8 +27,8 @@ import torch
 
 from common.atomic import atomic_file
 from common.errors import BadInput, UsageError
-from common.processes import Processes, restore_rng_state
-from features.dataset import CHUNK_ROWS, SplitData
+from common.processes import Processes, rank_seed, restore_rng_state
+from features import outputs
 from model.network.mtrvp import MTRVP, ModelConfig
 from model.network.normalization import Normalization
 from model.predict import TrainedRun
@@ -36,9 +37,10 @@ CHECKPOINTS_DIR = "checkpoints"
 SEED_DIR = "seed-{}"  # `train --seeds` writes one run per seed, RUN/seed-N/
 CHECKPOINT_NAMES = ("best", "last")
 # May change between a run and its resumption: the paths are where the cache and the run are now
-# (the data is compared by its fingerprint instead).
-RESUME_FREE_FIELDS = ("resume", "device", "compile", "cache", "out", "token_placement")
-DATA_FINGERPRINT = "data"  # the saved train config's key for `data_fingerprint`
+# (the data is compared by its fingerprint instead), and where and on how many processes it runs.
+RESUME_FREE_FIELDS = ("resume", "device", "compile", "cache", "out", "token_placement", "world_size")
+DATA_FINGERPRINT = "data_outputs"  # the saved train config's key for `data_fingerprint`
+OLD_DATA_FINGERPRINT = "data"  # that of runs which hashed the values of their frames
 
 
 def checkpoint_path(run_dir: str | os.PathLike, name: str) -> Path:
@@ -75,20 +77,13 @@ def save_checkpoint(checkpoint: dict, path: Path) -> None:
         tmp.write_bytes(buffer.getbuffer())
 
 
-def data_fingerprint(data: SplitData, encoders: tuple[str, ...], *parts: torch.Tensor) -> str:
-    """sha256 of what the run learns from and selects by: the names and the contents (past, intent,
-    future, embeddings) of the frames of each part (training rows, holdout rows), in order. Where
-    the cache lives or how its path was typed does not enter: a run resumes from anywhere, on the
-    same data only. With past frames, their rows (`SplitData.history`) of each part's frames too."""
-    digest = hashlib.sha256()
-    for rows in parts:
-        digest.update("\0".join(data.frame_names[rows.cpu().numpy()]).encode() + b"\1")
-        for chunk in rows.split(CHUNK_ROWS):
-            batch = data.batch(chunk.to(data.past.device), encoders)
-            history = () if data.history is None else (data.history[chunk.to(data.history.device)],)
-            for values in (batch.past, batch.intent, batch.future, *batch.embeddings.values(), *history):
-                digest.update(values.cpu().numpy().tobytes())
-    return digest.hexdigest()[:16]
+def data_fingerprint(cache: str | os.PathLike, split: str, network: ModelConfig) -> str:
+    """What the run learns from: the manifest's record of the outputs of `split` it reads (its
+    kinematics, its encoders' embeddings and tokens), by `features.outputs.fingerprint`. Where the
+    cache lives or how its path was typed does not enter; no value is read."""
+    stages = ["kinematics", *(f"images/{name}" for name in network.encoders),
+              *(f"tokens/{name}" for name in network.token_encoders)]
+    return outputs.fingerprint(cache, split, stages)
 
 
 def resume_from(path: Path, model: MTRVP, optimizer: torch.optim.Optimizer, scaler: torch.amp.GradScaler,
@@ -100,20 +95,30 @@ def resume_from(path: Path, model: MTRVP, optimizer: torch.optim.Optimizer, scal
     _check_resumable(checkpoint["train_config"], train_config, path)
     model.load_state_dict(checkpoint["model"])
     optimizer.load_state_dict(checkpoint["optimizer"])
-    scaler.load_state_dict(checkpoint.get("scaler", {}))
-    restore_rng_state(checkpoint["rng"], place, device)
-    return checkpoint["step"], checkpoint["best"]
+    # A scaler that was off (float32, bf16) saved nothing; one that is on now (fp16) starts afresh, and
+    # one that is off now has nothing to restore.
+    saved_scale = checkpoint.get("scaler") or {}
+    if saved_scale and scaler.is_enabled():
+        scaler.load_state_dict(saved_scale)
+    step = checkpoint["step"]
+    restore_rng_state(checkpoint["rng"], place, device, rank_seed(train_config["seed"], place.rank, step))
+    return step, checkpoint["best"]
+
 
 
 def _check_resumable(saved: dict, current: dict, path: Path) -> None:
     saved, current = json.loads(json.dumps(saved)), json.loads(json.dumps(current))  # a tuple saved is a list
+    if DATA_FINGERPRINT not in saved and OLD_DATA_FINGERPRINT in saved:
+        raise UsageError(f"{path} was written before runs knew their data by the cache's manifest, and cannot "
+                         "be resumed: train into a new --out (it still scores and submits)")
     if saved.get(DATA_FINGERPRINT) != current[DATA_FINGERPRINT]:
         raise UsageError(f"{path} was trained on other data than --cache {current['cache']} holds (training "
                          f"and holdout frames fingerprint {saved.get(DATA_FINGERPRINT)} -> "
                          f"{current[DATA_FINGERPRINT]}): resume with the cache it was trained on, or train "
                          "into a new --out")
     changed = [f"{key} {saved.get(key)!r} -> {current[key]!r}" for key in current
-               if key not in (*RESUME_FREE_FIELDS, DATA_FINGERPRINT) and saved.get(key) != current[key]]
+               if key not in (*RESUME_FREE_FIELDS, DATA_FINGERPRINT, OLD_DATA_FINGERPRINT)
+               and saved.get(key) != current[key]]
     if changed:
         raise UsageError(f"{path} was trained with other options ({'; '.join(changed)}): resume with "
                          "the original options, or train into a new --out")

@@ -32,7 +32,9 @@ import dataclasses
 import inspect
 import json
 import math
+import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -41,21 +43,22 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
 from common.atomic import atomic_file, naming, remove_stale, temporary_path, write_json
-from common.device import autocast_dtype, rank_device
+from common.device import autocast_dtype, rank_device, run_devices
 from common.errors import UsageError
 from common.options import option
-from common.processes import Processes, end_process_group, processes, rng_states, start_process_group
-from common.progress import progress_bar
-from features.dataset import (
-    CHUNK_ROWS,
-    TOKEN_CHUNK_ROWS,
-    TOKEN_PLACEMENTS,
-    ImageTokens,
-    SplitData,
-    history_steps,
-    holdout_split,
-    load_split,
+from common.processes import (
+    Processes,
+    barrier,
+    end_process_group,
+    processes,
+    rank_seed,
+    rng_states,
+    start_process_group,
 )
+from common.progress import progress_bar
+from common.workers import claimed_device, device_pool
+from features import statistics
+from features.dataset import TOKEN_PLACEMENTS, BatchStream, SplitData, history_steps, holdout_split, load_split
 from features.encoder_names import ENCODERS
 from model.checkpoint import (
     DATA_FINGERPRINT,
@@ -239,16 +242,12 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
     world_size = place.world_size
     if config.batch_size % world_size:
         raise UsageError(f"--batch-size {config.batch_size} must divide evenly across {world_size} processes")
-    if device.type == "cuda":
-        torch.backends.cuda.matmul.allow_tf32 = True
-        torch.backends.cudnn.allow_tf32 = True
-    data, train_rows, holdout_rows, normalization, network = _load_data(config, device)
+    data, train_rows, holdout_rows, normalization, network = _load_data(config, device, place)
     steps_per_epoch = len(train_rows) // config.batch_size  # whole batches only: every step alike
     total_steps = config.steps or (config.epochs or DEFAULT_EPOCHS) * steps_per_epoch
-    rank_batch = config.batch_size // world_size
 
     saved_config = {**dataclasses.asdict(config), "world_size": world_size,
-                    DATA_FINGERPRINT: data_fingerprint(data, network.encoders, train_rows, holdout_rows)}
+                    DATA_FINGERPRINT: data_fingerprint(config.cache, config.split, network)}
     precision = autocast_dtype(device)  # None: float32
     autocast = torch.autocast(device.type, dtype=precision, enabled=precision is not None)
     # fp16 (GPUs before compute capability 8.0) needs its loss scaled; bf16 and float32 do not.
@@ -267,67 +266,65 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
                             disable=not (place.master and show_progress), dynamic_ncols=True)
     # loss, regression, classification since the last log, and rank 0's say on evaluating now
     log_sums = torch.zeros(4, device=device)
-    logged_steps, epoch, order, postfix = 0, -1, None, {}
+    logged_steps, postfix = 0, {}
     train_seconds, evaluation_seconds, last_evaluation = 0.0, 0.0, 0.0
-    tick = time.perf_counter()
-    for step in range(start_step, total_steps):
-        if step // steps_per_epoch != epoch:
-            epoch = step // steps_per_epoch
-            order = _epoch_order(train_rows, config.seed, epoch)  # [N_train] rows
-        lr = learning_rate(step, total_steps, config)
-        for group in optimizer.param_groups:
-            group["lr"] = lr
+    # this rank's share of each step's batch, its streamed tokens read ahead (features/dataset.py)
+    shares = _rank_shares(train_rows, config.seed, steps_per_epoch, config.batch_size, place, start_step, total_steps)
+    with BatchStream(data, shares, device, network.encoders, network.token_encoders,
+                     network.history_encoder) as batches:
+        tick = time.perf_counter()
+        for step, batch in zip(range(start_step, total_steps), batches):
+            lr = learning_rate(step, total_steps, config)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            with autocast:
+                trajectories, logits = model(batch.past, batch.intent, batch.embeddings, batch.tokens, batch.history,
+                                             batch.history_present)  # float32 metres
+            loss, parts = winner_takes_all_loss(trajectories, logits, batch.future)
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            if config.grad_clip > 0:
+                scaler.unscale_(optimizer)
+                torch.nn.utils.clip_grad_norm_(raw_model.parameters(), config.grad_clip)
+            scaler.step(optimizer)
+            scaler.update()
+            log_sums[:3] += torch.stack([loss.detach(), parts["regression"], parts["classification"]])
+            logged_steps += 1
+            progress.update()
 
-        first = (step % steps_per_epoch) * config.batch_size + place.rank * rank_batch
-        batch = data.batch(order[first:first + rank_batch], network.encoders, network.token_encoders,
-                           network.history_encoder)  # this rank's share
-        with autocast:
-            trajectories, logits = model(batch.past, batch.intent, batch.embeddings, batch.tokens, batch.history,
-                                         batch.history_present)  # float32 metres
-        loss, parts = winner_takes_all_loss(trajectories, logits, batch.future)
-        optimizer.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
-        if config.grad_clip > 0:
-            scaler.unscale_(optimizer)
-            torch.nn.utils.clip_grad_norm_(raw_model.parameters(), config.grad_clip)
-        scaler.step(optimizer)
-        scaler.update()
-        log_sums[:3] += torch.stack([loss.detach(), parts["regression"], parts["classification"]])
-        logged_steps += 1
-        progress.update()
-
-        done = step + 1
-        evaluate_now = done == total_steps or (config.eval_every is not None and done % config.eval_every == 0)
-        if done % config.log_every == 0 or done == total_steps:
-            log_sums[3] = float(place.master and config.eval_every is None and evaluation_due(
-                time.perf_counter() - tick, last_evaluation, config.eval_budget))
-            means, budget_allows = _mean_losses(log_sums, logged_steps, place)
-            if not all(map(math.isfinite, means)):  # all-reduced: every rank stops here together
-                raise _diverged(f"the mean loss of steps {done - logged_steps + 1}-{done} (epoch "
-                                f"{done / steps_per_epoch:.2f}) is {means[0]}", outputs, progress)
-            evaluate_now = evaluate_now or budget_allows
-            if place.master:
-                outputs.log({"step": done, "epoch": done / steps_per_epoch, "lr": lr, "loss": means[0],
-                             "regression": means[1], "classification": means[2]})
-                postfix["loss"] = f"{means[0]:.3f}"
-                progress.set_postfix(postfix)
-            log_sums.zero_()
-            logged_steps = 0
-        if evaluate_now:
-            train_seconds += time.perf_counter() - tick
-            tick = time.perf_counter()
-            record, best = _evaluate_and_checkpoint(done, raw_model, optimizer, scaler, best, place, data,
-                                                    holdout_rows, outputs, saved_config, normalization, progress)
-            if BEST_METRIC in record:
-                postfix["ade5"] = f"{record[BEST_METRIC]:.2f}"
-                progress.set_postfix(postfix)
-            last_evaluation = time.perf_counter() - tick
-            evaluation_seconds += last_evaluation
-            tick = time.perf_counter()
+            done = step + 1
+            evaluate_now = done == total_steps or (config.eval_every is not None and done % config.eval_every == 0)
+            if done % config.log_every == 0 or done == total_steps:
+                log_sums[3] = float(place.master and config.eval_every is None and evaluation_due(
+                    time.perf_counter() - tick, last_evaluation, config.eval_budget))
+                means, budget_allows = _mean_losses(log_sums, logged_steps, place)
+                if not all(map(math.isfinite, means)):  # all-reduced: every rank stops here together
+                    raise _diverged(f"the mean loss of steps {done - logged_steps + 1}-{done} (epoch "
+                                    f"{done / steps_per_epoch:.2f}) is {means[0]}", outputs, progress)
+                evaluate_now = evaluate_now or budget_allows
+                if place.master:
+                    outputs.log({"step": done, "epoch": done / steps_per_epoch, "lr": lr, "loss": means[0],
+                                 "regression": means[1], "classification": means[2]})
+                    postfix["loss"] = f"{means[0]:.3f}"
+                    progress.set_postfix(postfix)
+                log_sums.zero_()
+                logged_steps = 0
+            if evaluate_now:
+                train_seconds += time.perf_counter() - tick
+                tick = time.perf_counter()
+                record, best = _evaluate_and_checkpoint(done, raw_model, optimizer, scaler, best, place, data,
+                                                        holdout_rows, outputs, saved_config, normalization, progress)
+                if BEST_METRIC in record:
+                    postfix["ade5"] = f"{record[BEST_METRIC]:.2f}"
+                    progress.set_postfix(postfix)
+                last_evaluation = time.perf_counter() - tick
+                evaluation_seconds += last_evaluation
+                tick = time.perf_counter()
     train_seconds += time.perf_counter() - tick
     progress.close()
     if outputs is not None:
         outputs.close()
+    barrier(place)  # rank 0's last checkpoint is written before any rank goes on (the next seed)
     end_process_group(owns_process_group)
     if not place.master:
         return None
@@ -341,19 +338,37 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
 
 
 def train_seeds(config: TrainConfig, progress: bool = True) -> list[dict | None]:
-    """`cli.py train`: the run, or with --seeds one run per seed in RUN/seed-N/, one after the other
-    (each under torchrun as a whole). --resume continues the seeds that have a checkpoint and starts
-    the others. Returns each run's `train` summary."""
+    """`cli.py train`: the run, or with --seeds one run per seed in RUN/seed-N/. --resume continues
+    the seeds that have a checkpoint and starts the others. Returns each run's `train` summary.
+
+    Under torchrun the command holds one process group for all its seeds, trained one after the
+    other by every rank together. Alone on a machine with several GPUs (`--device cuda` or none),
+    the seeds train at once, one a GPU: this model's step is too small for DDP to speed it up (a
+    batch in the thousands would be needed), while each GPU trains a run of its own at full speed."""
     config.validate()
     if not config.seeds:
         return [train(config, progress)]
-    summaries = []
+    runs = []
     for seed in config.seeds:
         out = Path(config.out) / SEED_DIR.format(seed)
         resume = config.resume and checkpoint_path(out, "last").is_file()
-        summaries.append(train(dataclasses.replace(config, seed=seed, seeds=(), out=str(out), resume=resume),
-                               progress))
+        runs.append(dataclasses.replace(config, seed=seed, seeds=(), out=str(out), resume=resume))
+    place = processes()
+    devices = [] if place.launched else run_devices(config.device)
+    if len(devices) > 1:
+        with device_pool(devices[:len(runs)]) as pool:
+            return list(pool.map(_train_on_claimed_device, runs))
+    device = rank_device(config.device, place)
+    started = start_process_group(place, device)
+    summaries = [train(run, progress) for run in runs]
+    end_process_group(started)
     return summaries
+
+
+def _train_on_claimed_device(config: TrainConfig) -> dict:
+    """One seed's run in a worker of `device_pool`, on the device that worker holds (no bar: the
+    runs of the other GPUs print at the same time)."""
+    return train(dataclasses.replace(config, device=claimed_device()), show_progress=False)
 
 
 def format_summary(summary: dict) -> str:
@@ -398,56 +413,53 @@ def _check_writable(run_dir: Path) -> None:
         raise OSError(error.errno, f"cannot write the run directory: {error.strerror.lower()}", str(folder)) from error
 
 
-def _load_data(config: TrainConfig, device: torch.device
+def _load_data(config: TrainConfig, device: torch.device, place: Processes
                ) -> tuple[SplitData, torch.Tensor, torch.Tensor, Normalization, ModelConfig]:
-    """The training split on `device`, its training and holdout rows, the normalisation of the
-    training rows and the network that fits the data's embeddings."""
+    """The training split on `device`, its training and holdout rows, the normalisation statistics of
+    the split and the network that fits the data's embeddings."""
     network = model_config(config)
     data = load_split(config.cache, config.split, network.encoders, network.token_encoders)
     train_rows, holdout_rows = holdout_split(data, config.holdout, config.seed)  # [N_train], [N_holdout]
     if len(train_rows) < config.batch_size:
         raise UsageError(f"--batch-size {config.batch_size} exceeds the {len(train_rows)} training frames")
-    data = data.to(device, config.token_placement).with_image_history(config.image_history)
-    if config.blank_images:  # after the move: a blank view stays one row on the device
+    if config.blank_images:  # before placing the tokens: a blank one is not read, and stays one row
         data = data.with_blank_images()
-    normalization = compute_normalization(data, train_rows)  # training part only
-    return data, train_rows.to(device), holdout_rows, normalization, model_config(config, data)
+    data = data.to(device, config.token_placement).with_image_history(config.image_history)
+    network = model_config(config, data)
+    if place.master:  # rank 0 records what the cache lacks of the split's sums, once, for every rank
+        normalization = cache_normalization(config.cache, config.split, network, data, config.blank_images)
+    barrier(place)
+    if not place.master:
+        normalization = cache_normalization(config.cache, config.split, network, data, config.blank_images)
+    return data, train_rows.to(device), holdout_rows, normalization, network
 
 
-def compute_normalization(data: SplitData, rows: torch.Tensor) -> Normalization:
-    """Statistics over the frames at `rows` [M] (the training part) only."""
-    past_mean, past_std = _mean_std(data.past, rows, len(PAST_COLUMNS))
-    future_mean, future_std = _mean_std(data.future, rows, FUTURE_STEPS * 2)
-    embedding_stats = {name: _mean_std(values, rows, values.shape[1])
-                       for name, values in data.embeddings.items()}
-    token_stats = {name: _mean_std(tokens, rows, tokens.blank.numel()) for name, tokens in data.tokens.items()}
+def cache_normalization(cache: str | os.PathLike, split: str, network: ModelConfig, data: SplitData,
+                        blank_images: bool = False) -> Normalization:
+    """The means and standard deviations the model normalises its inputs by: those of every frame of
+    `split`, from the sums the cache records (features/statistics.py), never from reading the values
+    at each start. With blank images, each encoder's input is its one blank row: centred on it."""
+    def moments(stage: str, field: str, shape: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, std = statistics.split_statistics(cache, split, stage)[field].moments(MIN_STD)
+        return torch.from_numpy(mean).view(shape), torch.from_numpy(std).view(shape)
+
+    def blank(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return values.float().cpu(), torch.ones(values.shape)
+
+    past_mean, past_std = moments("kinematics", "past", (len(PAST_COLUMNS),))
+    future_mean, future_std = moments("kinematics", "future", (FUTURE_STEPS, 2))
+    embeddings = {name: blank(data.blank_embeddings[name]) if blank_images else
+                  moments(f"images/{name}", "embeddings", (network.embedding_dims[name],))
+                  for name in network.encoders}
+    tokens = {name: blank(data.tokens[name].blank) if blank_images else
+              moments(f"tokens/{name}", "tokens", tuple(data.tokens[name].blank.shape))
+              for name in network.token_encoders}
     return Normalization(
-        past_mean=past_mean, past_std=past_std,
-        future_mean=future_mean.reshape(FUTURE_STEPS, 2), future_std=future_std.reshape(FUTURE_STEPS, 2),
-        embedding_mean={name: stats[0] for name, stats in embedding_stats.items()},
-        embedding_std={name: stats[1] for name, stats in embedding_stats.items()},
-        token_mean={name: stats[0].view(data.tokens[name].blank.shape) for name, stats in token_stats.items()},
-        token_std={name: stats[1].view(data.tokens[name].blank.shape) for name, stats in token_stats.items()})
-
-
-def _mean_std(values: torch.Tensor | ImageTokens, rows: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """CPU float32 (mean [width], std [width]) over values[rows] [M, ...] seen as [-1, width],
-    gathered and summed in float64 a chunk at a time where `values` lives, so that a float16
-    [N, D] (or an expanded blank view of one, or tokens read from the cache) is never copied whole."""
-    tokens = isinstance(values, ImageTokens)
-    device = values.blank.device if tokens else values.device
-    total = torch.zeros(width, dtype=torch.float64, device=device)
-    squares = torch.zeros_like(total)
-    count = 0
-    for chunk_rows in rows.to(device).split(TOKEN_CHUNK_ROWS if tokens else CHUNK_ROWS):
-        chunk = (values.gather(chunk_rows) if tokens else values[chunk_rows]).double().reshape(-1, width)
-        total += chunk.sum(0)
-        squares += (chunk * chunk).sum(0)
-        count += len(chunk)
-    mean = total / count
-    std = (squares / count - mean * mean).clamp(min=0).sqrt()
-    std = torch.where(std < MIN_STD, torch.ones_like(std), std)
-    return mean.float().cpu(), std.float().cpu()
+        past_mean=past_mean, past_std=past_std, future_mean=future_mean, future_std=future_std,
+        embedding_mean={name: stats[0] for name, stats in embeddings.items()},
+        embedding_std={name: stats[1] for name, stats in embeddings.items()},
+        token_mean={name: stats[0] for name, stats in tokens.items()},
+        token_std={name: stats[1] for name, stats in tokens.items()})
 
 
 def _model_and_optimizer(config: TrainConfig, network: ModelConfig, normalization: Normalization,
@@ -463,7 +475,7 @@ def _model_and_optimizer(config: TrainConfig, network: ModelConfig, normalizatio
         return model, optimizer, *resume_from(checkpoint_path(config.out, "last"), model, optimizer, scaler,
                                               saved_config, place, device)
     # rank 0's stream is the one a single process uses
-    torch.manual_seed(int(np.random.SeedSequence((config.seed, place.rank)).generate_state(1)[0]))
+    torch.manual_seed(rank_seed(config.seed, place.rank))
     return model, optimizer, 0, {}
 
 
@@ -546,11 +558,17 @@ def _logged_step(line: str) -> float:
         return math.inf
 
 
-def _epoch_order(train_rows: torch.Tensor, seed: int, epoch: int) -> torch.Tensor:
-    """[N_train] the training rows in the order of `epoch`: a permutation that is a function of
-    (seed, epoch), so every rank and every resumption computes it alike."""
-    permutation = np.random.default_rng((seed, epoch)).permutation(len(train_rows))
-    return train_rows[torch.from_numpy(permutation).to(train_rows.device)]
+def _rank_shares(train_rows: torch.Tensor, seed: int, steps_per_epoch: int, batch_size: int, place: Processes,
+                 start_step: int, total_steps: int) -> Iterator[np.ndarray]:
+    """This rank's rows of each step from `start_step` on, on the host: the step's slice of its
+    epoch's permutation of the training rows, a function of (seed, epoch) so that every rank and
+    every resumption computes it alike, and the rank's share of that slice."""
+    rows, share = train_rows.cpu().numpy(), batch_size // place.world_size
+    for epoch in range(start_step // steps_per_epoch, math.ceil(total_steps / steps_per_epoch)):
+        order = rows[np.random.default_rng((seed, epoch)).permutation(len(rows))]  # [N_train]
+        for step in range(max(start_step, epoch * steps_per_epoch), min(total_steps, (epoch + 1) * steps_per_epoch)):
+            first = (step % steps_per_epoch) * batch_size + place.rank * share
+            yield order[first:first + share]
 
 
 def evaluation_due(seconds_since: float, last_cost: float, budget: float) -> bool:

@@ -17,6 +17,7 @@ from torch.optim.optimizer import register_optimizer_step_pre_hook
 import model.train as training
 from bench.train import one_thread
 from common.errors import UsageError
+from features import statistics
 from features.dataset import holdout_split, load_split
 from model.checkpoint import checkpoint_path, load_run
 from model.evaluation.baselines import BASELINES
@@ -26,7 +27,7 @@ from model.network.normalization import Normalization
 from model.train import (
     MIN_STD,
     TrainConfig,
-    compute_normalization,
+    cache_normalization,
     evaluation_due,
     learning_rate,
     model_config,
@@ -273,25 +274,26 @@ def _assert_same_training(single: Path, ddp: Path, cache: Path) -> None:
             assert a[key] == pytest.approx(b[key], rel=1e-3, abs=1e-5), key
 
 
-def test_normalization_uses_only_the_training_rows(cache):
+def test_normalization_is_the_splits_as_the_cache_records_it_never_another_splits(cache, tmp_path, monkeypatch):
     data = load_split(cache, "training", ["vit"])
-    train, holdout = holdout_split(data, 0.3, seed=0)
-    stats = compute_normalization(data, train)
-    past = data.past[train].reshape(-1, 6).double()
+    network = model_config(config(cache, tmp_path / "run"), data)
+    stats = cache_normalization(cache, "training", network, data)
+    past = data.past.reshape(-1, 6).double()  # every frame of the split, holdout included
     torch.testing.assert_close(stats.past_mean, past.mean(0).float())
     std = past.std(0, unbiased=False)
     torch.testing.assert_close(stats.past_std, torch.where(std < MIN_STD, 1.0, std).float())
     assert stats.past_std[1] == 1.0  # y is always 0 in the toy past: constant, so not scaled
-    torch.testing.assert_close(stats.future_mean, data.future[train].double().mean(0).float())
-    vit = data.embeddings["vit"][train].double()
+    torch.testing.assert_close(stats.future_mean, data.future.double().mean(0).float())
+    vit = data.embeddings["vit"].double()
     torch.testing.assert_close(stats.embedding_mean["vit"], vit.mean(0).float())
-    torch.testing.assert_close(stats.embedding_std["vit"], vit.std(0, unbiased=False).float())
-
-    data.past[holdout] += 1000.0  # the holdout must not move the statistics
-    data.embeddings["vit"][holdout] = 100.0
-    again = compute_normalization(data, train)
+    torch.testing.assert_close(stats.embedding_std["vit"], vit.std(0, unbiased=False).float(), rtol=1e-4, atol=1e-6)
+    # Recorded once: a second start reads no value, and the val split's frames never enter.
+    monkeypatch.setattr(statistics, "_computed", lambda *args: pytest.fail("the values were read again"))
+    again = cache_normalization(cache, "training", network, data)
     torch.testing.assert_close(again.past_mean, stats.past_mean, rtol=0, atol=0)
-    torch.testing.assert_close(again.embedding_std["vit"], stats.embedding_std["vit"], rtol=0, atol=0)
+    blank = cache_normalization(cache, "training", network, data.with_blank_images(), blank_images=True)
+    torch.testing.assert_close(blank.embedding_mean["vit"], data.blank_embeddings["vit"].float())
+    assert (blank.embedding_std["vit"] == 1).all()
 
 
 class RecordingWriter:
