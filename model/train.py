@@ -426,11 +426,11 @@ def _load_data(config: TrainConfig, device: torch.device, place: Processes
         data = data.with_blank_images()
     data = data.to(device, config.token_placement).with_image_history(config.image_history)
     network = model_config(config, data)
-    if place.master:  # rank 0 records what the cache lacks of the split's sums, once, for every rank
-        normalization = cache_normalization(config.cache, config.split, network, data, config.blank_images)
-    barrier(place)
     if not place.master:
-        normalization = cache_normalization(config.cache, config.split, network, data, config.blank_images)
+        barrier(place)  # rank 0 records what the cache lacks of the split's sums first, once for every rank
+    normalization = cache_normalization(config.cache, config.split, network, data, config.blank_images)
+    if place.master:
+        barrier(place)
     return data, train_rows.to(device), holdout_rows, normalization, network
 
 

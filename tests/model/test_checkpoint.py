@@ -10,11 +10,13 @@ from pathlib import Path
 
 import pytest
 import torch
+import zarr
 
 from bench.train import one_thread
 from common.errors import UsageError
-from features.dataset import holdout_split, load_split
+from features import outputs
 from model.checkpoint import checkpoint_path, data_fingerprint
+from model.network.mtrvp import ModelConfig
 from model.train import TrainConfig, train
 from tests.support.training import REPO, SUBPROCESS_ENV, config, metrics, toy_training_cache
 
@@ -29,16 +31,18 @@ def run_python(code: str, *args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=300)
 
 
-def test_the_data_fingerprint_is_the_frames_not_where_the_cache_is(cache, tmp_path):
-    data = load_split(cache, "training", ("vit",))
-    train_rows, holdout_rows = holdout_split(data, 0.25, seed=3)
-    fingerprint = data_fingerprint(data, ("vit",), train_rows, holdout_rows)
-    moved = load_split(shutil.copytree(cache, tmp_path / "elsewhere"), "training", ("vit",))
-    assert data_fingerprint(moved, ("vit",), train_rows, holdout_rows) == fingerprint
-    other_split = holdout_split(data, 0.25, seed=4)
-    assert data_fingerprint(data, ("vit",), *other_split) != fingerprint
-    data.embeddings["vit"][train_rows[0]] += 1.0
-    assert data_fingerprint(data, ("vit",), train_rows, holdout_rows) != fingerprint
+def test_the_data_fingerprint_is_what_the_cache_records_of_its_outputs_not_where_it_is(tmp_path):
+    cache = toy_training_cache(tmp_path / "toy")
+    network = ModelConfig(image_encoder="vit")
+    fingerprint = data_fingerprint(cache, "training", network)
+    moved = shutil.copytree(cache, tmp_path / "elsewhere")  # copied with their times, as `cp -a` does
+    assert data_fingerprint(moved, "training", network) == fingerprint
+    name = outputs.split_inputs(moved, "training", "images/vit")[0]
+    group = zarr.open_group(outputs.output_path(moved, "images/vit", name), mode="r+")
+    group.attrs["identity"] = "another-vit"  # another version of one shard's embeddings
+    assert data_fingerprint(moved, "training", network) != fingerprint
+    assert data_fingerprint(cache, "training", dataclasses.replace(network, image_tokens="grid",
+                                                                   token_layouts={"vit": {}})) != fingerprint
 
 
 def test_an_existing_run_needs_resume_and_the_same_options(cache, tmp_path):

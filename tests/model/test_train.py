@@ -348,19 +348,19 @@ def test_the_best_checkpoint_has_the_lowest_holdout_ade_of_all_evaluations(cache
     assert ade == pytest.approx(min(ades), rel=1e-5)
 
 
-def test_normalisation_statistics_come_from_the_training_part_only(cache, epochs_run):
+def test_a_runs_normalisation_is_its_splits_every_frame_as_the_cache_records_it(cache, epochs_run):
     out, _, _ = epochs_run
     saved = torch.load(checkpoint_path(out, "last"), weights_only=True)["normalization"]
     data = load_split(cache, "training", ("vit",))
-    train_rows, _ = holdout_split(data, 0.25, seed=3)
-    past = data.past.numpy().astype(np.float64)  # [N, 16, 6]
-    np.testing.assert_allclose(saved["past_mean"], past[train_rows].reshape(-1, 6).mean(0), rtol=0, atol=1e-5)
+    past = data.past.numpy().astype(np.float64)  # [N, 16, 6], the holdout's frames included
+    np.testing.assert_allclose(saved["past_mean"], past.reshape(-1, 6).mean(0), rtol=0, atol=1e-5)
     future = data.future.numpy().astype(np.float64)  # [N, 20, 2]
-    np.testing.assert_allclose(saved["future_mean"], future[train_rows].mean(0), rtol=0, atol=1e-4)
+    np.testing.assert_allclose(saved["future_mean"], future.mean(0), rtol=0, atol=1e-4)
     vit = data.embeddings["vit"].numpy().astype(np.float64)  # [N, 16]
-    np.testing.assert_allclose(saved["embedding_mean"]["vit"], vit[train_rows].mean(0), rtol=0, atol=1e-5)
-    np.testing.assert_allclose(saved["embedding_std"]["vit"], vit[train_rows].std(0), rtol=1e-4)
-    # The statistics over every frame are measurably different, so the check above means something.
+    np.testing.assert_allclose(saved["embedding_mean"]["vit"], vit.mean(0), rtol=0, atol=1e-5)
+    np.testing.assert_allclose(saved["embedding_std"]["vit"], vit.std(0), rtol=1e-4)
+    # Those of the training part alone are measurably different, so the check above means something.
+    train_rows, _ = holdout_split(data, 0.25, seed=3)
     assert np.abs(future.mean(0) - future[train_rows].mean(0)).max() > 0.1
 
 
@@ -437,13 +437,14 @@ def test_compile_trains_the_model_it_checkpoints(cache, tmp_path, monkeypatch):
     np.testing.assert_allclose(actual, expected, rtol=0, atol=1e-4)
 
 
-def test_past_frames_are_recorded_fingerprinted_and_read_when_predicting(cache, tmp_path):
+def test_past_frames_are_recorded_and_read_when_predicting(cache, tmp_path):
     with one_thread():
         train(config(cache, tmp_path / "history", image_history=(0.2, 0.5), steps=20))
         train(config(cache, tmp_path / "now", steps=20))
     saved = {name: json.loads((tmp_path / name / "config.json").read_text()) for name in ("history", "now")}
     assert saved["history"]["train"]["image_history"] == saved["history"]["model"]["image_history"] == [0.2, 0.5]
-    assert saved["history"]["train"]["data"] != saved["now"]["train"]["data"]  # the history index enters it
+    # the same data, other options: a resumption compares both (tests/model/test_checkpoint.py)
+    assert saved["history"]["train"]["data_outputs"] == saved["now"]["train"]["data_outputs"]
     run = load_run(tmp_path / "history", "last")  # score, predict and submit load it so
     assert run.model_config.history_encoder == "vit"
     data = load_split(cache, "training", run.encoders)  # no history: the run joins its own
