@@ -22,11 +22,12 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import statistics
+import math
 import tempfile
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from statistics import median
 
 import numpy as np
 import torch
@@ -34,6 +35,7 @@ import torch
 from bench.timing import in_child, interleaved, one_core, paired_ratio
 from common.device import default_device
 from common.options import option, parse_config
+from features import manifest, outputs, statistics
 from features.dataset import Batch, SplitData, holdout_split, load_split
 from features.kinematics import kinematics_table, write_kinematics
 from features.store import write_embeddings, write_tokens
@@ -51,6 +53,7 @@ THROUGHPUT_FRAMES = 4000  # the demo's size class; the loop's cost per step does
 SIMULATED_DIMS = {"vit": 768, "clip": 512, "dino": 768}
 WARMUP_STEPS = 30
 FRAMES_PER_SHARD = 10_000
+SIMULATED_STAMP = "simulated"  # in the simulated shards' names: training_simulated.tfrecord-00000-of-00042
 FRAMES_PER_SEQUENCE = 200  # 20 s at 10 Hz, as WOD-E2E's sequences
 
 
@@ -66,12 +69,14 @@ class TrainBench:
 
 
 def write_simulated_cache(cache: Path, frames: int, dims: dict[str, int], seed: int = SEED,
-                          grid: TokenGrid | None = None) -> None:
-    """A training split of `frames` random frames, through the real writers, in shards; with `grid`,
-    each encoder's random image tokens too (dims[encoder] values a token)."""
+                          grid: TokenGrid | None = None, frames_per_shard: int = FRAMES_PER_SHARD) -> None:
+    """A training split of `frames` random frames as preprocess leaves one: through the real writers,
+    in shards named as the release's, each output with its manifest entry and recorded sums; with
+    `grid`, each encoder's random image tokens too (dims[encoder] values a token)."""
     rng = np.random.default_rng(seed)
-    for shard, first in enumerate(range(0, frames, FRAMES_PER_SHARD)):
-        count = min(FRAMES_PER_SHARD, frames - first)
+    shards = math.ceil(frames / frames_per_shard)
+    for shard, first in enumerate(range(0, frames, frames_per_shard)):
+        count = min(frames_per_shard, frames - first)
         past = rng.normal(size=(count, PAST_STEPS, 6)).astype(np.float32)
         future = rng.normal(size=(count, FUTURE_STEPS, 3)).astype(np.float32)
         rows = [Frame(name=f"seq{(first + i) // FRAMES_PER_SEQUENCE:06d}-{(first + i) % FRAMES_PER_SEQUENCE:03d}",
@@ -80,16 +85,29 @@ def write_simulated_cache(cache: Path, frames: int, dims: dict[str, int], seed: 
                       past_states=past[i], future_states=future[i], rater_trajectories=[],
                       rater_scores=np.zeros(0, dtype=np.float32), images={}, _context=None)
                 for i in range(count)]
-        source = f"training_bench.tfrecord-{shard:05d}"
-        write_kinematics(cache, source, kinematics_table(rows, list(range(count)), "training", source, {}))
+        source = f"training_{SIMULATED_STAMP}.tfrecord-{shard:05d}-of-{shards:05d}"
+        table = kinematics_table(rows, list(range(count)), "training", source, {})
+        write_kinematics(cache, source, table)
+        _recorded(cache, "kinematics", source, count, statistics.kinematics_sums(table))
         for name, dim in dims.items():
             values = rng.standard_normal((count, dim), dtype=np.float32).astype(np.float16)
             write_embeddings(cache, name, source, "training", [f.name for f in rows], values,
                              np.zeros(dim), {"identity": f"bench-{name}", "dimension": dim})
+            _recorded(cache, f"images/{name}", source, count, {"embeddings": statistics.Sums.of(values)})
             if grid is not None:
                 tokens = rng.standard_normal((count, grid.tokens, dim), dtype=np.float32).astype(np.float16)
                 write_tokens(cache, name, source, [f.name for f in rows], tokens, np.zeros((grid.tokens, dim)),
                              {"grid": grid.spec, "dimension": dim, **grid.layout()})
+                _recorded(cache, f"tokens/{name}", source, count,
+                          {"tokens": statistics.Sums.of(tokens.reshape(count, -1))})
+
+
+def _recorded(cache: Path, stage: str, source: str, rows: int, sums: dict[str, statistics.Sums]) -> None:
+    """What preprocess records of an output it made: its manifest entry, then its sums."""
+    identity = {"name": source, "size": rows, "mtime_ns": 0}  # the input shard the simulation stands for
+    manifest.write_entry(cache, stage, cache / "simulated" / source, identity, {"stage": stage, "simulated": True},
+                         outputs.output_path(cache, stage, source), rows, [], 0.0)
+    statistics.record(cache, stage, source, sums)
 
 
 def loop_samples_per_second(config: TrainConfig) -> float:
@@ -179,7 +197,7 @@ def image_tokens_cost(cache: Path, config: TrainConfig, repeats: int) -> dict:
     with one_core(), one_thread():
         seconds = interleaved(cases, repeats)
     samples = config.steps * config.batch_size
-    return {"samples_per_second": {kind: samples / statistics.median(values) for kind, values in seconds.items()},
+    return {"samples_per_second": {kind: samples / median(values) for kind, values in seconds.items()},
             "ratio": paired_ratio(seconds["embedding"], seconds["grid"]), "grid": DEFAULT_TOKEN_GRID,
             "cpu_seconds": seconds}
 
@@ -217,7 +235,7 @@ def run(config: TrainBench) -> dict:
     result = {"size": config.size, "variant": config.variant, "batch_size": config.batch_size,
               "device": config.device, "threads": torch.get_num_threads(),
               "bare_samples_per_second": max(bare), "loop_samples_per_second": max(loop),
-              "ratio": statistics.median(ratios), "ratio_of_best": max(loop) / max(bare)}
+              "ratio": median(ratios), "ratio_of_best": max(loop) / max(bare)}
     print(f"{config.size} {config.variant}, batch {config.batch_size}, {config.device}, {result['threads']} threads, "
           f"{config.repeats} pairs of {config.steps} steps")
     print(f"{'':>28}{'best samples/s':>16}  every run")

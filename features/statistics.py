@@ -28,6 +28,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from common.atomic import atomic_file
+from common.errors import UsageError
 from features import manifest
 from features.kinematics import FUTURE_XY_VALUES, table_path
 from features.outputs import output_path, split_inputs
@@ -136,8 +137,13 @@ def output_sums(cache: str | os.PathLike, stage: str, input_name: str) -> dict[s
 
 def split_statistics(cache: str | os.PathLike, split: str, stage: str) -> dict[str, Sums]:
     """field -> the sums of every output of `stage` of the split's shards."""
+    inputs = split_inputs(cache, split, stage)
+    if not inputs:
+        raise UsageError(f"the cache {cache} has no {stage} output of a '{split}' shard (named like "
+                         f"'{split}_<stamp>.tfrecord-00000-of-00042'): run "
+                         f"{manifest.preprocess_hint(cache, f'--splits {split}')}")
     total: dict[str, Sums] = {}
-    for input_name in split_inputs(cache, split, stage):
+    for input_name in inputs:
         for field, sums in output_sums(cache, stage, input_name).items():
             total[field] = total[field] + sums if field in total else sums
     return total

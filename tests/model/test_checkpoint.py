@@ -15,9 +15,19 @@ import zarr
 from bench.train import one_thread
 from common.errors import UsageError
 from features import outputs
-from model.checkpoint import checkpoint_path, data_fingerprint
-from model.network.mtrvp import ModelConfig
+from common.processes import Processes
+from model.checkpoint import (
+    DATA_FINGERPRINT,
+    checkpoint_path,
+    checkpoint_state,
+    data_fingerprint,
+    resume_from,
+    save_checkpoint,
+)
+from model.network.mtrvp import MTRVP, ModelConfig
 from model.train import TrainConfig, train
+from tests.support.networks import DIMS, normalization
+from tests.support.networks import TINY as NETWORK
 from tests.support.training import REPO, SUBPROCESS_ENV, config, metrics, toy_training_cache
 
 
@@ -120,3 +130,45 @@ def test_a_run_killed_at_a_random_point_and_resumed_ends_bit_exact_like_an_unint
     assert metrics(Path(interrupted.out)) == metrics(Path(uninterrupted.out)), kill_at
     assert actual["best"] == expected["best"], kill_at
     assert not [path for path in Path(interrupted.out).rglob("*") if ".tmp-" in path.name], kill_at
+
+
+def _saved(tmp_path: Path, scaler: torch.amp.GradScaler, world_size: int = 1) -> tuple[Path, dict]:
+    """A checkpoint of a tiny network written with `scaler`, by `world_size` ranks; and its train config."""
+    model, optimizer = _fresh()
+    train_config = {"seed": 3, DATA_FINGERPRINT: "data", "world_size": world_size}
+    rng = [{"cpu": torch.get_rng_state()}] * world_size
+    path = tmp_path / "last.pt"
+    save_checkpoint(checkpoint_state(model, optimizer, scaler, 7, {}, rng, train_config, normalization(), {}), path)
+    return path, train_config
+
+
+def _fresh() -> tuple[MTRVP, torch.optim.Optimizer]:
+    model = MTRVP(ModelConfig(image_encoder="vit", embedding_dims=DIMS, **NETWORK), normalization())
+    return model, torch.optim.Adam(model.parameters())
+
+
+@pytest.mark.parametrize("saved_on, resumed_on", [(False, True), (True, False), (True, True)])
+def test_a_run_resumes_whether_its_loss_scaler_was_or_is_on(tmp_path, saved_on, resumed_on):
+    # A CPU or bf16 run (no scaling) resumed on an fp16 GPU (scaling), and the reverse.
+    saved_scaler = torch.amp.GradScaler("cpu", enabled=saved_on, init_scale=1024.0)
+    path, train_config = _saved(tmp_path, saved_scaler)
+    scaler = torch.amp.GradScaler("cpu", enabled=resumed_on)
+    step, _ = resume_from(path, *_fresh(), scaler, train_config, Processes(), torch.device("cpu"))
+    assert step == 7
+    if resumed_on:
+        assert scaler.get_scale() == (1024.0 if saved_on else 65536.0)  # its own, or a fresh one
+
+
+def test_a_run_resumes_on_another_number_of_processes(tmp_path):
+    path, train_config = _saved(tmp_path, torch.amp.GradScaler("cpu", enabled=False), world_size=1)
+    two = {**train_config, "world_size": 2}
+    saved_state = torch.load(path, weights_only=True)["rng"][0]["cpu"]
+    for rank in (0, 1):
+        place = Processes(rank=rank, local_rank=rank, world_size=2, local_world_size=2, launched=True)
+        resume_from(path, *_fresh(), torch.amp.GradScaler("cpu", enabled=False), two, place, torch.device("cpu"))
+        if rank == 0:  # the saved rank 0's stream
+            assert torch.equal(torch.get_rng_state(), saved_state)
+        else:  # a stream of its own, the same at every resumption
+            first = torch.rand(3)
+            resume_from(path, *_fresh(), torch.amp.GradScaler("cpu", enabled=False), two, place, torch.device("cpu"))
+            assert torch.equal(torch.rand(3), first) and not torch.equal(torch.get_rng_state(), saved_state)

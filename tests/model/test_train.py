@@ -250,6 +250,36 @@ def test_ddp_on_two_cpu_processes_matches_one_process(cache, tmp_path):
         _assert_same_training(Path(single.out), Path(ddp.out), cache)
 
 
+def test_torchrun_trains_every_seed_of_the_command_in_one_process_group(cache, tmp_path):
+    # Each seed's ranks meet where rank 0 has written its last checkpoint, before the next seed starts.
+    run = tmp_path / "seeds"
+    options = ["--cache", str(cache), "--out", str(run), "--device", "cpu", "--batch-size", "16", "--steps", "6",
+               "--eval-every", "3", "--holdout", "0.25", "--seeds", "0,1", "--quiet", "--size", "compact",
+               *(f"--{name.replace('_', '-')}={value}" for name, value in TINY.items())]
+    result = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                             str(REPO / "cli.py"), "train", *options],
+                            cwd=REPO, env=SUBPROCESS_ENV, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    for seed in (0, 1):
+        saved = torch.load(checkpoint_path(run / f"seed-{seed}", "last"), weights_only=True)
+        assert saved["step"] == 6 and saved["train_config"]["seed"] == seed and len(saved["rng"]) == 2
+        spreads = [r["ddp_weight_spread"] for r in metrics(run / f"seed-{seed}") if "ddp_weight_spread" in r]
+        assert spreads == [0.0, 0.0]
+
+
+def test_seeds_train_at_once_one_a_device_where_there_are_several(cache, tmp_path, monkeypatch):
+    # Two "devices" (both the CPU here; on a GPU machine cuda:0 and cuda:1): one worker each.
+    monkeypatch.setattr(training, "run_devices", lambda spec: ["cpu", "cpu"])
+    parallel = config(cache, tmp_path / "parallel", steps=10, eval_every=10, seeds=(0, 1))
+    summaries = training.train_seeds(parallel)
+    assert [Path(summary["run_dir"]).name for summary in summaries] == ["seed-0", "seed-1"]
+    train(config(cache, tmp_path / "alone", steps=10, eval_every=10, seed=1))
+    alone = torch.load(checkpoint_path(tmp_path / "alone", "last"), weights_only=True)["model"]
+    placed = torch.load(checkpoint_path(tmp_path / "parallel" / "seed-1", "last"), weights_only=True)["model"]
+    for key in alone:  # the same run, in a worker of its own (threads may sum in another order)
+        torch.testing.assert_close(placed[key], alone[key], rtol=1e-5, atol=1e-6)
+
+
 def _assert_same_training(single: Path, ddp: Path, cache: Path) -> None:
     ddp_metrics, single_metrics = metrics(ddp), metrics(single)
     evaluations = [r for r in ddp_metrics if "ddp_weight_spread" in r]
