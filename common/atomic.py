@@ -77,6 +77,25 @@ def atomic_file(final: str | os.PathLike):
         discard(tmp)
 
 
+def create_once(final: str | os.PathLike, text: str) -> bool:
+    """Write `text` to `final` atomically unless `final` exists: of several processes doing so at
+    once, exactly one writes it (hard-linking the finished temporary fails where a file is).
+    Returns whether this call did."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temporary_path(final)
+    try:
+        with naming(final, tmp):
+            tmp.write_text(text)
+            try:
+                os.link(tmp, final)
+            except FileExistsError:
+                return False
+        return True
+    finally:
+        discard(tmp)
+
+
 def write_json(path: str | os.PathLike, obj) -> None:
     """`obj` as indented JSON at `path`, atomically."""
     with atomic_file(path) as tmp:

@@ -25,6 +25,9 @@ from common.processes import Processes, processes
 
 DEVICE_SPEC = re.compile(r"(cpu|cuda)(?::(\d+))?")
 BF16_MIN_CAPABILITY = (8, 0)  # Ampere and later: bf16 tensor cores; older GPUs only emulate bf16
+# The arithmetic the frozen encoders run in (`preprocess --precision`): the device's own (auto), or one
+# named; float32 is no autocast at all.
+PRECISIONS = ("auto", "bfloat16", "float16", "float32")
 
 
 def default_device() -> str:
@@ -74,6 +77,28 @@ def rank_device(spec: str | None, place: Processes | None = None):
     device = torch.device("cuda", gpu)
     torch.cuda.set_device(device)
     return device
+
+
+def native_precision(device) -> str:
+    """The precision `device` computes fastest and well: `autocast_dtype`'s, by name."""
+    dtype = autocast_dtype(device)
+    return "float32" if dtype is None else str(dtype).removeprefix("torch.")
+
+
+def precision_dtype(precision: str, device):
+    """The autocast dtype of a named precision on `device` (None: float32, no autocast); refuses
+    bf16 on a GPU that would only emulate it, naming the GPU and what to do instead."""
+    import torch
+
+    if precision not in PRECISIONS[1:]:
+        raise UsageError(f"precision must be one of {', '.join(PRECISIONS[1:])}, got {precision!r}")
+    if (precision == "bfloat16" and device.type == "cuda"
+            and torch.cuda.get_device_capability(device) < BF16_MIN_CAPABILITY):
+        raise UsageError(f"{torch.cuda.get_device_name(device)} (compute capability "
+                         f"{'.'.join(map(str, torch.cuda.get_device_capability(device)))}) computes bfloat16 only "
+                         "by emulation: run this cache's shards on an Ampere or newer GPU, or make the cache with "
+                         "--precision float16 (or float32), which every GPU computes")
+    return None if precision == "float32" else getattr(torch, precision)
 
 
 def autocast_dtype(device):

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from common.device import autocast_dtype
+from common.device import native_precision, precision_dtype
 from common.errors import UsageError
 from features.encoder_names import ENCODERS, THUMBNAIL_GRID
 from features.panorama import PANORAMA_SIZE
@@ -230,10 +230,11 @@ def _thumbnail_grid(spec: str | None) -> int:
 
 
 def load_encoder(name: str, spec: str | None = None, device: str = "cpu",
-                 backbones_dir: str | Path | None = None) -> ImageEncoder:
+                 backbones_dir: str | Path | None = None, precision: str | None = None) -> ImageEncoder:
     """The encoder `name` (one of ENCODERS) with the weights `spec`: None for the default checkpoint,
     a Hub name, a checkpoint directory or `tiny` (saved under `backbones_dir`); for `thumbnail`, the
-    grid size. Raises `UsageError` with what to do when the weights are not available."""
+    grid size. It computes in `precision` (common/device.py's PRECISIONS; None: the device's own).
+    Raises `UsageError` with what to do when the weights are not available."""
     if name not in ENCODERS:
         raise UsageError(f"unknown encoder {name!r}; choose from {', '.join(ENCODERS)}")
     if name == "thumbnail":
@@ -241,9 +242,9 @@ def load_encoder(name: str, spec: str | None = None, device: str = "cpu",
     torch_device = torch.device(device)
     if torch_device.type == "cuda" and not torch.cuda.is_available():
         raise UsageError(f"device {device!r} asked for, but CUDA is not available here")
+    dtype = precision_dtype(precision or native_precision(torch_device), torch_device)  # refused before loading
     weights = load_weights(name, spec, torch_device, backbones_dir)
     preprocessing = Preprocessing.from_processor(weights.processor, weights.source)
-    dtype = autocast_dtype(torch_device)
     metadata = {
         "encoder": name, "checkpoint": weights.checkpoint, "revision": weights.revision,
         "dimension": ARCHITECTURES[name].dimension(weights.model.config),

@@ -18,12 +18,13 @@ import json
 import os
 from pathlib import Path
 
-from common.atomic import write_json
+from common.atomic import create_once, write_json
 from common.errors import UsageError
 
 MANIFEST_DIR = "manifest"
 CHECKPOINTS_FILE = "checkpoints.json"  # in MANIFEST_DIR: encoder -> the SPEC its arrays were last made with
 DATA_FILE = "data.json"  # in MANIFEST_DIR: the data directory the cache describes, and its shards' sizes
+PRECISION_FILE = "precision.json"  # in MANIFEST_DIR: the one precision all of the cache's embeddings are made in
 SHARDS_NAMED = 3  # shards a message names before "..."
 
 
@@ -95,6 +96,23 @@ def read_checkpoints(cache: str | os.PathLike) -> dict[str, str]:
 
 def write_checkpoints(cache: str | os.PathLike, checkpoints: dict[str, str]) -> None:
     write_json(Path(cache) / MANIFEST_DIR / CHECKPOINTS_FILE, checkpoints)
+
+
+def cache_precision(cache: str | os.PathLike, asked: str, native: str, writable: bool) -> str:
+    """The precision this run's encoders compute in: one for the whole cache, whatever GPUs its
+    shards are made on, so that their embeddings mix. The first run records it (`asked`, or with
+    'auto' the device's `native` one; the first of several tasks of an array job to record it wins)
+    and every later run takes it; asking for another is refused, before any work."""
+    path = Path(cache) / MANIFEST_DIR / PRECISION_FILE
+    recorded = json.loads(path.read_text())["precision"] if path.is_file() else None
+    if recorded is None and writable:
+        create_once(path, json.dumps({"precision": native if asked == "auto" else asked}) + "\n")
+        recorded = json.loads(path.read_text())["precision"]  # ours, or that of a task that recorded it first
+    if recorded is not None and asked not in ("auto", recorded):
+        raise UsageError(f"the cache {cache} is made in {recorded} ({path}): --precision {asked} would make "
+                         f"embeddings that do not mix with its others; give --precision {recorded} (or auto), or "
+                         "another --cache")
+    return recorded or (native if asked == "auto" else asked)
 
 
 def read_data(cache: str | os.PathLike) -> dict | None:

@@ -37,7 +37,7 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from common import atomic
-from common.device import check_device_spec, rank_device
+from common.device import PRECISIONS, check_device_spec, native_precision, rank_device
 from common.errors import BadInput, UsageError
 from common.options import option
 from common.processes import cores_per_rank, processes
@@ -46,7 +46,7 @@ from features import manifest, statistics
 from features.encoder_names import CHECKPOINT_SPEC, DEFAULT_CHECKPOINTS, ENCODERS, THUMBNAIL_GRID
 from features.kinematics import kinematics_table, table_path, write_kinematics
 from features.panorama import PANORAMA_SIZE
-from features.store import EMBEDDING_DTYPE, group_path, tokens_path, write_embeddings, write_tokens
+from features.store import EMBEDDING_DTYPE, group_path, shard_groups, tokens_path, write_embeddings, write_tokens
 from features.token_grid import DEFAULT_TOKEN_GRID, NO_TOKENS, TokenGrid
 from pipeline.decode import RECORDS_PER_CHUNK, Chunk, ChunkResult, WorkerPool, skip_entry
 from pipeline.lock import cache_lock
@@ -84,6 +84,10 @@ class PreprocessConfig:
                                                  f"'{NO_TOKENS}': no tokens")
     device: str | None = option(None, "where encoders run: cpu, cuda (each local rank its GPU) or cuda:N (local "
                                       "rank r on GPU N + r); default: cuda when available")
+    precision: str = option("auto", "what the encoders compute in, one for the whole cache so that shards made on "
+                                    "any GPU mix: auto (the cache's, else bfloat16 from compute capability 8.0, "
+                                    "float16 on older GPUs, float32 on a CPU), bfloat16, float16 or float32",
+                            choices=PRECISIONS)
     batch_size: int = option(64, "panoramas per encoder batch")
     workers: int | None = option(None, "processes that read, parse and decode (0: in the main process; "
                                        "default: the cores available to this rank)")
@@ -368,6 +372,15 @@ def _commit(run: _ShardRun, config: PreprocessConfig, encoders: dict, blanks: di
         _count(tallies[output.stage], len(run.names), run.skipped_images)
 
 
+def _precision(config: PreprocessConfig, device, writable: bool) -> str:
+    """The cache's one precision (manifest.cache_precision). A cache made before it was recorded
+    keeps the one its embeddings were made in, rather than make them again in another."""
+    made = {groups[0].attrs.get("dtype") for name in config.encoders if name != IN_WORKERS
+            for groups in [shard_groups(config.cache, name)] if groups} - {None}
+    native = made.pop() if len(made) == 1 else native_precision(device)
+    return manifest.cache_precision(config.cache, config.precision, native, writable)
+
+
 def _recordable(encoder: str, spec: str) -> str:
     """A checkpoint SPEC as the cache records it: a directory by its absolute path, so that a rerun
     from anywhere finds it (the thumbnail's SPEC is its grid size)."""
@@ -422,13 +435,15 @@ def preprocess(config: PreprocessConfig, progress: bool = True) -> dict:
             from features.encoders import load_encoder
 
             device = rank_device(config.device, place)
+            precision = _precision(config, device, writable)
             backbones = Path(config.cache) / "backbones"
             recorded = manifest.read_checkpoints(config.cache)
             reused = {name: recorded[name] for name in config.encoders
                       if name in recorded and name not in config.checkpoints()}
             specs = {name: _recordable(name, spec) for name, spec in config.checkpoints().items()
                      if name in config.encoders} | reused
-            encoders = {name: load_encoder(name, specs.get(name), device, backbones) for name in config.encoders}
+            encoders = {name: load_encoder(name, specs.get(name), device, backbones, precision)
+                        for name in config.encoders}
             if writable and recorded | specs != recorded:
                 manifest.write_checkpoints(config.cache, recorded | specs)
         plans = [(shard, *_plan(shard, config, encoders, clusters_hash)) for shard in shards]

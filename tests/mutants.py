@@ -125,7 +125,7 @@ MUTANTS = [
            'torch.set_rng_state(rng["cpu"])', "torch.get_rng_state()",
            (f"{CHECKPOINT}::test_a_run_killed_at_a_random_point_and_resumed_ends_bit_exact_like_an_uninterrupted_one",)),
     Mutant("ddp_same_share", "every DDP rank trains on the same share of the batch", "model/train.py",
-           "+ place.rank * rank_batch", "+ 0 * rank_batch",
+           "+ place.rank * share", "+ 0 * share",
            (f"{TRAIN}::test_ddp_on_two_cpu_processes_matches_one_process",)),
     # --- the stage runner and the cache -----------------------------------------------------------
     Mutant("manifest_before_output", "the manifest entry is written before the output is renamed into place",

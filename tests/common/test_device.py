@@ -3,9 +3,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from common.device import autocast_dtype, rank_device
+from common.device import autocast_dtype, native_precision, precision_dtype, rank_device
 from common.errors import UsageError
-from common.processes import processes
+from common.processes import Processes, processes
 
 TORCHRUN = {"RANK": "5", "LOCAL_RANK": "1", "WORLD_SIZE": "8", "LOCAL_WORLD_SIZE": "4"}
 
@@ -62,3 +62,14 @@ def test_bf16_only_where_the_gpu_computes_it_natively(monkeypatch, capability, e
     monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *args, **kwargs: True)
     assert autocast_dtype(torch.device("cuda", 0)) == expected
     assert autocast_dtype(torch.device("cpu")) is None
+
+
+def test_bf16_is_refused_where_the_gpu_would_emulate_it(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: (7, 0))
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: "Tesla V100-SXM2-16GB")
+    gpu = torch.device("cuda", 0)
+    with pytest.raises(UsageError, match=r"V100.*\(compute capability 7.0\) computes bfloat16 only by emulation.*"
+                                         r"--precision float16"):
+        precision_dtype("bfloat16", gpu)
+    assert precision_dtype("float16", gpu) == torch.float16 and precision_dtype("float32", gpu) is None
+    assert native_precision(gpu) == "float16" and native_precision(torch.device("cpu")) == "float32"

@@ -61,9 +61,10 @@ def test_a_rank_restores_its_own_rng_state():
     states = rng_states(place)
     expected = torch.rand(3)
     torch.manual_seed(8)
-    restore_rng_state(states, place, torch.device("cpu"))
+    restore_rng_state(states, place, torch.device("cpu"), new_seed=0)
     assert torch.equal(torch.rand(3), expected)
     other = [rng_states(place)[0], {"cpu": states[0]["cpu"]}]  # rank 1 holds the state of seed 7
     torch.rand(5)
-    restore_rng_state(other, Processes(rank=1, world_size=2, local_rank=1, local_world_size=2), torch.device("cpu"))
+    restore_rng_state(other, Processes(rank=1, world_size=2, local_rank=1, local_world_size=2), torch.device("cpu"),
+                      new_seed=0)
     assert torch.equal(torch.rand(3), expected)

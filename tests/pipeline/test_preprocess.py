@@ -1,4 +1,5 @@
 import gc
+import json
 import os
 import shutil
 import signal
@@ -137,6 +138,32 @@ def test_the_sums_preprocess_records_are_those_of_the_outputs_it_wrote(synthetic
                 assert recorded[field].count == sums.count
                 np.testing.assert_allclose(recorded[field].total, sums.total, rtol=1e-9, err_msg=f"{stage} {field}")
                 np.testing.assert_allclose(recorded[field].squares, sums.squares, rtol=1e-9)
+
+
+def test_a_cache_has_one_precision_whatever_devices_its_shards_are_made_on(synthetic_data, tmp_path, monkeypatch):
+    cache = tmp_path / "cache"
+    _run(synthetic_data, cache, encoders=("vit",), vit="tiny", splits=("val",))
+    assert json.loads((cache / "manifest" / manifest.PRECISION_FILE).read_text()) == {"precision": "float32"}
+    assert {g.attrs["dtype"] for g in shard_groups(cache, "vit")} == {"float32"}
+    # Another task on a GPU whose own would be bf16: it computes in the cache's, so nothing is stale.
+    monkeypatch.setattr(preprocess_module, "native_precision", lambda device: "bfloat16")
+    again = _run(synthetic_data, cache, encoders=("vit",), vit="tiny", splits=("val",))
+    assert again["outputs_written"] == 0
+    # Asking for another is refused before any work, naming the one to give.
+    before = _outputs(cache)
+    with pytest.raises(UsageError, match=r"made in float32 .*--precision bfloat16 would make embeddings that do "
+                                         r"not mix .*give --precision float32"):
+        _run(synthetic_data, cache, encoders=("vit",), vit="tiny", splits=("training",), precision="bfloat16")
+    assert _outputs(cache) == before
+
+
+def test_a_cache_made_before_precisions_were_recorded_keeps_its_own(synthetic_data, tmp_path, monkeypatch):
+    cache = tmp_path / "cache"
+    _run(synthetic_data, cache, encoders=("vit",), vit="tiny", splits=("val",))
+    (cache / "manifest" / manifest.PRECISION_FILE).unlink()
+    monkeypatch.setattr(preprocess_module, "native_precision", lambda device: "bfloat16")
+    assert _run(synthetic_data, cache, encoders=("vit",), vit="tiny", splits=("val",))["outputs_written"] == 0
+    assert json.loads((cache / "manifest" / manifest.PRECISION_FILE).read_text()) == {"precision": "float32"}
 
 
 def test_a_cache_without_tokens_gains_them_alone(synthetic_data, tmp_path):
