@@ -176,32 +176,50 @@ class EncoderBatches:
     """Panoramas in, in any number at a time; embeddings out, per encoder, from full batches, and the
     tokens of the encoders given a grid, from the same forward pass.
 
-    Each batch goes to the device once, for every encoder, and the embeddings stay there until
-    `finish`, the one place that waits for the device: the host goes on collecting the next batch
-    while the device computes this one. Tokens are kept there as float16, the cache's type.
+    `add` copies the panoramas into the batch being filled, host memory that is pinned for a GPU
+    (its caller's array may be reused as soon as it returns). A full batch goes to the device once,
+    for every encoder, without the host waiting for it; the outputs stay there until `results`, the
+    one place that waits for the device, so that the host goes on filling the next batch while the
+    device computes this one. Tokens are kept there as float16, the cache's type.
     """
 
     def __init__(self, encoders: dict[str, PretrainedEncoder], batch_size: int, device: torch.device,
                  grids: dict[str, TokenGrid] | None = None):
         self.encoders, self.batch_size, self.device = encoders, batch_size, device
         self.grids = grids or {}  # encoder -> the grid of its tokens, for those whose tokens are wanted
-        self.pending: list[np.ndarray] = []  # [S, S, 3] uint8 each
+        self.filling: torch.Tensor | None = None  # [batch_size, S, S, 3] uint8 on the host
+        self.filled = 0  # panoramas in it
         self.embeddings: dict[str, list[torch.Tensor]] = {name: [] for name in encoders}  # [B, D] each
         self.tokens: dict[str, list[torch.Tensor]] = {name: [] for name in self.grids}  # [B, T, C] each
 
     def add(self, panoramas: np.ndarray) -> None:
-        """[n, S, S, 3] uint8 RGB."""
-        self.pending.extend(panoramas)
-        while len(self.pending) >= self.batch_size:
-            self._run(self.pending[:self.batch_size])
-            self.pending = self.pending[self.batch_size:]
+        """[n, S, S, 3] uint8 RGB, copied."""
+        check_panoramas(panoramas)
+        taken = 0
+        while taken < len(panoramas):
+            if self.filling is None:
+                # On a GPU a new pinned buffer each batch: torch's pinned allocator gives back one whose
+                # copy to the device has finished, so no batch is overwritten while it travels.
+                self.filling = torch.empty((self.batch_size, *panoramas.shape[1:]), dtype=torch.uint8,
+                                           pin_memory=self.device.type == "cuda")
+            part = panoramas[taken:taken + self.batch_size - self.filled]
+            self.filling.numpy()[self.filled:self.filled + len(part)] = part
+            self.filled += len(part)
+            taken += len(part)
+            if self.filled == self.batch_size:
+                self.flush()
 
-    def finish(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    def flush(self) -> None:
+        """Send the batch being filled, whole or not, to the encoders."""
+        if self.filled:
+            batch = self.filling[:self.filled]
+            self.filling, self.filled = None, 0
+            self._run(batch.to(self.device, non_blocking=True) if self.device.type == "cuda" else batch)
+
+    def results(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """(encoder -> [N, D] float32 embeddings, encoder -> [N, T, C] float16 tokens for those given
-        a grid) of every panorama added, in order."""
-        if self.pending:
-            self._run(self.pending)
-            self.pending = []
+        a grid) of every panorama added and flushed, in order; waits for the device, and lets go of
+        its copies of them."""
         embeddings = {name: (torch.cat(batches).cpu().numpy() if batches
                              else np.zeros((0, self.encoders[name].dim), np.float32))
                       for name, batches in self.embeddings.items()}
@@ -210,10 +228,12 @@ class EncoderBatches:
             layout = self.encoders[name].token_layout(self.grids[name])
             tokens[name] = (torch.cat(batches).cpu().numpy() if batches else
                             np.zeros((0, len(layout["camera"]), layout["dimension"]), np.float16))
+        self.embeddings = {name: [] for name in self.encoders}
+        self.tokens = {name: [] for name in self.grids}
         return embeddings, tokens
 
-    def _run(self, panoramas: list[np.ndarray]) -> None:
-        batch = upload(panoramas, self.device)  # [B, S, S, 3] uint8
+    def _run(self, batch: torch.Tensor) -> None:
+        """[B, S, S, 3] uint8 on the device through every encoder, queued there."""
         for name, encoder in self.encoders.items():
             embeddings, tokens = encoder.embed(batch, self.grids.get(name))
             self.embeddings[name].append(embeddings)  # [B, D] float32

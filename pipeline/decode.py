@@ -3,14 +3,24 @@ thumbnail features out.
 
 Kept apart from the stage runner so that a worker process imports only what it uses (no torch, no
 transformers): with the spawn start method each worker imports this module afresh.
+
+A chunk's panoramas (16 of 442 KB) do not cross the pipe: the worker writes them into a block of
+shared memory that the main process made for that chunk (`PanoramaSlots`), and the main process
+copies them from there once, into the encoders' batch. Pickled, they were copied five times on the
+way, in the one process that feeds every encoder. Where /dev/shm has no room for the blocks (a
+container's default 64 MB), the panoramas are pickled as before, and a warning says so.
 """
 
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import contextlib
 import dataclasses
+import logging
 import math
+import os
+from multiprocessing import shared_memory
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -28,6 +38,11 @@ from wod_e2e.tfrecord import read_records
 
 RECORDS_PER_CHUNK = 16  # a worker's unit of work: ~37 MB of real frames
 CHUNKS_IN_FLIGHT_PER_WORKER = 2
+PANORAMA_BYTES = PANORAMA_SIZE * PANORAMA_SIZE * 3
+SHARED_MEMORY = "/dev/shm"
+SHARED_MEMORY_SPARE = 0.5  # the slots take at most this share of /dev/shm's free room
+
+logger = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass
@@ -43,16 +58,18 @@ class Chunk:
     thumbnail_grid: int | None  # compute the thumbnail feature of each panorama on this grid
     clusters: dict[str, str]  # sequence id -> scenario cluster (val only)
     skip: bool  # record bad input and go on, instead of raising
+    slot: str | None = None  # the shared-memory block to write the panoramas into (`PanoramaSlots`)
 
 
 @dataclasses.dataclass
 class ChunkResult:
     kinematics: pa.Table | None
     frame_names: list[str]  # the frames that have a panorama, in order
-    panoramas: np.ndarray | None  # [n, S, S, 3] uint8 RGB
+    panoramas: np.ndarray | None  # [n, S, S, 3] uint8 RGB (in the main process, a view of the chunk's slot)
     thumbnails: np.ndarray | None  # [n, grid * grid * 3] float32
     skipped_kinematics: list[dict]
     skipped_images: list[dict]
+    in_slot: int = 0  # panoramas written into the chunk's slot instead (n)
 
 
 def skip_entry(error: BadInput) -> dict:
@@ -102,15 +119,70 @@ def read_chunk(chunk: Chunk) -> ChunkResult:
             # the reader can reuse that memory for the next record instead of faulting in fresh pages.
             frames.append(dataclasses.replace(frame, images={}) if images else frame)
             frame_offsets.append(offset)
+    in_slot = len(panoramas) if panoramas and chunk.panoramas and chunk.slot is not None else 0
+    if in_slot:
+        np.stack(panoramas, out=_attached(chunk.slot, in_slot))
     return ChunkResult(
         kinematics=(kinematics_table(frames, frame_offsets, chunk.split, Path(chunk.path).name, chunk.clusters)
                     if chunk.kinematics else None),
         frame_names=names,
-        panoramas=np.stack(panoramas) if panoramas and chunk.panoramas else None,
+        panoramas=np.stack(panoramas) if panoramas and chunk.panoramas and not in_slot else None,
         thumbnails=(thumbnail_embeddings(panoramas, chunk.thumbnail_grid)
                     if panoramas and chunk.thumbnail_grid is not None else None),
         skipped_kinematics=skipped_kinematics,
-        skipped_images=skipped_images)
+        skipped_images=skipped_images,
+        in_slot=in_slot)
+
+
+_slots_here: dict[str, shared_memory.SharedMemory] = {}  # in a worker: the main process's blocks it opened
+
+
+def _attached(name: str, count: int) -> np.ndarray:
+    """[count, S, S, 3] uint8, the start of the main process's block `name`, opened once a worker."""
+    if name not in _slots_here:
+        _slots_here[name] = shared_memory.SharedMemory(name)
+    return np.ndarray((count, PANORAMA_SIZE, PANORAMA_SIZE, 3), np.uint8, buffer=_slots_here[name].buf)
+
+
+class PanoramaSlots:
+    """Blocks of shared memory, each for one chunk's panoramas, made and removed by the main
+    process (and, were it killed, removed by Python's resource tracker, which it registered them
+    with). A context manager."""
+
+    def __init__(self, count: int):
+        self.blocks = {}
+        try:
+            for _ in range(count):
+                block = shared_memory.SharedMemory(create=True, size=RECORDS_PER_CHUNK * PANORAMA_BYTES)
+                self.blocks[block.name] = block
+        except BaseException:
+            self.close()
+            raise
+        self.free = list(self.blocks)
+
+    @staticmethod
+    def fit(count: int) -> bool:
+        """Whether `count` blocks fit the room /dev/shm has (writing past its end kills the process)."""
+        if not os.path.isdir(SHARED_MEMORY):
+            return False
+        room = os.statvfs(SHARED_MEMORY)
+        return count * RECORDS_PER_CHUNK * PANORAMA_BYTES <= SHARED_MEMORY_SPARE * room.f_bavail * room.f_frsize
+
+    def view(self, name: str, count: int) -> np.ndarray:
+        """[count, S, S, 3] uint8: what a worker wrote into block `name`, valid until it is given out again."""
+        return np.ndarray((count, PANORAMA_SIZE, PANORAMA_SIZE, 3), np.uint8, buffer=self.blocks[name].buf)
+
+    def close(self) -> None:
+        for block in self.blocks.values():
+            block.close()
+            block.unlink()
+        self.blocks = {}
+
+    def __enter__(self) -> PanoramaSlots:
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
 
 
 def _single_threaded() -> None:
@@ -136,22 +208,41 @@ class WorkerPool:
     def map(self, chunks: Iterable[Chunk], frames_in_flight: int = 0) -> Iterator[tuple[Chunk, ChunkResult]]:
         """(chunk, result) in the order of `chunks`, which is read lazily: the next chunk is taken
         as each result is handed out, so a stream of several shards keeps the workers busy across
-        the shards' ends. In flight: two chunks per worker, and at least `frames_in_flight` records."""
+        the shards' ends. In flight: two chunks per worker, and at least `frames_in_flight` records.
+        A result's panoramas are a view of shared memory, valid until the next result is asked for."""
         if self.pool is None:
             yield from ((chunk, read_chunk(chunk)) for chunk in chunks)
             return
         window = max(self.workers * CHUNKS_IN_FLIGHT_PER_WORKER, math.ceil(frames_in_flight / RECORDS_PER_CHUNK))
         remaining = iter(chunks)
-        pending = collections.deque((chunk, self.pool.submit(read_chunk, chunk))
-                                    for _, chunk in zip(range(window), remaining))
-        try:
-            while pending:
-                chunk, future = pending.popleft()
-                result = future.result()
-                following = next(remaining, None)
-                if following is not None:
-                    pending.append((following, self.pool.submit(read_chunk, following)))
-                yield chunk, result
-        finally:
-            for _, future in pending:
-                future.cancel()
+        with contextlib.ExitStack() as stack:
+            slots, needed = None, window + 1  # those in flight, and the one being handed out
+            if PanoramaSlots.fit(needed):
+                slots = stack.enter_context(PanoramaSlots(needed))
+            else:
+                logger.warning("%s has no room for %d MB of panoramas in flight: they cross the pipe instead, "
+                               "which costs the main process more (give a container --shm-size)",
+                               SHARED_MEMORY, needed * RECORDS_PER_CHUNK * PANORAMA_BYTES >> 20)
+
+            def submit(chunk: Chunk) -> tuple[Chunk, concurrent.futures.Future]:
+                if slots is not None and chunk.panoramas:
+                    chunk = dataclasses.replace(chunk, slot=slots.free.pop())
+                return chunk, self.pool.submit(read_chunk, chunk)
+
+            pending = collections.deque(submit(chunk) for _, chunk in zip(range(window), remaining))
+            try:
+                while pending:
+                    chunk, future = pending.popleft()
+                    result = future.result()
+                    following = next(remaining, None)
+                    if following is not None:
+                        pending.append(submit(following))
+                    if result.in_slot:
+                        result = dataclasses.replace(result, panoramas=slots.view(chunk.slot, result.in_slot))
+                    yield chunk, result
+                    if chunk.slot is not None:
+                        slots.free.append(chunk.slot)  # used: a chunk to come may have it
+            finally:
+                for _, future in pending:
+                    future.cancel()
+                concurrent.futures.wait([future for _, future in pending])  # no worker writes a slot being removed

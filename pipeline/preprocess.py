@@ -16,10 +16,11 @@ the tokens only.
 A few threads index the shards ahead (one small read per record: slow on network storage), and
 every shard's chunks reach the workers as one stream, so the workers do not wait at a shard's end;
 at most a bounded window of chunks is in flight (memory does not grow with the shard), and at least
-two encoder batches. The main process copies each batch to the device once for all encoders and
-waits for the device only when a shard's arrays are written. Each output is renamed into place when
-complete and then recorded in the manifest, in shard order, so a killed run leaves nothing that
-looks done, and a rerun redoes only what is missing or stale.
+two encoder batches. The workers hand the panoramas over in shared memory (pipeline/decode.py), the
+main process copies each batch to the device once for all encoders, and a writer thread waits for
+the device and writes each shard's arrays while the main process goes on with the next shard. Each
+output is renamed into place when complete and then recorded in the manifest, in shard order, so a
+killed run leaves nothing that looks done, and a rerun redoes only what is missing or stale.
 """
 
 from __future__ import annotations
@@ -315,20 +316,57 @@ def _process_shards(plans: list[tuple[Shard, list[_Output]]], config: Preprocess
     try:
         stream = _chunks(runs, indexing, config, thumbnail.grid if thumbnail else None, clusters, bar)
         committed = time.perf_counter()
-        for chunk, result in workers.map(stream, frames_in_flight=FRAMES_IN_FLIGHT_BATCHES * config.batch_size):
-            run = by_path[chunk.path]
-            run.add(result)
-            bar.update(len(chunk.offsets))
-            run.chunks_left -= 1
-            if run.chunks_left == 0:
-                bar.set_postfix_str(run.shard.name)
-                _commit(run, config, encoders, blanks, tallies, seconds=time.perf_counter() - committed)
-                run.release()
-                frames += run.records
-                committed = time.perf_counter()
+        with _Writer() as writer:
+            for chunk, result in workers.map(stream, frames_in_flight=FRAMES_IN_FLIGHT_BATCHES * config.batch_size):
+                run = by_path[chunk.path]
+                run.add(result)
+                bar.update(len(chunk.offsets))
+                run.chunks_left -= 1
+                if run.chunks_left == 0:
+                    bar.set_postfix_str(run.shard.name)
+                    if run.batches is not None:
+                        run.batches.flush()  # the shard's last batch to the encoders, from this thread
+                    writer.commit(run, config, encoders, blanks, tallies, time.perf_counter() - committed)
+                    frames += run.records
+                    committed = time.perf_counter()
     finally:
         indexing.shutdown(wait=False, cancel_futures=True)
     return frames
+
+
+class _Writer:
+    """The shards' commits, in shard order, in a thread of their own, so that the main process goes
+    on feeding the encoders while a shard's outputs wait for the device and reach the disk. One
+    commit at a time waits to start: at most two shards' results are held. A commit's error stops
+    the run when the next shard is handed over, or when the stream ends. A context manager."""
+
+    def __init__(self):
+        self.thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="commit")
+        self.pending: concurrent.futures.Future | None = None
+
+    def commit(self, run: _ShardRun, *args) -> None:
+        """`_commit(run, *args)`, then the shard's results released, after the shard before it."""
+        self.wait()
+        self.pending = self.thread.submit(_commit_and_release, run, *args)
+
+    def wait(self) -> None:
+        if self.pending is not None:
+            pending, self.pending = self.pending, None
+            pending.result()
+
+    def __enter__(self) -> _Writer:
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        try:
+            self.wait()  # the last shard's commit (on an error too: finished outputs are kept)
+        finally:
+            self.thread.shutdown()
+
+
+def _commit_and_release(run: _ShardRun, *args) -> None:
+    _commit(run, *args)
+    run.release()
 
 
 def _commit(run: _ShardRun, config: PreprocessConfig, encoders: dict, blanks: dict,
@@ -349,7 +387,7 @@ def _commit(run: _ShardRun, config: PreprocessConfig, encoders: dict, blanks: di
                              table.num_rows, run.skipped_kinematics, seconds)
         statistics.record(config.cache, "kinematics", shard.name, statistics.kinematics_sums(table))
         _count(tallies["kinematics"], table.num_rows, run.skipped_kinematics)
-    embeddings, tokens = run.batches.finish() if run.batches is not None else ({}, {})  # waits for the device
+    embeddings, tokens = run.batches.results() if run.batches is not None else ({}, {})  # waits for the device
     if IN_WORKERS in run.encoders_needed:
         embeddings[IN_WORKERS] = (np.concatenate(run.thumbnails) if run.thumbnails
                                   else np.zeros((0, encoders[IN_WORKERS].dim), np.float32))

@@ -1,5 +1,6 @@
 import gc
 import json
+import logging
 import os
 import shutil
 import signal
@@ -23,6 +24,7 @@ from features.kinematics import KINEMATICS_DIR, KINEMATICS_SCHEMA, read_kinemati
 from features.panorama import front_panorama
 from features.store import TOKENS_GROUP, group_path, read_blank_embedding, read_embeddings, shard_groups
 from features.token_grid import DEFAULT_TOKEN_GRID, TokenGrid
+from pipeline import decode
 from pipeline import preprocess as preprocess_module
 from pipeline.decode import RECORDS_PER_CHUNK, Chunk, WorkerPool
 from pipeline.lock import cache_lock
@@ -236,6 +238,23 @@ def test_the_worker_stream_gives_the_cache_of_the_inline_path(synthetic_data, sy
                                        err_msg=f"{split} {encoder}")
 
 
+def test_without_room_in_shared_memory_the_panoramas_cross_the_pipe_alike(synthetic_data, tmp_path, monkeypatch,
+                                                                        caplog):
+    shared = _run(synthetic_data, tmp_path / "shared", encoders=("vit",), vit="tiny", splits=("val",), workers=2)
+    monkeypatch.setattr(decode.PanoramaSlots, "fit", staticmethod(lambda count: False))
+    with caplog.at_level(logging.WARNING, logger="pipeline.decode"):
+        piped = _run(synthetic_data, tmp_path / "piped", encoders=("vit",), vit="tiny", splits=("val",), workers=2)
+    assert "cross the pipe instead" in caplog.text and piped["frames_read"] == shared["frames_read"]
+    for cache in ("shared", "piped"):
+        names, embeddings = read_embeddings(tmp_path / cache, "vit", "val")
+        if cache == "shared":
+            expected = (names, embeddings)
+        else:
+            assert list(names) == list(expected[0])
+            np.testing.assert_array_equal(embeddings, expected[1])
+    assert not [name for name in os.listdir("/dev/shm") if name.startswith("psm_")]  # every block removed
+
+
 def test_the_pool_keeps_its_window_full_across_a_shard_end(synthetic_data):
     shard_a, shard_b = (s.path for s in find_shards(synthetic_data, ("val",)))
     chunks = [Chunk(path=str(path), split="val", start_index=k, offsets=[offset], kinematics=True, panoramas=False,
@@ -268,7 +287,7 @@ def test_nothing_of_a_committed_shard_is_still_referenced(synthetic_data, tmp_pa
     # Every shard's results (kinematics tables, thumbnails, panoramas, the encoders' outputs) are
     # watched by weak references; when a shard is committed, those of every shard before it must be gone.
     watched: dict[str, list[weakref.ref]] = {}
-    add, finish, commit = preprocess_module._ShardRun.add, EncoderBatches.finish, preprocess_module._commit
+    add, results, commit = preprocess_module._ShardRun.add, EncoderBatches.results, preprocess_module._commit
     committed, alive_at_commit = [], []
 
     def watched_add(run, result):
@@ -276,12 +295,11 @@ def test_nothing_of_a_committed_shard_is_still_referenced(synthetic_data, tmp_pa
         watched.setdefault(run.shard.name, []).extend(weakref.ref(o) for o in objects if o is not None)
         add(run, result)
 
-    def watched_finish(batches):
-        embeddings, tokens = finish(batches)
+    def watched_results(batches):
         for lists in (batches.embeddings, batches.tokens):  # the device tensors it gathered
             for tensors in lists.values():
                 watched.setdefault(current[0], []).extend(weakref.ref(tensor) for tensor in tensors)
-        return embeddings, tokens
+        return results(batches)
 
     current = [None]
 
@@ -293,7 +311,7 @@ def test_nothing_of_a_committed_shard_is_still_referenced(synthetic_data, tmp_pa
         committed.append(run.shard.name)
 
     monkeypatch.setattr(preprocess_module._ShardRun, "add", watched_add)
-    monkeypatch.setattr(EncoderBatches, "finish", watched_finish)
+    monkeypatch.setattr(EncoderBatches, "results", watched_results)
     monkeypatch.setattr(preprocess_module, "_commit", watched_commit)
     _run(synthetic_data, tmp_path / "cache", encoders=("thumbnail", "vit"), vit="tiny")
     assert len(committed) == len(find_shards(synthetic_data)) >= 4
