@@ -8,6 +8,7 @@ as JSON to the file RESULT. `bench.timing.in_child` starts it and reads RESULT.
                               pyarrow cost (bench.train)
     train CONFIG              a training run of CONFIG, a TrainConfig as JSON, e.g. under torchrun
                               (bench.gpu): its summary
+    score CACHE RUN OUT DEVICE  `score` of RUN into OUT, in a process that trained nothing (bench.gpu)
 
 A job imports what it needs when it runs (this module imports only json and sys), so that a fresh
 process's peak is its job's.
@@ -54,7 +55,14 @@ def _train(config: str) -> dict | None:
     return train(TrainConfig(**json.loads(config)))
 
 
-JOBS = {"preprocess": _preprocess, "load": _load, "import": _import, "train": _train}
+def _score(cache: str, run: str, out: str, device: str) -> dict:
+    from model.score import ScoreConfig, score
+
+    score(ScoreConfig(cache=cache, run=run, out=out, device=device, report=False))
+    return {}
+
+
+JOBS = {"preprocess": _preprocess, "load": _load, "import": _import, "train": _train, "score": _score}
 
 
 def run_job(job: str, result: str, *args: str) -> None:

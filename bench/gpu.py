@@ -6,8 +6,9 @@ writes a JSON copy.
 1. Stage 1 on realistic full-size synthetic frames with the real encoder architectures (random
    ViT-B/16@384, CLIP ViT-B/32, DINOv2-B): frames/s of each encoder and of all three together,
    how busy the GPU was (NVML, when nvidia-ml-py is installed, and the frames/s over what the
-   encoders do alone on ready panoramas), the decode workers used, and the decode workers alone,
-   so that the table names the bottleneck.
+   encoders do alone on ready panoramas), the decode workers used; and the three ceilings that
+   name the bottleneck: the decode workers alone, the main process moving the workers' panoramas
+   to the device with nothing encoding them (the transfer), and the encoders alone.
 2. The device's autocast embeddings against CPU float32 ones of the same panoramas: cosine
    similarity per frame, the minimum.
 3. Training the paper-size model from a cache: samples/s in one process and under
@@ -16,8 +17,11 @@ writes a JSON copy.
 4. score and submit with a checkpoint trained on the device, on the device and on the CPU: the
    metrics and the submitted trajectories must agree.
 
-Without a CUDA device the CUDA-only figures say so instead of a number. `--quick` (tiny encoders,
-small frames, a compact network) runs the same code anywhere in a minute or two; a test runs it.
+Each part's rows are printed, and the JSON copy rewritten, as soon as the part is done, so a run
+cut off by its time slot still gives what it measured; `--markdown FILE` writes the table for
+docs/benchmarks.md too. The full check stops at once, saying what torch sees, where there is no
+working GPU, unless `--device cpu` asks for the CPU; `--quick` (tiny encoders, small frames, a
+compact network) runs the same code anywhere in a minute or two, and a test runs it so.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import tempfile
 import threading
 import time
@@ -38,29 +43,34 @@ import torch
 from bench.preprocess import realistic_shards
 from bench.timing import in_child
 from bench.train import SIMULATED_DIMS, write_simulated_cache
-from common.device import autocast_dtype, default_device
+from common.atomic import atomic_file, write_json
+from common.device import autocast_dtype, check_device_spec, default_device
+from common.errors import UsageError
 from common.options import option, parse_config
+from common.processes import cores_per_rank
 from features.dataset import holdout_split, load_split
-from features.encoders import PretrainedEncoder, load_encoder
+from features.encoders import EncoderBatches, PretrainedEncoder, load_encoder
 from features.manifest import entries
 from features.panorama import front_panorama
 from features.preprocessing import upload
 from features.weights import save_random_checkpoint
 from model.network.loss import winner_takes_all_loss
 from model.network.mtrvp import MTRVP
-from model.score import ScoreConfig, score
+from model.score import PREDICTIONS_FILE, ScoreConfig, load_predictions, score
 from model.submission import SubmitConfig, read_submission, submit
 from model.train import TrainConfig, build_optimizer, cache_normalization, model_config, train
-from pipeline.preprocess import PreprocessConfig, preprocess
+from pipeline.decode import RECORDS_PER_CHUNK, Chunk, WorkerPool
+from pipeline.preprocess import FRAMES_IN_FLIGHT_BATCHES, PreprocessConfig, preprocess
 from pipeline.synth.release import SynthConfig, generate
 from wod_e2e.frames import parse_frame
 from wod_e2e.shards import find_shards
-from wod_e2e.tfrecord import read_records
+from wod_e2e.tfrecord import index_records, read_records
 
 NO_CUDA = "no CUDA device"
 DEVICE_ENCODERS = ("vit", "clip", "dino")
 BUSY_SAMPLE_SECONDS = 0.1
 DEVICE_ALONE_BATCHES = 5
+BELOW_CEILING = 0.8  # a stage 1 run this far below the decode and encoder ceilings waits for the main process
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,14 +117,16 @@ class GpuBench:
     workers: int | None = option(None, "stage 1 decode workers (default: the cores available)")
     data: Path | None = option(None, "a WOD-E2E directory for the score and submit part (default: a small "
                                      "synthetic one, made here)", must_exist=True)
+    markdown: Path | None = option(None, "also write the table as Markdown to this file (for docs/benchmarks.md)")
 
 
 class GpuBusy:
     """The GPU's utilisation while the block runs, sampled from NVML (the share of time a kernel was
-    running); `fraction` is None off CUDA or without nvidia-ml-py."""
+    running); `fraction` is None off CUDA or without NVML, and `unavailable` then says why."""
 
     def __init__(self, device: torch.device):
         self.device, self.samples, self.fraction = device, [], None
+        self.unavailable = None if device.type == "cuda" else NO_CUDA
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._sample, daemon=True)
 
@@ -127,6 +139,10 @@ class GpuBusy:
             try:
                 torch.cuda.utilization(self.device)
             except ModuleNotFoundError:  # pynvml, from nvidia-ml-py (pip install -e '.[bench]')
+                self.unavailable = "pip install -e '.[bench]' for nvidia-ml-py"
+                return self
+            except Exception as error:  # noqa: BLE001 - an NVML that is there but does not load: no figure, no abort
+                self.unavailable = f"NVML does not load: {type(error).__name__}: {error}"
                 return self
             self._thread.start()
         return self
@@ -183,9 +199,11 @@ def stage1(work: Path, sizes: Sizes, device: torch.device, workers: int | None) 
             summary = preprocess(PreprocessConfig(data=data, cache=cache, stages=("images",), encoders=encoders,
                                                   **checkpoints, device=str(device), workers=workers,
                                                   batch_size=sizes.batch_size, force=True), progress=False)
-        return {"frames_per_s": _last_shard_rate(cache), "workers": summary["workers"], "gpu_busy_nvml": busy.fraction}
+        return {"frames_per_s": _last_shard_rate(cache), "workers": summary["workers"], "gpu_busy_nvml": busy.fraction,
+                "nvml_unavailable": busy.unavailable}
 
     runs = {"decode workers alone": run(("thumbnail",))}  # the thumbnail is computed in the workers
+    runs["transfer alone"] = transfer_alone(data, workers, sizes.batch_size, device)
     runs.update({name: run((name,)) for name in DEVICE_ENCODERS})
     runs["all three"] = run(DEVICE_ENCODERS)
     panoramas = np.stack([front_panorama(parse_frame(payload).images)
@@ -197,9 +215,53 @@ def stage1(work: Path, sizes: Sizes, device: torch.device, workers: int | None) 
         if name in alone:
             row["device_alone_frames_per_s"] = alone[name]
             row["busy_estimate"] = row["frames_per_s"] / alone[name]  # the encoders' share of the wall time
-    decode, encode = runs["decode workers alone"]["frames_per_s"], alone["all three"]
     return {"encoders": sizes.encoders, "frames": sizes.shards * sizes.records_per_shard, "runs": runs,
-            "checkpoints": checkpoints, "bottleneck": "decode workers" if decode < encode else "encoders"}
+            "checkpoints": checkpoints,
+            "bottleneck": bottleneck(runs["all three"]["frames_per_s"], runs["decode workers alone"]["frames_per_s"],
+                                     runs["transfer alone"]["frames_per_s"], alone["all three"])}
+
+
+def bottleneck(achieved: float, decode: float, transfer: float, encode: float) -> str:
+    """What limits stage 1, from what it achieved with the three encoders and its three ceilings:
+    the decode workers alone, the transfer alone (decode workers, then the main process moving
+    their panoramas to the device, nothing encoding), the encoders alone on a ready batch. A run
+    well below both the decode and the encoders' ceilings waits for neither: the main process."""
+    if achieved < BELOW_CEILING * min(decode, encode):
+        return "main process / transfer" + ("" if transfer < min(decode, encode) else
+                                            " (its ceiling alone is higher: the encoders and the transfer contend)")
+    return "decode workers" if decode < encode else "encoders"
+
+
+class NoEncoder:
+    """An encoder that encodes nothing: what the panoramas' way to the device costs alone."""
+
+    dim = 1
+
+    def embed(self, batch: torch.Tensor, grid=None) -> tuple[torch.Tensor, None]:
+        return torch.zeros(len(batch), self.dim, device=batch.device), None
+
+
+def transfer_alone(data: Path, workers: int | None, batch_size: int, device: torch.device) -> dict:
+    """frames/s of the decode workers and the main process taking their panoramas (shared memory)
+    into batches on the device, as preprocess does, with `NoEncoder` for the encoders; the last
+    shard's rate, as the other runs'."""
+    workers = cores_per_rank() if workers is None else workers
+    shards = find_shards(data)
+    with WorkerPool(workers) as pool:
+        for shard in shards:
+            records = list(index_records(shard.path))
+            chunks = [Chunk(path=str(shard.path), split=shard.split, start_index=first, kinematics=False,
+                            offsets=[offset for _, offset, _ in records[first:first + RECORDS_PER_CHUNK]],
+                            panoramas=True, thumbnail_grid=None, clusters={}, skip=False)
+                      for first in range(0, len(records), RECORDS_PER_CHUNK)]  # as an undamaged shard's
+            batches = EncoderBatches({"none": NoEncoder()}, batch_size, device)
+            started = time.perf_counter()
+            for _, result in pool.map(chunks, frames_in_flight=FRAMES_IN_FLIGHT_BATCHES * batch_size):
+                batches.add(result.panoramas)
+            batches.flush()
+            batches.results()  # waits for the device
+            rate = len(records) / (time.perf_counter() - started)
+    return {"frames_per_s": rate, "workers": workers}
 
 
 def precision(checkpoints: dict[str, str], panoramas: np.ndarray, device: torch.device) -> dict:
@@ -211,7 +273,8 @@ def precision(checkpoints: dict[str, str], panoramas: np.ndarray, device: torch.
         on_device = load_encoder(name, checkpoints[name], str(device))
         reference = load_encoder(name, checkpoints[name], "cpu").encode(panoramas)  # [N, D] float32
         embeddings = on_device.encode(panoramas)
-        cosine = (embeddings * reference).sum(1) / (np.linalg.norm(embeddings, axis=1) * np.linalg.norm(reference, axis=1))
+        norms = np.linalg.norm(embeddings, axis=1) * np.linalg.norm(reference, axis=1)
+        cosine = (embeddings * reference).sum(1) / norms
         rows[name] = {"dtype": on_device.metadata["dtype"], "min_cosine": float(cosine.min()),
                       "median_cosine": float(np.median(cosine))}
     return rows
@@ -316,6 +379,10 @@ def score_and_submit(work: Path, data: Path, sizes: Sizes, device: torch.device,
                       **{**sizes.network, "size": "compact"}))
     metrics = {where: score(ScoreConfig(cache=cache, run=run, out=run / f"score-{where}", device=on, report=False))
                for where, on in (("device", str(device)), ("cpu", "cpu"))}
+    # The same score in a process that never trained: one setting of the device's arithmetic everywhere
+    in_child("score", str(cache), str(run), str(run / "score-fresh"), str(device))
+    trained_here = load_predictions(run / "score-device" / PREDICTIONS_FILE)[1]
+    fresh = load_predictions(run / "score-fresh" / PREDICTIONS_FILE)[1]
     submitted = {}
     for where, on in (("device", str(device)), ("cpu", "cpu")):
         path = work / f"submission-{where}.tar.gz"
@@ -330,6 +397,7 @@ def score_and_submit(work: Path, data: Path, sizes: Sizes, device: torch.device,
     return {"compared": "CPU against CPU: " + NO_CUDA if device.type != "cuda" else f"{device} against cpu",
             "metrics_compared": len(differences), "max_metric_difference": differences[worst],
             "max_metric_difference_key": worst, "rfs": {k: metrics[k]["rfs"] for k in metrics},
+            "max_fresh_process_difference_m": float(np.abs(trained_here - fresh).max()),
             "submission_frames": len(names), "same_submitted_frames": list(names) == list(cpu_names),
             "max_submitted_difference_m": float(np.abs(device_trajectories - cpu_trajectories).max())}
 
@@ -344,61 +412,100 @@ def panoramas_of(data: Path, count: int) -> np.ndarray:
     return np.stack(frames[:count])
 
 
-def run(config: GpuBench) -> dict:
-    """Every part of the check, the table printed, the JSON copy written; returns what was measured."""
-    sizes = QUICK if config.quick else FULL
+def working_device(config: GpuBench) -> torch.device:
+    """The device the check runs on; the full check refuses, at once, a machine where torch sees no
+    working GPU (unless --device cpu asks for the CPU), saying what torch sees."""
+    if config.device is not None:
+        check_device_spec(config.device)
     device = torch.device(config.device or default_device())
+    if device.type == "cpu" and config.device != "cpu" and not config.quick:
+        build = f"CUDA {torch.version.cuda} build" if torch.version.cuda else "a CPU-only build"
+        visible = os.environ.get("CUDA_VISIBLE_DEVICES")
+        raise UsageError(f"the full GPU check needs a working GPU, and torch {torch.__version__} ({build}) sees "
+                         f"{torch.cuda.device_count()} CUDA devices"
+                         + (f" (CUDA_VISIBLE_DEVICES={visible!r})" if visible is not None else "")
+                         + ": give --device cpu to run it on the CPU anyway (its base encoders take tens of "
+                           "minutes there), or --quick")
+    return device
+
+
+def run(config: GpuBench) -> dict:
+    """Every part of the check; each part's rows printed and the JSON copy (and the Markdown table)
+    rewritten as soon as it is done. Returns what was measured."""
+    sizes = QUICK if config.quick else FULL
+    device = working_device(config)
     started = time.perf_counter()
+    results = {"machine": {"device": torch.cuda.get_device_name(device) if device.type == "cuda" else NO_CUDA,
+                           "platform": platform.platform(), "cpus": len(os.sched_getaffinity(0)),
+                           "torch": torch.__version__, "quick": config.quick}}
+    print(f"GPU check on {results['machine']['device']} ({'quick' if config.quick else 'full'})", flush=True)
+    rows = [("figure", "value")]
+
+    def done(part: str, figures: dict) -> None:
+        results[part] = figures
+        results["machine"]["seconds"] = time.perf_counter() - started
+        new = SECTION_ROWS[part](figures, results["machine"])
+        rows.extend(new)
+        for row in new:
+            print("  ".join(row), flush=True)
+        write_json(config.json, results)
+        if config.markdown is not None:
+            with atomic_file(config.markdown) as tmp:
+                tmp.write_text(markdown(rows, results["machine"]))
+
     with tempfile.TemporaryDirectory() as work:
         work = Path(work)
         data = config.data
         if data is None:
             data = work / "synth"
             generate(data, sizes.synth, progress=False)
-        results = {"stage1": stage1(work, sizes, device, config.workers)}
-        results["score_submit"] = score_and_submit(work, data, sizes, device, config.workers)
-        results["precision"] = precision(results["stage1"]["checkpoints"], panoramas_of(data, sizes.precision_frames),
-                                         device)
-        results["training"] = training(work, sizes, device)
-    results["machine"] = {"device": torch.cuda.get_device_name(device) if device.type == "cuda" else NO_CUDA,
-                          "platform": platform.platform(), "cpus": len(os.sched_getaffinity(0)),
-                          "torch": torch.__version__, "seconds": time.perf_counter() - started}
-    rows = table(results)
-    widths = [max(len(row[i]) for row in rows) for i in range(2)]
-    print(f"\nGPU check on {results['machine']['device']} ({'quick' if config.quick else 'full'}, "
-          f"{results['machine']['seconds']:.0f} s)")
-    for row in rows:
-        print("  ".join(cell.ljust(width) for cell, width in zip(row, widths)))
-    config.json.write_text(json.dumps(results, indent=1, default=str))
-    print(f"\nJSON copy: {config.json}")
+        done("stage1", stage1(work, sizes, device, config.workers))
+        done("score_submit", score_and_submit(work, data, sizes, device, config.workers))
+        done("precision", precision(results["stage1"]["checkpoints"], panoramas_of(data, sizes.precision_frames),
+                                    device))
+        done("training", training(work, sizes, device))
+    print(f"\n{results['machine']['seconds']:.0f} s; JSON copy: {config.json}"
+          + (f"; Markdown: {config.markdown}" if config.markdown is not None else ""))
     return results
 
 
-def _share(value: float | None) -> str:
-    return f"{100 * value:.0f} %" if value is not None else "n/a (pip install -e '.[bench]' for nvidia-ml-py)"
+def markdown(rows: list[tuple[str, str]], machine: dict) -> str:
+    """The table as Markdown, headed by the machine it ran on."""
+    head = (f"GPU check on {machine['device']} ({machine['cpus']} CPUs, torch {machine['torch']}, "
+            f"{'quick' if machine['quick'] else 'full'}, {machine['seconds']:.0f} s so far)\n\n")
+    lines = [f"| {a} | {b} |" for a, b in rows[:1]] + ["|---|---|"] + [f"| {a} | {b} |" for a, b in rows[1:]]
+    return head + "\n".join(lines) + "\n"
 
 
-def table(results: dict) -> list[tuple[str, str]]:
-    cuda = results["machine"]["device"] != NO_CUDA
-    stage, rows = results["stage1"], [("figure", "value")]
+def _share(value: float | None, unavailable: str | None = None) -> str:
+    return f"{100 * value:.0f} %" if value is not None else f"n/a ({unavailable or 'not measured'})"
+
+
+def stage1_rows(stage: dict, machine: dict) -> list[tuple[str, str]]:
+    rows = []
     for name, row in stage["runs"].items():
         value = f"{row['frames_per_s']:.1f} frames/s, {row['workers']} decode workers"
         if "busy_estimate" in row:
             value += (f"; the encoders alone {row['device_alone_frames_per_s']:.0f} frames/s, busy "
-                      f"{_share(row['busy_estimate'])} of the time" +
-                      (f" (NVML: {_share(row['gpu_busy_nvml'])})" if cuda else ""))
+                      f"{_share(row['busy_estimate'])} of the time; NVML: "
+                      f"{_share(row['gpu_busy_nvml'], row['nvml_unavailable'])}")
         rows.append((f"stage 1, {stage['encoders']} {name}", value))
     rows.append(("stage 1 bottleneck", stage["bottleneck"]))
-    accuracy = results["precision"]
+    return rows
+
+
+def precision_rows(accuracy: dict, machine: dict) -> list[tuple[str, str]]:
     if "status" in accuracy:
-        rows.append(("autocast vs CPU float32 embeddings, cosine", accuracy["status"]))
-    for name in DEVICE_ENCODERS:
-        if name in accuracy:
-            row = accuracy[name]
-            rows.append((f"{name} {row['dtype']} vs CPU float32, {accuracy['frames']} panoramas",
-                         f"cosine min {row['min_cosine']:.5f}, median {row['median_cosine']:.5f}"))
-    trained = results["training"]
-    for key, label in (("one_process", "one process"), ("torchrun_one_process", f"torchrun, 1 process, {trained['backend']}")):
+        return [("autocast vs CPU float32 embeddings, cosine", accuracy["status"])]
+    return [(f"{name} {row['dtype']} vs CPU float32, {accuracy['frames']} panoramas",
+             f"cosine min {row['min_cosine']:.5f}, median {row['median_cosine']:.5f}")
+            for name, row in accuracy.items() if name in DEVICE_ENCODERS]
+
+
+def training_rows(trained: dict, machine: dict) -> list[tuple[str, str]]:
+    rows = []
+    for key, label in (("one_process", "one process"),
+                       ("torchrun_one_process", f"torchrun, 1 process, {trained['backend']}")):
         figures = trained[key]
         rows.append((f"training {trained['size']}, batch {trained['batch_size']}, {label}",
                      f"{figures['samples_per_s']:,.0f} samples/s; evaluation and checkpoints "
@@ -406,17 +513,30 @@ def table(results: dict) -> list[tuple[str, str]]:
     step = trained["step_ms"]
     rows.append(("training step split", f"data {step['data_ms']:.2f} ms, forward + backward "
                  f"{step['forward_backward_ms']:.2f} ms, optimiser {step['optimizer_ms']:.2f} ms"))
-    checked = results["score_submit"]
-    rows.append((f"score: {checked['compared']}", f"{checked['metrics_compared']} metrics, largest difference "
-                 f"{checked['max_metric_difference']:.2e} ({checked['max_metric_difference_key']})"))
-    rows.append((f"submit: {checked['compared']}", f"{checked['submission_frames']} frames, "
-                 f"{'the same' if checked['same_submitted_frames'] else 'DIFFERENT'} frames, largest "
-                 f"waypoint difference {checked['max_submitted_difference_m']:.2e} m"))
     return rows
 
 
+def score_submit_rows(checked: dict, machine: dict) -> list[tuple[str, str]]:
+    return [(f"score: {checked['compared']}", f"{checked['metrics_compared']} metrics, largest difference "
+             f"{checked['max_metric_difference']:.2e} ({checked['max_metric_difference_key']})"),
+            ("score in the process that trained, against a fresh process", f"largest prediction difference "
+             f"{checked['max_fresh_process_difference_m']:.2e} m"),
+            (f"submit: {checked['compared']}", f"{checked['submission_frames']} frames, "
+             f"{'the same' if checked['same_submitted_frames'] else 'DIFFERENT'} frames, largest "
+             f"waypoint difference {checked['max_submitted_difference_m']:.2e} m")]
+
+
+SECTION_ROWS = {"stage1": stage1_rows, "score_submit": score_submit_rows, "precision": precision_rows,
+                "training": training_rows}
+
+
 def main(argv: list[str] | None = None) -> dict:
-    return run(parse_config(GpuBench, argv, "python -m bench.gpu", __doc__))
+    config = parse_config(GpuBench, argv, "python -m bench.gpu", __doc__)
+    try:
+        return run(config)
+    except UsageError as error:  # one line and status 2, as the command line gives a call that cannot run
+        print(f"python -m bench.gpu: error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 if __name__ == "__main__":
