@@ -23,11 +23,11 @@ import torch
 from tqdm import tqdm
 
 from common.atomic import write_json
-from common.device import default_device
+from common.device import default_device, run_devices
 from common.errors import UsageError
 from common.options import option
 from common.progress import progress_bar
-from common.workers import SPAWN, process_pool
+from common.workers import SPAWN, claimed_device, device_pool
 from features.encoder_names import ENCODERS, TINY_CHECKPOINTS
 from model import score, submission, train
 from model.checkpoint import SEED_DIR, checkpoint_path
@@ -149,7 +149,9 @@ def _init_worker(lock, slots, threads: int) -> None:
     torch.set_num_threads(threads)
 
 
-def _train_and_score(run: DemoRun, cache: Path, runs: Path, settings: DemoSettings, device: str) -> str:
+def _train_and_score(run: DemoRun, cache: Path, runs: Path, settings: DemoSettings, device: str | None = None) -> str:
+    """Train and score one run, on `device`, or in a worker of `device_pool` on the one it holds."""
+    device = device or claimed_device()
     summaries = train.train_seeds(train_config(run, cache, runs, settings, device))
     score.score(score.ScoreConfig(cache=cache, run=runs / run.name, split="val", device=device,
                                   report_frames=settings.report_frames))
@@ -159,27 +161,29 @@ def _train_and_score(run: DemoRun, cache: Path, runs: Path, settings: DemoSettin
 def _train_and_score_all(cache: Path, runs: Path, settings: DemoSettings, config: DemoConfig) -> dict:
     """Train and score every unfinished run; returns run name -> its val metrics.
 
-    The compact networks are too small for a CPU's threads to speed up one run, so on a CPU the runs
-    go to worker processes, one per core."""
+    The compact networks are too small for a CPU's threads or for DDP to speed up one run, so the
+    runs go to worker processes: one per core on a CPU (at most MAX_PARALLEL_RUNS), one per GPU on a
+    machine with several."""
     # The runs of several seeds first: started last, they would finish long after the rest.
     todo = sorted((run for run in DEMO_RUNS if not _finished(run, runs)), key=lambda run: -len(run.seeds))
     cores = os.cpu_count() or 1
-    workers = 1 if config.device != "cpu" else max(1, min(cores, MAX_PARALLEL_RUNS, len(todo)))
+    devices = (["cpu"] * max(1, min(cores, MAX_PARALLEL_RUNS, len(todo))) if config.device == "cpu"
+               else run_devices(config.device)[:max(1, len(todo))])
     if todo:
-        _stage(f"train and score {len(todo)} runs ({workers} at a time) -> {runs}")
-    if workers == 1:
+        _stage(f"train and score {len(todo)} runs ({len(devices)} at a time) -> {runs}")
+    if len(devices) == 1:
         for run in todo:
             tqdm.write(_train_and_score(run, cache, runs, settings, config.device))
     elif todo:
         lock = SPAWN.RLock()  # the bars' lock, shared with the workers (tqdm's own is fork-made)
         tqdm.set_lock(lock)
         slots = SPAWN.Queue()
-        for slot in range(workers):
+        for slot in range(len(devices)):
             slots.put(slot + 1)
         # a failed run stops the demo without training the runs still waiting
-        with (process_pool(workers, _init_worker, (lock, slots, max(1, cores // workers))) as pool,
+        with (device_pool(devices, _init_worker, (lock, slots, max(1, cores // len(devices)))) as pool,
               progress_bar(total=len(todo), desc="demo runs", unit="run", position=0) as bar):
-            jobs = [pool.submit(_train_and_score, run, cache, runs, settings, config.device) for run in todo]
+            jobs = [pool.submit(_train_and_score, run, cache, runs, settings) for run in todo]
             for job in concurrent.futures.as_completed(jobs):
                 tqdm.write(job.result())
                 bar.update()
