@@ -99,10 +99,12 @@ class TrainedRun:
     def uses_public_model_pretraining(self) -> bool:
         return any(bool(meta.get("pretrained")) for meta in self.encoder_metadata.values())
 
-    def predict(self, data: SplitData, blank_images: bool = False,
-                batch_size: int = PREDICT_BATCH_SIZE) -> tuple[np.ndarray, np.ndarray]:
-        """(trajectories [N, K, 20, 2] float32 metres in the t=0 ego frame, probabilities [N, K])."""
-        return predict_rows(self.model, self._input(data, blank_images), batch_size=batch_size)
+    def predict(self, data: SplitData, blank_images: bool = False, batch_size: int = PREDICT_BATCH_SIZE,
+                rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(trajectories [M, K, 20, 2] float32 metres in the t=0 ego frame, probabilities [M, K]) of the
+        frames at `rows` [M] (all N without), their past frames joined over the whole split."""
+        rows = None if rows is None else torch.as_tensor(rows)
+        return predict_rows(self.model, self._input(data, blank_images), rows, batch_size=batch_size)
 
     def attention(self, data: SplitData, rows, modes=None, blank_images: bool = False) -> ContextAttention:
         """Where the decoder looks in the frames at `rows` (`attention_rows`), whose top-1 modes are

@@ -189,14 +189,15 @@ def submit(config: SubmitConfig) -> dict:
                          f"{Path(config.out) / config.method_name}.tar.gz")
     run = load_run(config.run, config.checkpoint, config.device or default_device())
     data = load_split(config.cache, TEST_SPLIT, run.encoders, run.token_encoders)
-    trajectories, probabilities = run.predict(data)
-    selected = select_modes(trajectories, probabilities, data.initial_speed.numpy(), config.select)  # [N]
-    submitted = top1(trajectories, probabilities, selected)  # [N, 20, 2]
-
     data_dir = config.data or _data_dir(Path(config.cache), _first_source_file(config.cache))
     expected = load_submission_frames(data_dir)
     wanted = set(expected)
-    keep = np.array([frame_key(name) in wanted for name in data.frame_names], dtype=bool)
+    listed = np.flatnonzero([frame_key(name) in wanted for name in data.frame_names])  # [M] of the split's N
+    # Only the listed frames are predicted (1,505 of the release's 205 k test frames), each with its past
+    # frames from the whole split.
+    trajectories, probabilities = run.predict(data, rows=listed)  # [M, K, 20, 2], [M, K]
+    selected = select_modes(trajectories, probabilities, data.initial_speed.numpy()[listed], config.select)  # [M]
+    submitted = top1(trajectories, probabilities, selected)  # [M, 20, 2]
 
     encoder_parameters = sum(int(meta.get("parameters", 0)) for meta in run.encoder_metadata.values())
     pretrained = [meta["checkpoint"] for meta in run.encoder_metadata.values() if meta.get("pretrained")]
@@ -206,7 +207,7 @@ def submit(config: SubmitConfig) -> dict:
         uses_public_model_pretraining=run.uses_public_model_pretraining,
         authors=tuple(config.authors), affiliation=config.affiliation, description=config.description,
         method_link=config.method_link, public_model_names=tuple(config.public_model_names or pretrained))
-    summary = write_submission(config.out, list(data.frame_names[keep]), submitted[keep], info, expected,
+    summary = write_submission(config.out, list(data.frame_names[listed]), submitted, info, expected,
                                config.allow_partial)
     return summary | {"num_model_parameters": info.num_model_parameters,
                       "uses_public_model_pretraining": info.uses_public_model_pretraining}
