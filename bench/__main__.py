@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from bench import baselines, encoders, gpu, metrics, panorama, preprocess, slim, synth, token_cost, train
+from bench import baselines, encoders, gpu, metrics, panorama, preprocess, scale, slim, synth, token_cost, train
 from common.options import option, parse_config
 
 
@@ -148,14 +148,18 @@ class BenchConfig:
     quick: bool = option(False, "smaller sizes, fewer repeats (a few minutes)")
     gpu: bool = option(False, "the GPU check instead (bench/gpu.py): stage 1, precision, training, score and "
                               "submit on this machine's GPU")
+    scale: bool = option(False, "the real-size rehearsal instead (bench/scale.py): every stage at the release's "
+                                "numbers of shards and frames, about half an hour and 10 GB of disk")
     json: Path | None = option(None, "where to write the JSON copy (default: bench_results.json, or "
-                                     "gpu_results.json with --gpu)")
+                                     "gpu_results.json with --gpu, scale_results.json with --scale)")
 
 
 def run(config: BenchConfig) -> dict:
     """Every benchmark, the table printed, the JSON copy written; returns what was measured."""
     if config.gpu:
         return gpu.run(gpu.GpuBench(quick=config.quick, json=config.json or Path("gpu_results.json")))
+    if config.scale:
+        return scale.run(scale.ScaleBench(quick=config.quick, json=config.json or Path("scale_results.json")))
     commit = measured_commit()
     results = run_all(config.quick)
     rows = table(results)

@@ -2,13 +2,17 @@
 does JOB and writes what it measured, with the process's peak resident memory (`peak_rss`, bytes),
 as JSON to the file RESULT. `bench.timing.in_child` starts it and reads RESULT.
 
-    preprocess ARGS...        a preprocess run, ARGS as `mtrvp preprocess` takes them (bench.preprocess)
+    preprocess ARGS...        a preprocess run, ARGS as `mtrvp preprocess` takes them (bench.preprocess,
+                              bench.scale): its seconds, frames read and outputs written
     load CACHE ENCODER,...    the cache's training split loaded with these encoders (bench.train)
     import                    the dataset's modules imported, nothing loaded: what torch, zarr and
                               pyarrow cost (bench.train)
     train CONFIG              a training run of CONFIG, a TrainConfig as JSON, e.g. under torchrun
                               (bench.gpu): its summary
-    score CACHE RUN OUT DEVICE  `score` of RUN into OUT, in a process that trained nothing (bench.gpu)
+    score CACHE RUN OUT DEVICE  `score` of RUN's val predictions into OUT, in a process that trained
+                              nothing (bench.gpu, bench.scale): its seconds
+    submit CACHE RUN OUT DATA DEVICE  `submit` of RUN to the file OUT, the listed frames read from
+                              DATA's side file (bench.scale): its seconds and frames
 
 A job imports what it needs when it runs (this module imports only json and sys), so that a fresh
 process's peak is its job's.
@@ -32,8 +36,9 @@ def _preprocess(*args: str) -> dict:
     from common.options import parse_config
     from pipeline.preprocess import PreprocessConfig, preprocess
 
-    preprocess(parse_config(PreprocessConfig, list(args), "python -m bench.child preprocess", __doc__), progress=False)
-    return {}
+    summary = preprocess(parse_config(PreprocessConfig, list(args), "python -m bench.child preprocess", __doc__),
+                         progress=False)
+    return {key: summary[key] for key in ("seconds", "frames_read", "outputs_written", "outputs_up_to_date")}
 
 
 def _load(cache: str, encoders: str) -> dict:
@@ -56,13 +61,28 @@ def _train(config: str) -> dict | None:
 
 
 def _score(cache: str, run: str, out: str, device: str) -> dict:
+    import time
+
     from model.score import ScoreConfig, score
 
+    started = time.perf_counter()
     score(ScoreConfig(cache=cache, run=run, out=out, device=device, report=False))
-    return {}
+    return {"seconds": time.perf_counter() - started}
 
 
-JOBS = {"preprocess": _preprocess, "load": _load, "import": _import, "train": _train, "score": _score}
+def _submit(cache: str, run: str, out: str, data: str, device: str) -> dict:
+    import time
+
+    from model.submission import SubmitConfig, submit
+
+    started = time.perf_counter()
+    summary = submit(SubmitConfig(cache=cache, run=run, out=out, data=data, method_name="scale-rehearsal",
+                                  account="bench@example.com", device=device))
+    return {"seconds": time.perf_counter() - started, "frames": summary["frames"]}
+
+
+JOBS = {"preprocess": _preprocess, "load": _load, "import": _import, "train": _train, "score": _score,
+        "submit": _submit}
 
 
 def run_job(job: str, result: str, *args: str) -> None:

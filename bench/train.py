@@ -54,6 +54,8 @@ SIMULATED_DIMS = {"vit": 768, "clip": 512, "dino": 768}
 WARMUP_STEPS = 30
 FRAMES_PER_SHARD = 10_000
 SIMULATED_STAMP = "simulated"  # in the simulated shards' names: training_simulated.tfrecord-00000-of-00042
+SIMULATED_CLUSTERS = ("Construction", "Intersection", "Pedestrian", "Cyclist", "Multi-Lane Maneuvers",
+                      "Single-Lane Maneuvers", "Cut-ins", "Foreign Object Debris", "Special Vehicles", "Others")
 FRAMES_PER_SEQUENCE = 200  # 20 s at 10 Hz, as WOD-E2E's sequences
 
 
@@ -69,29 +71,31 @@ class TrainBench:
 
 
 def write_simulated_cache(cache: Path, frames: int, dims: dict[str, int], seed: int = SEED,
-                          grid: TokenGrid | None = None, frames_per_shard: int = FRAMES_PER_SHARD) -> None:
-    """A training split of `frames` random frames as preprocess leaves one: through the real writers,
-    in shards named as the release's, each output with its manifest entry and recorded sums; with
-    `grid`, each encoder's random image tokens too (dims[encoder] values a token)."""
+                          grid: TokenGrid | None = None, frames_per_shard: int = FRAMES_PER_SHARD,
+                          split: str = "training", frames_per_sequence: int = FRAMES_PER_SEQUENCE) -> None:
+    """A split of `frames` random frames as preprocess leaves one: through the real writers, in shards
+    named as the release's, each output with its manifest entry and recorded sums; with `grid`, each
+    encoder's random image tokens too (dims[encoder] values a token). The frames of a sequence are
+    consecutive; on val, each sequence's middle frame carries three rated trajectories (the first
+    sequence none, the second two such frames, as in the release) and a scenario cluster; test frames
+    have no future."""
     rng = np.random.default_rng(seed)
     shards = math.ceil(frames / frames_per_shard)
     for shard, first in enumerate(range(0, frames, frames_per_shard)):
         count = min(frames_per_shard, frames - first)
         past = rng.normal(size=(count, PAST_STEPS, 6)).astype(np.float32)
         future = rng.normal(size=(count, FUTURE_STEPS, 3)).astype(np.float32)
-        rows = [Frame(name=f"seq{(first + i) // FRAMES_PER_SEQUENCE:06d}-{(first + i) % FRAMES_PER_SEQUENCE:03d}",
-                      sequence_id=f"seq{(first + i) // FRAMES_PER_SEQUENCE:06d}",
-                      frame_index=(first + i) % FRAMES_PER_SEQUENCE, intent=int(Intent.GO_STRAIGHT),
-                      past_states=past[i], future_states=future[i], rater_trajectories=[],
-                      rater_scores=np.zeros(0, dtype=np.float32), images={}, _context=None)
+        rows = [_simulated_frame(first + i, frames_per_sequence, past[i], None if split == "test" else future[i], split)
                 for i in range(count)]
-        source = f"training_{SIMULATED_STAMP}.tfrecord-{shard:05d}-of-{shards:05d}"
-        table = kinematics_table(rows, list(range(count)), "training", source, {})
+        source = f"{split}_{SIMULATED_STAMP}.tfrecord-{shard:05d}-of-{shards:05d}"
+        clusters = ({row.sequence_id: SIMULATED_CLUSTERS[int(row.sequence_id[3:]) % len(SIMULATED_CLUSTERS)]
+                     for row in rows} if split == "val" else {})
+        table = kinematics_table(rows, list(range(count)), split, source, clusters)
         write_kinematics(cache, source, table)
         _recorded(cache, "kinematics", source, count, statistics.kinematics_sums(table))
         for name, dim in dims.items():
             values = rng.standard_normal((count, dim), dtype=np.float32).astype(np.float16)
-            write_embeddings(cache, name, source, "training", [f.name for f in rows], values,
+            write_embeddings(cache, name, source, split, [f.name for f in rows], values,
                              np.zeros(dim), {"identity": f"bench-{name}", "dimension": dim})
             _recorded(cache, f"images/{name}", source, count, {"embeddings": statistics.Sums.of(values)})
             if grid is not None:
@@ -100,6 +104,18 @@ def write_simulated_cache(cache: Path, frames: int, dims: dict[str, int], seed: 
                              {"grid": grid.spec, "dimension": dim, **grid.layout()})
                 _recorded(cache, f"tokens/{name}", source, count,
                           {"tokens": statistics.Sums.of(tokens.reshape(count, -1))})
+
+
+def _simulated_frame(row: int, frames_per_sequence: int, past: np.ndarray, future: np.ndarray | None,
+                     split: str) -> Frame:
+    sequence, index = divmod(row, frames_per_sequence)
+    middle = frames_per_sequence // 2
+    rated = split == "val" and (index == middle and sequence != 0 or index == middle + 1 and sequence == 1)
+    raters = [np.cumsum(np.full((FUTURE_STEPS + 1, 2), (speed, 0.0), np.float32), axis=0) for speed in (2.0, 2.5, 3.0)]
+    return Frame(name=f"seq{sequence:06d}-{index:03d}", sequence_id=f"seq{sequence:06d}", frame_index=index,
+                 intent=int(Intent.GO_STRAIGHT), past_states=past, future_states=future,
+                 rater_trajectories=raters if rated else [],
+                 rater_scores=np.array([9.0, 6.0, 2.0] if rated else [], dtype=np.float32), images={}, _context=None)
 
 
 def _recorded(cache: Path, stage: str, source: str, rows: int, sums: dict[str, statistics.Sums]) -> None:

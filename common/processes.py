@@ -13,7 +13,9 @@ torch is imported inside the functions that need it: the kinematics stage never 
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
+import functools
 import os
 
 from common.errors import UsageError
@@ -60,6 +62,20 @@ def cores_per_rank(place: Processes | None = None) -> int:
     """The cores this process may use: its CPU affinity shared evenly by the ranks of its node."""
     place = place or processes()
     return max(1, len(os.sched_getaffinity(0)) // place.local_world_size)
+
+
+def return_freed_memory() -> None:
+    """Hand the memory this process has freed back to the system (glibc's `malloc_trim`), so that a
+    long stream of shards, each one's arrays freed when it is written, holds no more than one
+    shard's worth; nothing where the C library has no such call."""
+    trim = getattr(_libc(), "malloc_trim", None)
+    if trim is not None:
+        trim(0)
+
+
+@functools.cache
+def _libc() -> ctypes.CDLL:
+    return ctypes.CDLL(None)
 
 
 def start_process_group(place: Processes, device) -> bool:

@@ -232,8 +232,8 @@ def learning_rate(step: int, total_steps: int, config: TrainConfig) -> float:
 def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
     """Train one run (with a progress bar on rank 0 where `show_progress`). Under torchrun every
     process calls it; rank 0 returns {run_dir, steps, best_step, best (holdout metrics), seconds,
-    samples_per_second (training steps only, not evaluation), evaluation_seconds (evaluations and
-    checkpoints), num_parameters}, the other ranks None."""
+    startup_seconds (before the first step), samples_per_second (training steps only, not evaluation),
+    evaluation_seconds (evaluations and checkpoints), num_parameters}, the other ranks None."""
     started = time.perf_counter()
     _check_options(config)
     place = processes()
@@ -273,6 +273,7 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
     with BatchStream(data, shares, device, network.encoders, network.token_encoders,
                      network.history_encoder) as batches:
         tick = time.perf_counter()
+        startup_seconds = tick - started  # options, data, statistics, network, before the first step
         for step, batch in zip(range(start_step, total_steps), batches):
             lr = learning_rate(step, total_steps, config)
             for group in optimizer.param_groups:
@@ -331,7 +332,7 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
     trained = total_steps - start_step
     return {"run_dir": str(Path(config.out)), "steps": total_steps, "best_step": best.get("step"),
             "best": {k: v for k, v in best.items() if k != "step"},
-            "seconds": time.perf_counter() - started,
+            "seconds": time.perf_counter() - started, "startup_seconds": startup_seconds,
             "samples_per_second": trained * config.batch_size / train_seconds if trained else 0.0,
             "evaluation_seconds": evaluation_seconds,
             "num_parameters": raw_model.num_parameters()}
@@ -374,7 +375,8 @@ def _train_on_claimed_device(config: TrainConfig) -> dict:
 def format_summary(summary: dict) -> str:
     """A few lines for the terminal: what ran, how fast, and the best holdout ADE."""
     lines = [f"{summary['run_dir']}: {summary['steps']} steps in {summary['seconds']:.0f} s "
-             f"({summary['samples_per_second']:,.0f} samples/s), {summary['num_parameters']:,} parameters"]
+             f"({summary['startup_seconds']:.1f} s before the first; {summary['samples_per_second']:,.0f} samples/s), "
+             f"{summary['num_parameters']:,} parameters"]
     if summary["best"]:
         ade = summary["best"]
         lines.append(f"best holdout, step {summary['best_step']}: ADE@3s top-1 {ade['holdout_ade_3s_top1']:.3f} m, "

@@ -41,7 +41,7 @@ from common import atomic
 from common.device import PRECISIONS, check_device_spec, native_precision, rank_device
 from common.errors import BadInput, UsageError
 from common.options import option
-from common.processes import cores_per_rank, processes
+from common.processes import cores_per_rank, processes, return_freed_memory
 from common.progress import progress_bar
 from features import manifest, statistics
 from features.encoder_names import CHECKPOINT_SPEC, DEFAULT_CHECKPOINTS, ENCODERS, THUMBNAIL_GRID
@@ -367,6 +367,7 @@ class _Writer:
 def _commit_and_release(run: _ShardRun, *args) -> None:
     _commit(run, *args)
     run.release()
+    return_freed_memory()
 
 
 def _commit(run: _ShardRun, config: PreprocessConfig, encoders: dict, blanks: dict,

@@ -36,7 +36,7 @@ def _help(module: str, monkeypatch, capsys) -> str:
 
 
 def test_every_benchmark_is_found():
-    assert len(BENCHMARKS) == 12 and "__main__" in BENCHMARKS and "gpu" in BENCHMARKS
+    assert len(BENCHMARKS) == 13 and "__main__" in BENCHMARKS and "gpu" in BENCHMARKS and "scale" in BENCHMARKS
 
 
 @pytest.mark.parametrize("name", BENCHMARKS)
