@@ -49,6 +49,7 @@ VAL_SEQUENCES, TEST_SEQUENCES = 479, 1_505
 MEMORY_SHARDS = (2, 16)  # preprocess's peak over this many shards of one size must not grow
 MEMORY_TOLERANCE = 0.10
 GRID = TokenGrid.parse(DEFAULT_TOKEN_GRID)
+PARTS = ("preprocess", "train", "evaluate")
 
 
 @dataclasses.dataclass
@@ -59,6 +60,7 @@ class ScaleBench:
     json: Path = option(Path("scale_results.json"), "where to write the JSON copy")
     markdown: Path | None = option(None, "also write the table as Markdown to this file (for docs/benchmarks.md)")
     workers: int = option(2, "preprocess's decode workers")
+    parts: tuple[str, ...] = option(PARTS, "the parts to run: preprocess, train, evaluate", choices=PARTS)
     steps: int = option(200, "training steps of each samples/s run")
 
 
@@ -197,9 +199,9 @@ def run(config: ScaleBench) -> dict:
     work_dir = config.work or Path(tempfile.mkdtemp(prefix="mtrvp-scale-"))
     printed = 1
     try:
-        parts = (("preprocess", preprocess_at_the_release_shards), ("train", train_at_the_release_size),
-                 ("evaluate", score_and_submit_at_the_release_size))
-        for name, part in parts:
+        parts = {"preprocess": preprocess_at_the_release_shards, "train": train_at_the_release_size,
+                 "evaluate": score_and_submit_at_the_release_size}
+        for name, part in ((name, parts[name]) for name in PARTS if name in config.parts):
             (work_dir / name).mkdir(parents=True, exist_ok=True)
             results[name] = part(work_dir / name, config)
             rows = table(results)
