@@ -70,7 +70,7 @@ from model.checkpoint import (
     save_checkpoint,
 )
 from model.evaluation.metrics import ade_against_log
-from model.network.loss import winner_takes_all_loss
+from model.network.loss import LOSSES, training_loss
 from model.network.mtrvp import DECODERS, IMAGE_TOKENS, INTENT_ENCODINGS, MTRVP, SIZES, VARIANTS, ModelConfig
 from model.network.normalization import Normalization
 from model.predict import predict_rows
@@ -119,6 +119,10 @@ class TrainConfig:
                                                   "--image-tokens grid its tokens) of the same sequence's frames that "
                                                   "much earlier, each with a learned time embedding, a learned "
                                                   "'missing' token where the split lacks the frame (e.g. 1,2)")
+    loss: str = option("ade", "the error winner-takes-all trains on: ade (the paper's: the mean distance to the "
+                              "logged future) or trust-region (the Rater Feedback Score's: along and across the "
+                              "log's heading, each over the score's tolerance, so that a metre sideways costs four "
+                              "along it)", choices=LOSSES)
     blank_images: bool = option(False, "replace every embedding by the encoder's all-black-panorama "
                                         "embedding, in training and evaluation")
     size: str = option("paper", "network size preset: paper (d_model 768, 4 layers) or compact "
@@ -281,7 +285,7 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
             with autocast:
                 trajectories, logits = model(batch.past, batch.intent, batch.embeddings, batch.tokens, batch.history,
                                              batch.history_present)  # float32 metres
-            loss, parts = winner_takes_all_loss(trajectories, logits, batch.future)
+            loss, parts = training_loss(config.loss, trajectories, logits, batch.future, batch.past)
             optimizer.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             if config.grad_clip > 0:

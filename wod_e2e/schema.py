@@ -27,6 +27,12 @@ HORIZON_3S_STEPS = 3 * STATE_HZ  # waypoints up to 3 s: ADE@3s and the RFS 3 s c
 HORIZON_5S_STEPS = 5 * STATE_HZ  # waypoints up to 5 s: ADE@5s and the RFS 5 s check (index 19)
 RATERS_PER_FRAME = 3
 RATER_PLACEHOLDER_SCORE = -1.0  # unrated frames carry placeholders with this score
+# --- The trust regions of the Rater Feedback Score (rater_feedback_utils.py's defaults) ----------
+TRUST_REGION_LATERAL_M = (1.0, 1.8)  # half-width across the rater's heading at 3 s and 5 s
+TRUST_REGION_LONGITUDINAL_RATIO = 4.0  # the half-length along it is 4x the half-width
+SPEED_SCALE_MIN = 0.5  # both shrink to half at a low initial speed ...
+SPEED_SCALE_LOW_MPS = 1.4  # ... at or below this speed ...
+SPEED_SCALE_HIGH_MPS = 11.0  # ... and grow linearly to full size at this speed
 
 SPLITS = ("training", "val", "test")
 CLUSTER_FILE = "val_sequence_name_to_scenario_cluster.json"

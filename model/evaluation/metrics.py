@@ -31,15 +31,22 @@ from typing import Sequence
 
 import numpy as np
 
-from wod_e2e.schema import FUTURE_STEPS, HORIZON_3S_STEPS, HORIZON_5S_STEPS, RATERS_PER_FRAME
+from wod_e2e.schema import (
+    FUTURE_STEPS,
+    HORIZON_3S_STEPS,
+    HORIZON_5S_STEPS,
+    RATERS_PER_FRAME,
+    SPEED_SCALE_HIGH_MPS,
+    SPEED_SCALE_LOW_MPS,
+    SPEED_SCALE_MIN,
+    TRUST_REGION_LATERAL_M,
+    TRUST_REGION_LONGITUDINAL_RATIO,
+)
 
 # --- The official RFS constants (rater_feedback_utils.py, default arguments) ---------------------
 RFS_STEP_INDICES = np.array([HORIZON_3S_STEPS, HORIZON_5S_STEPS]) - 1  # (H,) = 11, 19
-LAT_THRESHOLDS_M = np.array([1.0, 1.8])  # (H,) lateral half-width of the trust region at 3 s, 5 s
-LNG_TO_LAT_THRESHOLD = 4.0  # the longitudinal half-length is 4x the lateral half-width
-SPEED_SCALE_MIN = 0.5  # thresholds shrink to half at low initial speed ...
-SPEED_SCALE_LOW_MPS = 1.4  # ... at or below this speed ...
-SPEED_SCALE_HIGH_MPS = 11.0  # ... and grow linearly to full size at this speed
+LAT_THRESHOLDS_M = np.array(TRUST_REGION_LATERAL_M)  # (H,) lateral half-width of the trust region at 3 s, 5 s
+LNG_TO_LAT_THRESHOLD = TRUST_REGION_LONGITUDINAL_RATIO  # the longitudinal half-length is 4x the lateral half-width
 SCORE_DECAY = 0.1  # the score falls 10x per threshold-width outside the trust region
 MIN_SCORE_OUTSIDE_TRUST_REGION = 4.0
 # --- ADE views ------------------------------------------------------------------------------------

@@ -1,9 +1,20 @@
-"""The training loss of every variant: winner-takes-all over the K predicted trajectories."""
+"""The training losses of every variant: winner-takes-all over the K predicted trajectories, the
+error measured as ADE (the paper's) or in the Rater Feedback Score's trust regions (`train --loss`)."""
 
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+
+from wod_e2e.schema import (
+    PAST_COLUMNS,
+    SPEED_SCALE_HIGH_MPS,
+    SPEED_SCALE_LOW_MPS,
+    SPEED_SCALE_MIN,
+    STATE_HZ,
+    TRUST_REGION_LATERAL_M,
+    TRUST_REGION_LONGITUDINAL_RATIO,
+)
 
 
 def winner_takes_all_loss(trajectories: torch.Tensor, logits: torch.Tensor,
@@ -21,11 +32,75 @@ def winner_takes_all_loss(trajectories: torch.Tensor, logits: torch.Tensor,
     nothing to rank and the loss is the regression alone.
     """
     ade = torch.linalg.vector_norm(trajectories - future[:, None], dim=-1).mean(-1)  # [B, K]
-    winner = ade.argmin(dim=1)  # [B]
-    regression = ade.gather(1, winner[:, None]).mean()
-    if trajectories.shape[1] == 1:
-        classification = torch.zeros((), device=trajectories.device)
+    return _winner_takes_all(ade, logits)
+
+
+def _winner_takes_all(errors: torch.Tensor, logits: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """(loss, parts) from each mode's error [B, K]: the winner's error, plus the cross-entropy of the
+    logits [B, K] against the winner where there is more than one mode."""
+    winner = errors.argmin(dim=1)  # [B]
+    regression = errors.gather(1, winner[:, None]).mean()
+    if errors.shape[1] == 1:
+        classification = torch.zeros((), device=errors.device)
     else:
         classification = F.cross_entropy(logits, winner)
     return regression + classification, {"regression": regression.detach(),
                                          "classification": classification.detach()}
+
+def trust_region_distances(trajectories: torch.Tensor, future: torch.Tensor,
+                           initial_speed: torch.Tensor) -> torch.Tensor:
+    """[B, K, T] how far each predicted waypoint is from the logged future's, in the Rater Feedback
+    Score's own units: its offset along and across the log's heading there, each over the score's
+    tolerance, sqrt((lng / lng_tolerance)^2 + (lat / lat_tolerance)^2).
+
+    trajectories [B, K, T, 2] and future [B, T, 2] metres, initial_speed [B] m/s (the norm of the
+    last past velocity). The heading at waypoint t is the log's displacement from t - 1 (from the
+    origin at t = 0); where it does not move it keeps the last one, (1, 0) before any, as the score
+    takes a rater's. The lateral tolerance is the score's 3 s one (1.0 m) up to 3 s, then linear to
+    its 5 s one (1.8 m) at 5 s; the longitudinal one 4x that; both scaled by the initial speed as
+    the score scales them. So a metre sideways costs four along the path, as it does in the score.
+    """
+    steps = future.shape[1]
+    previous = torch.cat([torch.zeros_like(future[:, :1]), future[:, :-1]], dim=1)
+    displacement = future - previous  # [B, T, 2]
+    moving = displacement.square().sum(-1) > 0  # [B, T]
+    index = torch.arange(steps, device=future.device).expand_as(moving)
+    last_move = torch.where(moving, index, -1).cummax(dim=1).values  # [B, T]: -1 before the first move
+    heading = displacement.gather(1, last_move.clamp(min=0)[..., None].expand(-1, -1, 2))  # [B, T, 2]
+    heading = torch.where(last_move[..., None] >= 0, heading, heading.new_tensor([1.0, 0.0]))
+    lng = heading / heading.norm(dim=-1, keepdim=True)  # [B, T, 2]
+    lat = torch.stack([-lng[..., 1], lng[..., 0]], dim=-1)  # [B, T, 2]: +90 degrees
+
+    offset = trajectories - future[:, None]  # [B, K, T, 2]
+    along = (offset * lng[:, None]).sum(-1)  # [B, K, T]
+    across = (offset * lat[:, None]).sum(-1)
+    seconds = torch.arange(1, steps + 1, device=future.device, dtype=future.dtype) / STATE_HZ  # [T]
+    three, five = TRUST_REGION_LATERAL_M
+    lateral = three + (five - three) * ((seconds - 3.0) / 2.0).clamp(0.0, 1.0)  # [T] m
+    speed_scale = (SPEED_SCALE_MIN + (1 - SPEED_SCALE_MIN) * (initial_speed - SPEED_SCALE_LOW_MPS)
+                   / (SPEED_SCALE_HIGH_MPS - SPEED_SCALE_LOW_MPS)).clamp(SPEED_SCALE_MIN, 1.0)  # [B]
+    lat_tolerance = speed_scale[:, None, None] * lateral  # [B, 1, T]
+    lng_tolerance = TRUST_REGION_LONGITUDINAL_RATIO * lat_tolerance
+    return torch.sqrt((along / lng_tolerance).square() + (across / lat_tolerance).square())
+
+
+def trust_region_loss(trajectories: torch.Tensor, logits: torch.Tensor, future: torch.Tensor,
+                      initial_speed: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """`winner_takes_all_loss` measured as the score measures: each mode's mean over the waypoints of
+    `trust_region_distances`, the winner the mode lowest in it, the regression term the winner's,
+    and the same cross-entropy of the logits against it. Arguments as `trust_region_distances`."""
+    distance = trust_region_distances(trajectories, future, initial_speed).mean(-1)  # [B, K]
+    return _winner_takes_all(distance, logits)
+
+
+LOSSES = ("ade", "trust-region")  # `train --loss`
+
+
+def training_loss(name: str, trajectories: torch.Tensor, logits: torch.Tensor, future: torch.Tensor,
+                  past: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The loss `name` (LOSSES) of a batch: trajectories [B, K, T, 2], logits [B, K], future [B, T, 2]
+    metres, past [B, 16, 6] (its last velocity is the initial speed the trust regions scale with)."""
+    if name == "ade":
+        return winner_takes_all_loss(trajectories, logits, future)
+    velocity = past[:, -1, PAST_COLUMNS.index("vx"):PAST_COLUMNS.index("vy") + 1]  # [B, 2]
+    return trust_region_loss(trajectories, logits, future, velocity.norm(dim=-1))

@@ -492,3 +492,13 @@ def test_past_frames_are_recorded_and_read_when_predicting(cache, tmp_path):
     assert len(later) and len(readers)
     with pytest.raises(UsageError, match="positive multiple of 0.1 s"):
         TrainConfig(cache="c", out="o", image_history=(0.25,)).validate()
+
+
+def test_the_trust_region_loss_trains_and_is_recorded(cache, tmp_path):
+    with one_thread():
+        train(config(cache, tmp_path / "trust", steps=10, eval_every=10, loss="trust-region"))
+        train(config(cache, tmp_path / "ade", steps=10, eval_every=10))
+    saved = torch.load(checkpoint_path(tmp_path / "trust", "last"), weights_only=True)["train_config"]
+    assert saved["loss"] == "trust-region"
+    trust, ade = (next(r for r in metrics(tmp_path / name) if "regression" in r) for name in ("trust", "ade"))
+    assert math.isfinite(trust["loss"]) and trust["regression"] != ade["regression"]  # another error measured
