@@ -1,7 +1,11 @@
 """Which of a frame's K predicted modes is submitted: the leaderboard scores one trajectory per frame.
 
-    argmax  the most probable mode (the paper's choice, the default)
-    mbr     minimum Bayes risk: the mode whose expected RFS under the predicted distribution is highest
+    argmax      the most probable mode (the paper's choice, the default)
+    mbr         minimum Bayes risk: the mode whose expected RFS under the predicted distribution is highest
+    consensus   the mode the most probability agrees with: inside whose trust regions the most lies
+    calibrated  the most probable mode once each run's probabilities are calibrated (`fit_temperature`)
+
+The K modes may be one run's or an ensemble's, all its members' modes pooled (model/ensemble.py).
 
 For `mbr` each of the K modes j is, with probability p_j, taken as the frame's one rater trajectory,
 scored 10 (the best a rater gives); every candidate mode k is scored against it by the official RFS
@@ -12,6 +16,19 @@ scored 10 (the best a rater gives); every candidate mode k is scored against it 
 is the score mode k would get if the truth were drawn from the model's own distribution. A mode
 that the bulk of the probability agrees with wins over a more probable outlier. The frame's initial
 speed scales the trust regions as it does for the real raters.
+
+`consensus` asks only the trust region's yes or no of the same geometry: with each mode k standing
+as the rater, the modes j fully inside its regions at both 3 s and 5 s
+(`is_fully_within_trust_region`) are near it, and
+
+    support[k] = sum_j p_j * [mode j inside mode k's trust regions]
+
+counts the probability that agrees with mode k (its own included); the highest wins.
+
+`calibrated` is the argmax of probabilities softmax(logits / T), T fitted per run on its own holdout
+frames as the cross-entropy of the mode its training loss makes the winner (`fit_temperature`), so
+that the pooled probabilities of an ensemble's members are comparable. The calibration happens where
+the members predict (model/ensemble.py, `CALIBRATED_SELECTIONS`); the choice is then an argmax.
 
 Shapes: B frames, K modes, T = 20 waypoints.
 """
@@ -28,6 +45,19 @@ MBR_RATER_SCORE = 10.0  # each mode stands for a rater who would give it the bes
 TIE_TOLERANCE = 1e-9
 
 
+def _modes_as_raters(trajectories: np.ndarray, probabilities: np.ndarray, initial_speed: np.ndarray):
+    """Yields (k, RaterFeedback of every mode with mode k as the frame's one rater, scored 10) for each
+    of the K modes, every frame and candidate at once; arguments as `expected_rater_feedback`."""
+    trajectories = np.asarray(trajectories, dtype=np.float64)
+    if trajectories.ndim != 4:
+        raise ValueError(f"trajectories must be [B, K, T, 2], got {trajectories.shape}")
+    num_frames, num_modes = trajectories.shape[:2]
+    rater_scores = np.full((num_frames, 1), MBR_RATER_SCORE)  # [B, 1]
+    for rater in range(num_modes):
+        yield rater, padded_rater_feedback(trajectories, probabilities, trajectories[:, rater:rater + 1],
+                                           rater_scores, initial_speed)
+
+
 def expected_rater_feedback(trajectories: np.ndarray, probabilities: np.ndarray,
                             initial_speed: np.ndarray) -> np.ndarray:
     """[B, K] float64: each mode's probability-weighted RFS against the K modes as raters scored 10.
@@ -35,18 +65,23 @@ def expected_rater_feedback(trajectories: np.ndarray, probabilities: np.ndarray,
     trajectories: [B, K, T, 2] predicted waypoints in the t=0 ego frame; probabilities: [B, K], used as
     given (scaling a frame's probabilities does not change its choice); initial_speed: [B] m/s.
     """
-    trajectories = np.asarray(trajectories, dtype=np.float64)
     probabilities = np.asarray(probabilities, dtype=np.float64)
-    if trajectories.ndim != 4:
-        raise ValueError(f"trajectories must be [B, K, T, 2], got {trajectories.shape}")
-    num_frames, num_modes = trajectories.shape[:2]
-    rater_scores = np.full((num_frames, 1), MBR_RATER_SCORE)  # [B, 1]
-    expected = np.zeros((num_frames, num_modes))
-    for rater in range(num_modes):  # one call per rater mode, every frame and candidate at once
-        feedback = padded_rater_feedback(trajectories, probabilities, trajectories[:, rater:rater + 1],
-                                         rater_scores, initial_speed)
+    expected = np.zeros(probabilities.shape)
+    for rater, feedback in _modes_as_raters(trajectories, probabilities, initial_speed):
         expected += probabilities[:, rater:rater + 1] * feedback.mode_scores  # [B, 1] * [B, K]
     return expected
+
+
+def consensus_support(trajectories: np.ndarray, probabilities: np.ndarray,
+                      initial_speed: np.ndarray) -> np.ndarray:
+    """[B, K] float64: each mode k's support, the summed probability of the modes fully inside its
+    trust regions at 3 s and 5 s when it stands as the rater (itself included). Arguments as
+    `expected_rater_feedback`."""
+    probabilities = np.asarray(probabilities, dtype=np.float64)
+    support = np.zeros(probabilities.shape)
+    for rater, feedback in _modes_as_raters(trajectories, probabilities, initial_speed):
+        support[:, rater] = (probabilities * feedback.is_fully_within_trust_region).sum(axis=1)  # [B]
+    return support
 
 
 def most_probable_modes(trajectories: np.ndarray, probabilities: np.ndarray,
@@ -55,15 +90,29 @@ def most_probable_modes(trajectories: np.ndarray, probabilities: np.ndarray,
     return np.argmax(np.asarray(probabilities), axis=1)
 
 
-def mbr_modes(trajectories: np.ndarray, probabilities: np.ndarray, initial_speed: np.ndarray) -> np.ndarray:
-    """[B] int64 the mode with the highest `expected_rater_feedback`; ties (within TIE_TOLERANCE) go to
-    the more probable mode, then to the first. Arguments as `expected_rater_feedback`."""
-    expected = expected_rater_feedback(trajectories, probabilities, initial_speed)  # [B, K]
-    tied = expected >= expected.max(axis=1, keepdims=True) - TIE_TOLERANCE  # [B, K]
+def _highest(values: np.ndarray, probabilities: np.ndarray) -> np.ndarray:
+    """[B] int64 the mode with the highest of values [B, K]; ties (within TIE_TOLERANCE) go to the more
+    probable mode, then to the first."""
+    tied = values >= values.max(axis=1, keepdims=True) - TIE_TOLERANCE  # [B, K]
     return np.argmax(np.where(tied, np.asarray(probabilities, dtype=np.float64), -np.inf), axis=1)
 
 
-SELECTIONS = {"argmax": most_probable_modes, "mbr": mbr_modes}  # name -> (trajectories, probabilities, speed) -> [B]
+def mbr_modes(trajectories: np.ndarray, probabilities: np.ndarray, initial_speed: np.ndarray) -> np.ndarray:
+    """[B] int64 the mode with the highest `expected_rater_feedback`; ties (within TIE_TOLERANCE) go to
+    the more probable mode, then to the first. Arguments as `expected_rater_feedback`."""
+    return _highest(expected_rater_feedback(trajectories, probabilities, initial_speed), probabilities)
+
+
+def consensus_modes(trajectories: np.ndarray, probabilities: np.ndarray, initial_speed: np.ndarray) -> np.ndarray:
+    """[B] int64 the mode with the highest `consensus_support`; ties as `mbr_modes`."""
+    return _highest(consensus_support(trajectories, probabilities, initial_speed), probabilities)
+
+
+# name -> (trajectories, probabilities, speed) -> [B]; "calibrated" is the argmax of calibrated
+# probabilities (CALIBRATED_SELECTIONS: whoever predicts calibrates them first).
+SELECTIONS = {"argmax": most_probable_modes, "mbr": mbr_modes, "consensus": consensus_modes,
+              "calibrated": most_probable_modes}
+CALIBRATED_SELECTIONS = ("calibrated",)  # the selections whose probabilities are softmax(logits / T)
 
 
 def select_modes(trajectories: np.ndarray, probabilities: np.ndarray, initial_speed: np.ndarray,
@@ -72,3 +121,43 @@ def select_modes(trajectories: np.ndarray, probabilities: np.ndarray, initial_sp
     if selection not in SELECTIONS:
         raise ValueError(f"unknown selection {selection!r}: one of {', '.join(SELECTIONS)}")
     return SELECTIONS[selection](trajectories, probabilities, initial_speed)
+
+
+# The temperatures `fit_temperature` searches: far beyond any a trained run needs, so that a bound
+# is reached only where the cross-entropy keeps falling (a holdout whose winner is always the most
+# probable mode: the sharper, the better, without end).
+TEMPERATURE_RANGE = (1e-2, 1e2)
+TEMPERATURE_BISECTIONS = 60  # halvings of log(1/T)'s interval: far below any difference that counts
+
+
+def fit_temperature(logits: np.ndarray, winners: np.ndarray) -> float:
+    """The temperature T minimising the mean cross-entropy of softmax(logits / T) [N, K] against the
+    winner modes [N] (int): 1.0 with one mode (nothing to calibrate), within TEMPERATURE_RANGE.
+
+    With beta = 1 / T the cross-entropy, mean over n of logsumexp(beta * z_n) - beta * z_n[w_n], is
+    convex in beta, and its derivative, the mean of E_softmax(beta z_n)[z_n] - z_n[w_n], increases
+    with it: the minimum is where the derivative crosses zero, found by bisection on log(beta).
+    """
+    logits = np.asarray(logits, dtype=np.float64)
+    winners = np.asarray(winners, dtype=np.int64)
+    if logits.ndim != 2 or winners.shape != logits.shape[:1] or not len(logits):
+        raise ValueError(f"need logits [N, K] and winners [N], N > 0, got {logits.shape} and {winners.shape}")
+    if logits.shape[1] == 1:
+        return 1.0
+    logits = logits - logits.max(axis=1, keepdims=True)  # [N, K]: the same softmax at every beta
+    winning = logits[np.arange(len(logits)), winners]  # [N]
+
+    def slope(log_beta: float) -> float:
+        weights = np.exp(np.exp(log_beta) * logits)  # [N, K], the largest 1 in every row
+        expected = (weights * logits).sum(axis=1) / weights.sum(axis=1)  # [N]
+        return float((expected - winning).mean())
+
+    low, high = np.log(1 / TEMPERATURE_RANGE[1]), np.log(1 / TEMPERATURE_RANGE[0])
+    if slope(high) <= 0:  # still falling at the sharpest: the bound
+        return TEMPERATURE_RANGE[0]
+    if slope(low) >= 0:
+        return TEMPERATURE_RANGE[1]
+    for _ in range(TEMPERATURE_BISECTIONS):
+        middle = (low + high) / 2
+        low, high = (middle, high) if slope(middle) < 0 else (low, middle)
+    return float(1 / np.exp((low + high) / 2))

@@ -1,7 +1,16 @@
 import numpy as np
 import pytest
 
-from model.evaluation.select import expected_rater_feedback, mbr_modes, select_modes
+from model.evaluation.select import (
+    SELECTIONS,
+    TEMPERATURE_RANGE,
+    consensus_modes,
+    consensus_support,
+    expected_rater_feedback,
+    fit_temperature,
+    mbr_modes,
+    select_modes,
+)
 from tests.support.rfs_reference import TIMES, random_frames, reference_rfs
 
 
@@ -61,12 +70,6 @@ def test_the_initial_speed_scales_the_trust_regions():
     assert slow[0] == pytest.approx(0.5 * 10.0 + 0.5 * (10.0 * 0.1 ** 0.6 + 10.0) / 2)
 
 
-def test_one_mode_is_the_only_choice():
-    modes = np.stack([_straight(3.0, 1.0), _straight(8.0)])[:, None]  # two frames of one mode
-    for selection in ("argmax", "mbr"):
-        assert select_modes(modes, np.ones((2, 1)), np.array([3.0, 8.0]), selection).tolist() == [0, 0]
-
-
 def test_ties_go_to_the_more_probable_mode_then_to_the_first():
     same = np.stack([_straight(10.0)] * 3)  # three identical modes: equal expected scores
     frames = np.stack([same, same])  # [2, 3, 20, 2]
@@ -91,3 +94,87 @@ def test_frames_are_chosen_independently_of_each_other():
 def test_an_unknown_selection_is_refused():
     with pytest.raises(ValueError, match="unknown selection 'median': one of argmax, mbr"):
         select_modes(np.zeros((1, 1, 20, 2)), np.ones((1, 1)), np.zeros(1), "median")
+
+
+def _reference_support(modes, probabilities, speed):
+    """One frame, by the metric tests' scalar reference: a mode is inside rater k's trust regions at
+    both horizons exactly where it scores the full 10 against k alone."""
+    inside = [[reference_rfs([mode], [1.0], [rater], [10.0], speed) > 10.0 - 1e-12 for mode in modes]
+              for rater in modes]
+    return [sum(p for p, near in zip(probabilities, row) if near) for row in inside]
+
+
+def test_consensus_support_is_the_probability_inside_each_modes_trust_regions():
+    rng = np.random.default_rng(6)
+    predictions, probabilities, _, _, speeds = random_frames(rng, 24, 5)
+    # Near copies of mode 0 in half the frames, so that some modes are inside others' regions.
+    predictions[::2, 1:3] = predictions[::2, :1] + rng.normal(0, 0.3, size=(12, 2, 20, 2))
+    support = consensus_support(predictions, probabilities, speeds)
+    reference = np.array([_reference_support(predictions[b], probabilities[b], speeds[b]) for b in range(24)])
+    np.testing.assert_allclose(support, reference, rtol=1e-12)
+    assert (support > probabilities + 1e-6).any()  # some modes have company, or nothing was tested
+    assert (support >= probabilities - 1e-12).all()  # a mode is always inside its own regions
+
+
+def test_consensus_takes_the_mode_most_of_the_probability_agrees_with_over_a_more_probable_outlier():
+    outlier = _straight(10.0, lateral=20.0)
+    bulk = [_straight(10.0, lateral=offset) for offset in (-0.7, 0.0, 0.6)]  # as in the MBR test above
+    modes = np.stack([outlier, *bulk])[None]  # [1, 4, 20, 2]
+    probabilities = np.array([[0.4, 0.2, 0.2, 0.2]])
+    speed = np.array([10.0])
+    # The middle mode's regions hold the whole bulk (0.6); each neighbour's itself and the middle (0.4),
+    # as do the outlier's only itself (0.4).
+    np.testing.assert_allclose(consensus_support(modes, probabilities, speed), [[0.4, 0.4, 0.6, 0.4]])
+    assert select_modes(modes, probabilities, speed, "consensus").tolist() == [2]
+    assert select_modes(modes, probabilities, speed, "argmax").tolist() == [0]
+    # Without the middle mode nothing agrees with anything: each mode's support is its own
+    # probability, and the most probable (the outlier) wins.
+    alone = modes[:, [0, 1, 3]]
+    assert select_modes(alone, np.array([[0.4, 0.3, 0.3]]), speed, "consensus").tolist() == [0]
+
+
+def test_consensus_ties_go_to_the_more_probable_mode_then_to_the_first():
+    same = np.stack([_straight(10.0)] * 3)  # three identical modes: each holds all the probability
+    probabilities = np.array([[0.2, 0.5, 0.3], [1 / 3, 1 / 3, 1 / 3]])
+    assert consensus_modes(np.stack([same, same]), probabilities, np.array([10.0, 10.0])).tolist() == [1, 0]
+
+
+def test_one_mode_is_the_only_choice_of_every_selection():
+    modes = np.stack([_straight(3.0, 1.0), _straight(8.0)])[:, None]  # two frames of one mode
+    for selection in SELECTIONS:
+        assert select_modes(modes, np.ones((2, 1)), np.array([3.0, 8.0]), selection).tolist() == [0, 0]
+
+
+def _sampled_winners(rng, logits: np.ndarray, temperature: float) -> np.ndarray:
+    """[N] winners drawn from softmax(logits / temperature): a run whose probabilities are that."""
+    scaled = logits / temperature
+    probabilities = np.exp(scaled - scaled.max(axis=1, keepdims=True))
+    probabilities /= probabilities.sum(axis=1, keepdims=True)
+    return (probabilities.cumsum(axis=1) > rng.random((len(logits), 1))).argmax(axis=1)
+
+
+@pytest.mark.parametrize("temperature", [0.5, 1.0, 2.5])
+def test_calibration_recovers_the_temperature_the_winners_were_drawn_with(temperature):
+    rng = np.random.default_rng(3)
+    logits = rng.normal(0.0, 3.0, size=(20_000, 6))
+    winners = _sampled_winners(rng, logits, temperature)
+    fitted = fit_temperature(logits, winners)
+    assert fitted == pytest.approx(temperature, rel=0.05)
+
+    def cross_entropy(t: float) -> float:  # of the winners under softmax(logits / t)
+        scaled = logits / t
+        top = scaled.max(axis=1)
+        log_sum = top + np.log(np.exp(scaled - top[:, None]).sum(axis=1))
+        return float((log_sum - scaled[np.arange(len(logits)), winners]).mean())
+
+    # The fit minimises the winners' cross-entropy: a little sharper or flatter is worse.
+    assert cross_entropy(fitted) < min(cross_entropy(fitted * 1.02), cross_entropy(fitted / 1.02))
+
+
+def test_calibration_of_one_mode_or_of_always_right_logits():
+    assert fit_temperature(np.zeros((4, 1)), np.zeros(4, dtype=int)) == 1.0  # nothing to rank
+    logits = np.random.default_rng(4).normal(size=(50, 3))
+    # Winners always the most probable: the sharper, the better, down to the bound.
+    assert fit_temperature(logits, logits.argmax(axis=1)) == TEMPERATURE_RANGE[0]
+    with pytest.raises(ValueError, match="need logits"):
+        fit_temperature(np.zeros((0, 3)), np.zeros(0, dtype=int))
