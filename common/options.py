@@ -5,7 +5,7 @@ states its default, its help text and how it is given on the command line, and `
 the parser from the dataclass (for `cli.py` and the benchmarks alike; `parse_config` is the whole
 command line of a module run as `python -m`). A field without a default is a required option. Types
 come from the annotations: `Path`, `str`, `int`, `float`, `bool` (a `--flag/--no-flag` pair),
-`X | None`, and `tuple[X, ...]` (given as `A B` or `A,B`).
+`X | None`, and `tuple[X, ...]` (given as `A B`, `A,B`, or the option again: `--x A --x B`).
 """
 
 from __future__ import annotations
@@ -76,14 +76,19 @@ def parse_config(cls, argv: list[str] | None, prog: str, description: str):
 
 
 class _Items(argparse.Action):
-    """A tuple option given as `A B`, `A,B` or both: items are split at commas and each checked."""
+    """A tuple option given as `A B`, `A,B` or both: items are split at commas and each checked. Given
+    again, it adds its items to those of the first time (`--run A --run B`), not to the default."""
+
+    GIVEN = "_tuple_options_given"  # the namespace's record of the tuple options given so far
 
     def __init__(self, *args, type=str, choices=None, **kwargs):
         super().__init__(*args, **kwargs)
         self.convert, self.allowed = type, choices
 
     def __call__(self, parser, namespace, values, option_string=None):
-        items = []
+        given = vars(namespace).setdefault(self.GIVEN, set())
+        items = list(getattr(namespace, self.dest)) if self.dest in given else []
+        given.add(self.dest)
         for value in values:
             for item in (part.strip() for part in value.split(",")):
                 if not item:

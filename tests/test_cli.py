@@ -113,6 +113,9 @@ def test_a_list_option_takes_spaces_or_commas_and_checks_each_item():
     assert parse(["preprocess", "--data", ".", "--cache", "c", "--splits", "val,test"]).splits == ("val", "test")
     assert parse(["preprocess", "--data", ".", "--cache", "c", "--splits", "val", "test"]).splits == ("val", "test")
     assert parse(["preprocess", "--data", ".", "--cache", "c"]).splits == ("training", "val", "test")
+    # Given again, the option adds its items to the first time's (`score --run A --run B`), not to the default's.
+    assert parse(["preprocess", "--data", ".", "--cache", "c", "--splits", "val", "--splits", "test,training"]
+                 ).splits == ("val", "test", "training")
     with pytest.raises(SystemExit) as exit_:
         parse(["preprocess", "--data", ".", "--cache", "c", "--splits", "val,tset"])
     assert exit_.value.code == 2
