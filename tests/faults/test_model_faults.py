@@ -146,14 +146,14 @@ def test_a_loss_turning_non_finite_stops_the_run_and_keeps_the_last_good_checkpo
         synthetic_cache, tmp_path, monkeypatch, capsys, steps, log_every, caught_by):
     # From the 31st step on the loss is NaN: the loss log of step 40 sees it, or with a log every
     # 25 steps the checkpoint of step 40 (before the log of step 50) finds the weights it ruined.
-    loss, calls = training.winner_takes_all_loss, []
+    loss, calls = training.training_loss, []
 
     def poisoned(*args):
         calls.append(None)
         value, parts = loss(*args)
         return (value * float("nan"), parts) if len(calls) > 30 else (value, parts)
 
-    monkeypatch.setattr(training, "winner_takes_all_loss", poisoned)
+    monkeypatch.setattr(training, "training_loss", poisoned)
     run = tmp_path / "run"
     args = _train_args(synthetic_cache, run)
     args[args.index("--log-every") + 1], args[args.index("--steps") + 1] = str(log_every), str(steps)
