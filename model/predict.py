@@ -5,6 +5,8 @@
     trajectories, probabilities = run.predict(data)  # [N, K, 20, 2] metres, [N, K]
     attention = run.attention(data, rows)  # where the decoder looks in a few frames (report)
 
+Several runs predict as one with model/ensemble.py (`load_ensemble`): their modes pooled.
+
 A run trained with `--blank-images` always predicts from the blank-panorama embeddings, whatever
 the caller asks: its model has never seen anything else.
 """
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -26,24 +29,38 @@ PREDICT_BATCH_SIZE = 1024
 
 
 @torch.no_grad()
-def predict_rows(model: MTRVP, data: SplitData, rows: torch.Tensor | None = None,
-                 batch_size: int = PREDICT_BATCH_SIZE) -> tuple[np.ndarray, np.ndarray]:
-    """(trajectories [M, K, 20, 2] float32 metres, probabilities [M, K] float32) for the frames at
-    `rows` [M] (all frames if None), in float32 and eval mode whatever the model was in."""
+def _predict(model: MTRVP, data: SplitData, rows: torch.Tensor | None, batch_size: int,
+             scores: Callable[[torch.Tensor], torch.Tensor]) -> tuple[np.ndarray, np.ndarray]:
+    """(trajectories [M, K, 20, 2] float32 metres, scores(logits [b, K]) of each chunk) for the frames
+    at `rows` [M] (all frames if None), in eval mode whatever the model was in."""
     was_training = model.training
     model.eval()
     device = next(model.parameters()).device
     rows = torch.arange(len(data)) if rows is None else rows
-    trajectories, probabilities = [], []
+    trajectories, outputs = [], []
     for chunk in rows.split(batch_size):
         batch = data.batch(chunk.to(data.past.device), model.config.encoders, model.config.token_encoders,
                            model.config.history_encoder).to(device)
         predicted, logits = model(batch.past, batch.intent, batch.embeddings, batch.tokens, batch.history,
                                   batch.history_present)  # [b, K, T, 2], [b, K]
         trajectories.append(predicted.float().cpu())
-        probabilities.append(logits.float().softmax(dim=-1).cpu())
+        outputs.append(scores(logits.float()).cpu())
     model.train(was_training)
-    return torch.cat(trajectories).numpy(), torch.cat(probabilities).numpy()
+    return torch.cat(trajectories).numpy(), torch.cat(outputs).numpy()
+
+
+def predict_rows(model: MTRVP, data: SplitData, rows: torch.Tensor | None = None,
+                 batch_size: int = PREDICT_BATCH_SIZE, temperature: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """(trajectories [M, K, 20, 2] float32 metres, probabilities [M, K] float32) for the frames at
+    `rows` [M] (all frames if None), in float32 and eval mode whatever the model was in; the
+    probabilities softmax(logits / temperature), the model's own at 1."""
+    return _predict(model, data, rows, batch_size, lambda logits: (logits / temperature).softmax(dim=-1))
+
+
+def predict_logits(model: MTRVP, data: SplitData, rows: torch.Tensor | None = None,
+                   batch_size: int = PREDICT_BATCH_SIZE) -> tuple[np.ndarray, np.ndarray]:
+    """(trajectories [M, K, 20, 2], logits [M, K]) float32, as `predict_rows` but before the softmax."""
+    return _predict(model, data, rows, batch_size, lambda logits: logits)
 
 
 @torch.no_grad()
@@ -100,11 +117,18 @@ class TrainedRun:
         return any(bool(meta.get("pretrained")) for meta in self.encoder_metadata.values())
 
     def predict(self, data: SplitData, blank_images: bool = False, batch_size: int = PREDICT_BATCH_SIZE,
-                rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                rows: np.ndarray | None = None, temperature: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """(trajectories [M, K, 20, 2] float32 metres in the t=0 ego frame, probabilities [M, K]) of the
-        frames at `rows` [M] (all N without), their past frames joined over the whole split."""
+        frames at `rows` [M] (all N without), their past frames joined over the whole split; the
+        probabilities softmax(logits / temperature), the model's own at 1 (model/ensemble.py fits one)."""
         rows = None if rows is None else torch.as_tensor(rows)
-        return predict_rows(self.model, self._input(data, blank_images), rows, batch_size=batch_size)
+        return predict_rows(self.model, self._input(data, blank_images), rows, batch_size=batch_size,
+                            temperature=temperature)
+
+    def predict_logits(self, data: SplitData, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(trajectories [M, K, 20, 2], logits [M, K]) float32 of the frames at `rows` [M], as `predict`
+        but before the softmax."""
+        return predict_logits(self.model, self._input(data, blank_images=False), torch.as_tensor(rows))
 
     def attention(self, data: SplitData, rows, modes=None, blank_images: bool = False) -> ContextAttention:
         """Where the decoder looks in the frames at `rows` (`attention_rows`), whose top-1 modes are

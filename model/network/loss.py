@@ -19,7 +19,8 @@ from wod_e2e.schema import (
 
 def winner_takes_all_loss(trajectories: torch.Tensor, logits: torch.Tensor,
                           future: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """MTR-style multi-modal loss: (loss, {"regression", "classification"}), all scalars.
+    """MTR-style multi-modal loss: (loss, {"regression", "classification", "winner"}), the loss and the
+    first two scalars, "winner" [B] the index of each frame's winner mode.
 
     trajectories [B, K, T, 2] and future [B, T, 2] in metres, logits [B, K].
 
@@ -37,7 +38,8 @@ def winner_takes_all_loss(trajectories: torch.Tensor, logits: torch.Tensor,
 
 def _winner_takes_all(errors: torch.Tensor, logits: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """(loss, parts) from each mode's error [B, K]: the winner's error, plus the cross-entropy of the
-    logits [B, K] against the winner where there is more than one mode."""
+    logits [B, K] against the winner where there is more than one mode; parts holds both terms and
+    the winners [B] (what a run's probabilities are calibrated against, model/ensemble.py)."""
     winner = errors.argmin(dim=1)  # [B]
     regression = errors.gather(1, winner[:, None]).mean()
     if errors.shape[1] == 1:
@@ -45,7 +47,7 @@ def _winner_takes_all(errors: torch.Tensor, logits: torch.Tensor) -> tuple[torch
     else:
         classification = F.cross_entropy(logits, winner)
     return regression + classification, {"regression": regression.detach(),
-                                         "classification": classification.detach()}
+                                         "classification": classification.detach(), "winner": winner}
 
 def trust_region_distances(trajectories: torch.Tensor, future: torch.Tensor,
                            initial_speed: torch.Tensor) -> torch.Tensor:
