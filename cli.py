@@ -115,8 +115,9 @@ COMMANDS = {
                        "images) with the bootstrap over sequences: a difference only when its interval excludes "
                        "zero, \"no measurable difference\" otherwise.", _compare),
     "submit": Command("write a challenge submission for the test split",
-                      "The top-1 trajectory of each listed test frame (--select: the most probable mode, or the "
-                      "minimum-Bayes-risk one) as E2EDChallengeSubmission shards in one tar.gz.", _submit),
+                      "The top-1 trajectory of each listed test frame (--select: the most probable mode, the "
+                      "minimum-Bayes-risk one, ...; --ensemble: chosen among several runs' modes) as "
+                      "E2EDChallengeSubmission shards in one tar.gz.", _submit),
     "demo": Command("the whole paper on synthetic WOD-E2E, end to end",
                     "Generate the synthetic dataset, preprocess it with tiny ViT/CLIP/DINOv2 and the "
                     "thumbnail feature, train MTR-VP, Vision Fusion, CLIP & DINOv2 and the ablations, score "

@@ -132,7 +132,7 @@ def load_run(run_dir: str | os.PathLike, checkpoint: str | os.PathLike = "best",
         seeds = seed_runs(run_dir)
         if seeds and checkpoint in CHECKPOINT_NAMES:
             raise UsageError(f"{run_dir} holds one run per seed ({', '.join(p.name for p in seeds.values())}): "
-                             f"give one of them, e.g. {next(iter(seeds.values()))}")
+                             f"give one of them, e.g. {next(iter(seeds.values()))}, or all of them with --ensemble")
         raise UsageError(f"no checkpoint {path}: `cli.py train --cache CACHE --out {run_dir}` makes one")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)

@@ -4,6 +4,11 @@ Next to the model's own metrics it scores, with the same code, the same checkpoi
 embeddings (how much the model relies on vision) and the kinematic baselines (what the past states
 alone achieve). The predictions are saved, so the scores can be recomputed without the model.
 `score_submission` scores any challenge-format file the same way.
+
+A run trained with `--seeds` is one row, each figure the mean over its seeds; with `--ensemble` the
+runs given (several `--run`, a `--seeds` run's seeds, or both) predict as one ensemble instead
+(model/ensemble.py), its top-1 chosen among all of their modes, and metrics.json says so under
+`ensemble` (its members, their checkpoints and modes, the selection, the temperatures).
 """
 
 from __future__ import annotations
@@ -18,14 +23,15 @@ from common.device import default_device
 from common.errors import BadInput, UsageError
 from common.options import option
 from features.dataset import load_split
-from model.checkpoint import SEED_DIR, load_run, seed_runs
+from model.checkpoint import SEED_DIR, seed_runs
+from model.ensemble import Ensemble, calibrate, ensemble_members, load_ensemble, run_paths
 from model.evaluation.baselines import BASELINES
 from model.evaluation.bootstrap import Interval, describe
 from model.evaluation.metric_set import ScoringTargets, bootstrap_for, compare, frame_metrics, metric_set, summarize
 from model.evaluation.metrics import rated_frames
-from model.evaluation.select import SELECTIONS, select_modes
+from model.evaluation.select import CALIBRATED_SELECTIONS, SELECTIONS, select_modes
 from model.report import html, plots
-from model.submission import check_predictions, read_submission
+from model.submission import SELECTIONS_HELP, check_predictions, read_submission
 from wod_e2e.schema import SPLITS
 
 PREDICTIONS_FILE = "predictions.npz"
@@ -43,23 +49,32 @@ WARNINGS = ("partial_coverage", "rfs_clusters_missing")
 # rated frames are (the release has a val sequence without one and one with two).
 NOTES = ("ade_unavailable", "rfs_unavailable", "rated_frames_per_sequence")
 HEADLINE_KEYS = ("ade_3s_top1", "ade_5s_top1", "ade_5s_top5", "ade_5s_rater", "rfs", "trust_region_rate")
+ENSEMBLE = "ensemble"  # the one predictor of `score --ensemble`
+ENSEMBLE_DIR = "score-{}-ensemble"  # where `score --ensemble` of one --seeds run writes: RUN/score-SPLIT-ensemble
 
 
 @dataclasses.dataclass
 class ScoreConfig:
     cache: Path = option(help="the preprocessed cache (`cli.py preprocess`)", must_exist=True)
-    run: Path | None = option(None, "training run directory (RUN of `cli.py train --out RUN`)", must_exist=True)
+    run: tuple[Path, ...] = option((), "training run directory (RUN of `cli.py train --out RUN`); several "
+                                       "(--run A --run B) with --ensemble", must_exist=True)
     submission: Path | None = option(None, "score this challenge tar.gz instead of a run", must_exist=True)
     split: str = option("val", "split to score", choices=SPLITS)
     checkpoint: str = option("best", "best, last, or a checkpoint file")
-    out: Path | None = option(None, "output directory (default: RUN/score-SPLIT, or FILE-score-SPLIT beside "
-                                    "a --submission FILE.tar.gz)")
+    out: Path | None = option(None, "output directory (default: RUN/score-SPLIT, RUN/score-SPLIT-ensemble for "
+                                    "--ensemble of one --seeds run, or FILE-score-SPLIT beside a --submission "
+                                    "FILE.tar.gz)")
     device: str | None = option(None, "where the model predicts: cpu, cuda, cuda:N (default: cuda when available)")
-    select: str = option("argmax", "which mode is each frame's top-1 (the one the leaderboard would score): the most "
-                                   "probable, or mbr, the one with the highest expected RFS against the predicted "
-                                   "modes", choices=tuple(SELECTIONS))
+    ensemble: bool = option(False, "the runs given (a run of `train --seeds`: its seeds) predict as one "
+                                   "ensemble, all their modes pooled, and the top-1 is chosen among them "
+                                   "(without it, a --seeds run is one row, the mean over its seeds)")
+    select: str = option("argmax", f"which mode of each frame is its top-1 (the one the leaderboard scores): "
+                                   f"{SELECTIONS_HELP}", choices=tuple(SELECTIONS))
     report: bool = option(True, "write report.html with plots")
     report_frames: int = option(html.SAMPLE_FRAMES, "frames report.html draws from above and through the cameras")
+
+    def __post_init__(self):
+        self.run = run_paths(self.run)
 
 
 def _save_predictions(path: Path, frame_names, trajectories: np.ndarray, probabilities: np.ndarray) -> None:
@@ -97,18 +112,39 @@ def _stack(per_seed: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return {key: np.stack([values[key] for values in per_seed]) for key in per_seed[0]}
 
 
+def _predictors(config: ScoreConfig, device: str) -> dict[int | str | None, Ensemble]:
+    """What predicts, each its own row of figures: {seed: its run} of a --seeds run, {None: the run}
+    of one run, or {ENSEMBLE: all of them} with --ensemble; each calibrated where the selection asks."""
+    if config.ensemble:
+        members = ensemble_members(config.run, ensemble=True)
+        predictors = {ENSEMBLE: load_ensemble(members, config.checkpoint, device)}
+    else:
+        (run,) = ensemble_members(config.run, ensemble=False)
+        predictors = {seed: load_ensemble([path], config.checkpoint, device)
+                      for seed, path in (seed_runs(run) or {None: run}).items()}
+    if config.select in CALIBRATED_SELECTIONS:
+        predictors = {key: calibrate(predictor, config.cache) for key, predictor in predictors.items()}
+    return predictors
+
+
+def _default_out(config: ScoreConfig) -> Path:
+    if config.ensemble and len(config.run) > 1:
+        raise UsageError("an ensemble of several --run has no one run directory to write into: give --out DIR")
+    return Path(config.run[0]) / (ENSEMBLE_DIR if config.ensemble else "score-{}").format(config.split)
+
+
 def score(config: ScoreConfig) -> dict:
     """Predict, score (model, blank images, baselines) and write the outputs; returns metrics.
 
     A run trained with `train --seeds` (RUN/seed-N/) is scored as one row: every seed predicts the
-    split, and each figure is the mean over seeds with an interval over seeds and sequences."""
-    if config.run is None:
+    split, and each figure is the mean over seeds with an interval over seeds and sequences. With
+    --ensemble all the runs given predict as one (model/ensemble.py): one row, its interval over
+    sequences."""
+    if not config.run:
         raise UsageError("give --run RUN (a training run) or --submission FILE.tar.gz")
-    out = Path(config.out) if config.out is not None else Path(config.run) / f"score-{config.split}"
-    members = seed_runs(config.run) or {None: Path(config.run)}
-    device = config.device or default_device()
-    runs = {seed: load_run(path, config.checkpoint, device) for seed, path in members.items()}
-    first = next(iter(runs.values()))
+    out = Path(config.out) if config.out is not None else _default_out(config)
+    predictors = _predictors(config, config.device or default_device())
+    first = next(iter(predictors.values()))
     data = load_split(config.cache, config.split, first.encoders, first.token_encoders)
     targets_all = ScoringTargets.read(config.cache, config.split)
     targets = targets_all.select(data.frame_names)
@@ -118,14 +154,14 @@ def score(config: ScoreConfig) -> dict:
         return selected, frame_metrics(trajectories, probabilities, targets, selected)
 
     model_values, blank_values, shown = [], [], None
-    for seed, run in runs.items():
-        trajectories, probabilities = run.predict(data)
-        where = out if seed is None else out / SEED_DIR.format(seed)
+    for seed, predictor in predictors.items():
+        trajectories, probabilities = predictor.predict(data)
+        where = out / SEED_DIR.format(seed) if isinstance(seed, int) else out
         _save_predictions(where / PREDICTIONS_FILE, data.frame_names, trajectories, probabilities)
         selected, values = selected_metrics(trajectories, probabilities)
         shown = shown or (trajectories, probabilities, selected)  # the report draws the first seed's frames
         model_values.append(values)
-        blank_values.append(selected_metrics(*run.predict(data, blank_images=True))[1])
+        blank_values.append(selected_metrics(*predictor.predict(data, blank_images=True))[1])
     model, blank = _stack(model_values), _stack(blank_values)
     save_frame_metrics(out / FRAME_METRICS_FILE, data.frame_names, {"model": model, "evaluated_blank": blank})
 
@@ -133,15 +169,22 @@ def score(config: ScoreConfig) -> dict:
     result = summarize(model, targets, bootstrap)
     result.update(protocol=TRAINED_BLANK if first.blank_images else WITH_IMAGES, split=config.split, select=config.select,
                   n_frames_without_embeddings=len(targets_all.frame_names) - len(targets.frame_names))
-    if members.keys() == {None}:
-        result.update(checkpoint=str(first.checkpoint), step=first.step)
+    if config.ensemble:
+        members = first.describe()
+        result["ensemble"] = {"members": members, "modes": sum(member["modes"] for member in members),
+                              "selection": config.select}
+    elif predictors.keys() == {None}:
+        result.update(checkpoint=str(first.members[0].checkpoint), step=first.members[0].step)
     else:
-        result["seeds"] = list(runs)
+        result["seeds"] = list(predictors)
         result["per_seed"] = {
-            str(seed): {"checkpoint": str(run.checkpoint), "step": run.step,
+            str(seed): {"checkpoint": str(predictor.members[0].checkpoint), "step": predictor.members[0].step,
                         **{key: value for key, value in summarize(values, targets, bootstrap).items()
                            if isinstance(value, float)}}
-            for (seed, run), values in zip(runs.items(), model_values)}
+            for (seed, predictor), values in zip(predictors.items(), model_values)}
+    if config.select in CALIBRATED_SELECTIONS:
+        result["temperatures"] = {member["run"]: member["temperature"]
+                                  for predictor in predictors.values() for member in predictor.describe()}
     result["blank_images"] = {"protocol": TRAINED_BLANK if first.blank_images else EVALUATED_BLANK,
                               **summarize(blank, targets, bootstrap)}
     if not first.blank_images:  # the same checkpoints with and without the cameras: paired seeds
@@ -152,26 +195,28 @@ def score(config: ScoreConfig) -> dict:
                            for name, baseline in BASELINES.items()}
     write_json(out / METRICS_FILE, result)
     if config.report:
-        _write_run_report(out / REPORT_FILE, config, first, next(iter(members.values())), result, data, targets,
-                          *shown)
+        _write_run_report(out / REPORT_FILE, config, first, result, data, targets, *shown)
     return result
 
 
 def model_label(result: dict) -> str:
-    """The row label of a scored run: its protocol, and its seeds when it has several."""
-    seeds = result.get("seeds")
-    return f"model, {result['protocol']}" + (f" ({len(seeds)} seeds)" if seeds else "")
+    """The row label of a scored run: its protocol, and its seeds or ensemble members when it has several."""
+    seeds, ensemble = result.get("seeds"), result.get("ensemble")
+    many = f" ({len(seeds)} seeds)" if seeds else f" (an ensemble of {len(ensemble['members'])})" if ensemble else ""
+    return f"model, {result['protocol']}{many}"
 
 
-def _write_run_report(path: Path, config: ScoreConfig, run, run_dir: Path, result: dict, data,
+def _write_run_report(path: Path, config: ScoreConfig, predictor: Ensemble, result: dict, data,
                       targets: ScoringTargets, trajectories: np.ndarray, probabilities: np.ndarray,
                       selected: np.ndarray) -> None:
+    run, run_dir = predictor.members[0], predictor.run_dirs[0]
+    several = "seeds" in result or "ensemble" in result
     rows = {model_label(result): result}
     if "images_vs_blank" in result:
-        rows[f"the same checkpoint{'s' if 'seeds' in result else ''}, {EVALUATED_BLANK}"] = result["blank_images"]
+        rows[f"the same checkpoint{'s' if several else ''}, {EVALUATED_BLANK}"] = result["blank_images"]
     rows.update({f"baseline: {name}": metrics for name, metrics in result["baselines"].items()})
     notes = []
-    untrained = [name for name, meta in run.encoder_metadata.items() if not meta.get("pretrained")]
+    untrained = [name for name, meta in predictor.encoder_metadata.items() if not meta.get("pretrained")]
     if untrained:
         notes.append(f"Image encoders not pretrained: {', '.join(untrained)} (random or weight-free "
                      f"features; see their metadata in the cache).")
@@ -179,6 +224,12 @@ def _write_run_report(path: Path, config: ScoreConfig, run, run_dir: Path, resul
         notes.append(f"{len(result['seeds'])} training seeds ({', '.join(map(str, result['seeds']))}): each figure "
                      "is their mean, its interval over seeds and sequences. The frames below are seed "
                      f"{result['seeds'][0]}'s.")
+    if "ensemble" in result:
+        members = result["ensemble"]["members"]
+        notes.append(f"An ensemble of {len(members)} runs ({', '.join(member['run'] for member in members)}): each "
+                     f"frame's {result['ensemble']['modes']} modes are all of theirs, and the top-1 is chosen among "
+                     "them; the intervals are over sequences. The frames below draw every member's modes; the "
+                     f"training curves are {run_dir}'s.")
     if result["select"] != "argmax":
         notes.append(f"Top-1 is each frame's mode chosen by --select {result['select']}, not its most probable one.")
     notes.extend(result[reason] for reason in (*NOTES, *WARNINGS) if reason in result)
@@ -190,14 +241,17 @@ def _write_run_report(path: Path, config: ScoreConfig, run, run_dir: Path, resul
     if log:
         sections.append(("Training", html.image_html(plots.training_curves(log), "training curves")))
     model_config = run.model_config
-    attention = html.AttentionSource(
+    attention = None if len(predictor.members) > 1 else html.AttentionSource(  # one member's modes, one decoder
         of_rows=lambda rows: run.attention(data, rows, selected[rows]),  # the drawn top-1's query
         layout=model_config.token_layouts[model_config.image_encoder] if model_config.image_tokens == "grid" else None,
         mode_queries=model_config.decoder == "modes", blank_images=run.blank_images)
     sections.append(("Frames (rated first, worst RFS first)",
                      html.frame_figures(config.cache, targets, trajectories, probabilities,
                                        config.report_frames, selected, attention)))
-    title = f"{Path(config.run).name} on {config.split} ({Path(run.checkpoint).name}, step {run.step})"
+    if "ensemble" in result:
+        title = f"an ensemble of {len(predictor.members)} runs on {config.split} ({Path(run.checkpoint).name})"
+    else:
+        title = f"{Path(config.run[0]).name} on {config.split} ({Path(run.checkpoint).name}, step {run.step})"
     html.write_report(path, title, notes, sections)
 
 
@@ -253,6 +307,13 @@ def headline(result: dict) -> str:
         lines.append(f"{label:<22}" + "".join(f"{cell:>22}" for cell in cells))
     if "seeds" in result:
         lines.append(f"model: the mean of seeds {', '.join(map(str, result['seeds']))}")
+    if "ensemble" in result:
+        ensemble = result["ensemble"]
+        lines.append(f"model: an ensemble of {len(ensemble['members'])} runs, {ensemble['modes']} modes, "
+                     f"its top-1 by --select {ensemble['selection']}")
+    if "temperatures" in result:
+        temperatures = result["temperatures"].items()
+        lines.append("temperatures: " + ", ".join(f"{run} {value:.3g}" for run, value in temperatures))
     for key, comparison in result.get("images_vs_blank", {}).items():
         if key in ("ade_5s_top1", "rfs"):
             unit = " m" if key.startswith("ade") else ""
@@ -272,9 +333,10 @@ CONFIGS = (ScoreConfig,)  # `mtrvp score` (cli.py): its options, the fields of t
 
 def command(config: ScoreConfig, progress: bool) -> None:
     if config.submission is not None:
-        if config.select != "argmax":
-            raise UsageError(f"--select {config.select} chooses among a run's modes; a submission holds one "
-                             "trajectory per frame")
+        if config.select != "argmax" or config.ensemble:
+            asked = "--ensemble pools runs' modes" if config.ensemble else f"--select {config.select} chooses among " \
+                                                                          "a run's modes"
+            raise UsageError(f"{asked}; a submission holds one trajectory per frame")
         result = score_submission(config.cache, config.submission, config.split, config.out)
     else:
         result = score(config)

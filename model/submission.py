@@ -4,11 +4,12 @@ One trajectory per frame (20 x, y waypoints at 4 Hz in the t=0 ego frame, no mod
 frame's context name. Large submissions are split into several serialized shards; the tar.gz holds
 them under one directory, as Waymo's tutorial packs them.
 
-`submit` writes one for a trained run: the top-1 trajectory (the most probable mode, or the one
-`--select mbr` chooses, model.evaluation.select) of each frame listed in
-`test_sequence_frames_for_submission.json` next to the test shards (found through the cache's
-manifest, or given with --data). The parameter count is the planner's plus the frozen encoders' it
-was trained on; `uses_public_model_pretraining` is true when any of those encoders was pretrained.
+`submit` writes one for a trained run, or with `--ensemble` for several as one (model/ensemble.py:
+all their modes pooled): the top-1 trajectory (the most probable mode, or the one `--select`
+chooses, model.evaluation.select) of each frame listed in `test_sequence_frames_for_submission.json`
+next to the test shards (found through the cache's manifest, or given with --data). The parameter
+count is the planners' plus the frozen encoders' they were trained on (each encoder once);
+`uses_public_model_pretraining` is true when any of those encoders was pretrained.
 """
 
 from __future__ import annotations
@@ -31,9 +32,9 @@ from common.options import option
 from features import manifest
 from features.dataset import load_split
 from features.kinematics import read_kinematics
-from model.checkpoint import load_run
+from model.ensemble import calibrate, ensemble_members, load_ensemble, run_paths
 from model.evaluation.metrics import top1
-from model.evaluation.select import SELECTIONS, select_modes
+from model.evaluation.select import CALIBRATED_SELECTIONS, SELECTIONS, select_modes
 from wod_e2e import schema
 from wod_e2e.frames import frame_key, frame_name
 from wod_e2e.shards import load_submission_frames
@@ -42,6 +43,10 @@ TEST_SPLIT = "test"
 PREDICTIONS_PER_SHARD = 5000
 FrameKey = tuple[str, int]  # (sequence id, frame index)
 _PARAMETER_SUFFIXES = ((10**12, "T"), (10**9, "B"), (10**6, "M"), (10**3, "K"))
+# The --select choices in words, for `submit` and `score`.
+SELECTIONS_HELP = ("argmax the most probable; mbr the one with the highest expected RFS against the predicted "
+                   "modes; consensus the one inside whose trust regions the most probability lies; calibrated the "
+                   "most probable once each run's probabilities are calibrated on its own holdout frames")
 
 
 @dataclasses.dataclass
@@ -159,7 +164,8 @@ def read_submission(path: str | Path) -> tuple[list[str], np.ndarray, list]:
 @dataclasses.dataclass
 class SubmitConfig:
     cache: Path = option(help="the preprocessed cache (`cli.py preprocess`)", must_exist=True)
-    run: Path = option(help="training run directory", must_exist=True)
+    run: tuple[Path, ...] = option(help="training run directory; several (--run A --run B) with --ensemble",
+                                   must_exist=True)
     out: Path = option(help="the submission file to write, e.g. MyMethod.tar.gz")
     method_name: str = option(help="unique_method_name: short, descriptive, unique")
     account: str = option(help="account_name: the email registered at waymo.com/open")
@@ -171,9 +177,13 @@ class SubmitConfig:
     checkpoint: str = option("best", "best, last, or a checkpoint file")
     data: Path | None = option(None, "WOD-E2E directory holding the submission frame list (default: from the manifest)")
     allow_partial: bool = option(False, "write even if some listed test frames have no prediction")
-    select: str = option("argmax", "which mode is submitted: the most probable, or mbr, the one with the highest "
-                                   "expected RFS against the predicted modes", choices=tuple(SELECTIONS))
+    ensemble: bool = option(False, "the runs given (a run of `train --seeds`: its seeds) predict as one ensemble, "
+                                   "all their modes pooled, and the submitted mode is chosen among them")
+    select: str = option("argmax", f"which mode is submitted: {SELECTIONS_HELP}", choices=tuple(SELECTIONS))
     device: str | None = option(None, "where the model predicts: cpu, cuda, cuda:N (default: cuda when available)")
+
+    def __post_init__(self):
+        self.run = run_paths(self.run)
 
 
 def _data_dir(cache: Path, frame_source_file: str) -> Path:
@@ -187,24 +197,27 @@ def submit(config: SubmitConfig) -> dict:
     if Path(config.out).is_dir():  # before the predictions, not after
         raise UsageError(f"--out {config.out} is a directory; give the file to write, e.g. "
                          f"{Path(config.out) / config.method_name}.tar.gz")
-    run = load_run(config.run, config.checkpoint, config.device or default_device())
-    data = load_split(config.cache, TEST_SPLIT, run.encoders, run.token_encoders)
+    predictor = load_ensemble(ensemble_members(config.run, config.ensemble), config.checkpoint,
+                              config.device or default_device())
+    if config.select in CALIBRATED_SELECTIONS:
+        predictor = calibrate(predictor, config.cache)
+    data = load_split(config.cache, TEST_SPLIT, predictor.encoders, predictor.token_encoders)
     data_dir = config.data or _data_dir(Path(config.cache), _first_source_file(config.cache))
     expected = load_submission_frames(data_dir)
     wanted = set(expected)
     listed = np.flatnonzero([frame_key(name) in wanted for name in data.frame_names])  # [M] of the split's N
     # Only the listed frames are predicted (1,505 of the release's 205 k test frames), each with its past
     # frames from the whole split.
-    trajectories, probabilities = run.predict(data, rows=listed)  # [M, K, 20, 2], [M, K]
+    trajectories, probabilities = predictor.predict(data, rows=listed)  # [M, K, 20, 2], [M, K]
     selected = select_modes(trajectories, probabilities, data.initial_speed.numpy()[listed], config.select)  # [M]
     submitted = top1(trajectories, probabilities, selected)  # [M, 20, 2]
 
-    encoder_parameters = sum(int(meta.get("parameters", 0)) for meta in run.encoder_metadata.values())
-    pretrained = [meta["checkpoint"] for meta in run.encoder_metadata.values() if meta.get("pretrained")]
+    encoder_parameters = sum(int(meta.get("parameters", 0)) for meta in predictor.encoder_metadata.values())
+    pretrained = [meta["checkpoint"] for meta in predictor.encoder_metadata.values() if meta.get("pretrained")]
     info = SubmissionInfo(
         account_name=config.account, unique_method_name=config.method_name,
-        num_model_parameters=format_parameter_count(run.num_parameters + encoder_parameters),
-        uses_public_model_pretraining=run.uses_public_model_pretraining,
+        num_model_parameters=format_parameter_count(predictor.num_parameters + encoder_parameters),
+        uses_public_model_pretraining=predictor.uses_public_model_pretraining,
         authors=tuple(config.authors), affiliation=config.affiliation, description=config.description,
         method_link=config.method_link, public_model_names=tuple(config.public_model_names or pretrained))
     summary = write_submission(config.out, list(data.frame_names[listed]), submitted, info, expected,

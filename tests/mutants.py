@@ -31,6 +31,9 @@ CHECKPOINT = "tests/model/test_checkpoint.py"
 PREPROCESS = "tests/pipeline/test_preprocess.py"
 SCORE = "tests/model/test_score.py"
 SUBMISSION_TEST = "test_the_submission_counts_the_frozen_encoders_and_names_the_pretrained_ones"
+ENSEMBLE = "tests/model/test_ensemble.py"
+ENSEMBLE_MODES_TEST = "test_an_ensembles_modes_are_its_members_modes_each_weighed_by_one_over_the_members"
+CALIBRATION_TEST = "test_score_of_several_runs_calibrated_records_each_members_holdout_temperature"
 NORMALIZATION_TEST = "tests/model/network/test_normalization.py"
 WEIGHT_DECAY_TEST = "test_adamw_decays_matrices_and_embeddings_by_lr_times_weight_decay_and_nothing_else"
 
@@ -146,14 +149,24 @@ MUTANTS = [
             f"{PREPROCESS}::test_killed_run_resumes_to_the_same_result")),
     # --- scoring and the submission ----------------------------------------------------------------
     Mutant("blank_evaluation_sees_images", "`score`'s same-checkpoint blank-image evaluation uses the real images",
-           "model/score.py", "run.predict(data, blank_images=True)", "run.predict(data)",
+           "model/score.py", "predictor.predict(data, blank_images=True)", "predictor.predict(data)",
            (f"{SCORE}::test_blank_images_are_the_same_checkpoint_fed_each_encoders_blank_embedding",)),
     Mutant("parameters_without_encoders", "the submission's parameter count leaves out the frozen encoders",
-           "model/submission.py", "format_parameter_count(run.num_parameters + encoder_parameters)",
-           "format_parameter_count(run.num_parameters)", (f"{SCORE}::{SUBMISSION_TEST}",)),
+           "model/submission.py", "format_parameter_count(predictor.num_parameters + encoder_parameters)",
+           "format_parameter_count(predictor.num_parameters)", (f"{SCORE}::{SUBMISSION_TEST}",)),
     Mutant("pretraining_always_false", "`uses_public_model_pretraining` always False", "model/submission.py",
-           "uses_public_model_pretraining=run.uses_public_model_pretraining,", "uses_public_model_pretraining=False,",
+           "uses_public_model_pretraining=predictor.uses_public_model_pretraining,",
+           "uses_public_model_pretraining=False,",
            (f"{SCORE}::{SUBMISSION_TEST}",)),
+    Mutant("ensemble_members_weigh_one_each", "an ensemble's probabilities are not shared among its members",
+           "model/ensemble.py", "return trajectories, probabilities / len(self.members)",
+           "return trajectories, probabilities", (f"{ENSEMBLE}::{ENSEMBLE_MODES_TEST}",)),
+    Mutant("consensus_counts_the_outside", "consensus sums the probability outside each mode's trust regions",
+           "model/evaluation/select.py", "(probabilities * feedback.is_fully_within_trust_region)",
+           "(probabilities * ~feedback.is_fully_within_trust_region)", ("tests/model/evaluation/test_select.py",)),
+    Mutant("temperature_not_applied", "an ensemble member's fitted temperature is not applied to its logits",
+           "model/predict.py", "lambda logits: (logits / temperature).softmax(dim=-1)",
+           "lambda logits: logits.softmax(dim=-1)", (f"{ENSEMBLE}::{CALIBRATION_TEST}",)),
     # --- the WOD-E2E format ----------------------------------------------------------------------
     Mutant("inspect_drops_corrupt_records", "`inspect` silently drops corrupt records from its problem list",
            "pipeline/inspect.py", """            self.problems.append(str(error))
