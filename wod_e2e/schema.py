@@ -33,6 +33,9 @@ TRUST_REGION_LONGITUDINAL_RATIO = 4.0  # the half-length along it is 4x the half
 SPEED_SCALE_MIN = 0.5  # both shrink to half at a low initial speed ...
 SPEED_SCALE_LOW_MPS = 1.4  # ... at or below this speed ...
 SPEED_SCALE_HIGH_MPS = 11.0  # ... and grow linearly to full size at this speed
+SCORE_DECAY = 0.1  # the score falls 10x per threshold-width outside the trust region
+MIN_SCORE_OUTSIDE_TRUST_REGION = 4.0  # a mode inside no single rater's regions at both horizons scores at least this
+BEST_RATER_SCORE = 10.0  # raters score in [0, 10]
 
 SPLITS = ("training", "val", "test")
 CLUSTER_FILE = "val_sequence_name_to_scenario_cluster.json"

@@ -35,7 +35,9 @@ from wod_e2e.schema import (
     FUTURE_STEPS,
     HORIZON_3S_STEPS,
     HORIZON_5S_STEPS,
+    MIN_SCORE_OUTSIDE_TRUST_REGION,
     RATERS_PER_FRAME,
+    SCORE_DECAY,
     SPEED_SCALE_HIGH_MPS,
     SPEED_SCALE_LOW_MPS,
     SPEED_SCALE_MIN,
@@ -47,8 +49,6 @@ from wod_e2e.schema import (
 RFS_STEP_INDICES = np.array([HORIZON_3S_STEPS, HORIZON_5S_STEPS]) - 1  # (H,) = 11, 19
 LAT_THRESHOLDS_M = np.array(TRUST_REGION_LATERAL_M)  # (H,) lateral half-width of the trust region at 3 s, 5 s
 LNG_TO_LAT_THRESHOLD = TRUST_REGION_LONGITUDINAL_RATIO  # the longitudinal half-length is 4x the lateral half-width
-SCORE_DECAY = 0.1  # the score falls 10x per threshold-width outside the trust region
-MIN_SCORE_OUTSIDE_TRUST_REGION = 4.0
 # --- ADE views ------------------------------------------------------------------------------------
 ADE_HORIZONS = {"3s": HORIZON_3S_STEPS, "5s": HORIZON_5S_STEPS}  # name -> waypoints averaged
 ADE_TOP_K = (5, 10)
