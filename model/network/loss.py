@@ -1,5 +1,7 @@
 """The training losses of every variant: winner-takes-all over the K predicted trajectories, the
-error measured as ADE (the paper's) or in the Rater Feedback Score's trust regions (`train --loss`)."""
+error measured as ADE (the paper's) or in the Rater Feedback Score's trust regions (`train --loss`);
+and the mode scorer's (`train --mode-scorer`, scorer.py): each mode's score against the logged
+future as the one rater (`log_rater_feedback`, the metric's per-mode score in torch)."""
 
 from __future__ import annotations
 
@@ -7,7 +9,12 @@ import torch
 import torch.nn.functional as F
 
 from wod_e2e.schema import (
+    BEST_RATER_SCORE,
+    HORIZON_3S_STEPS,
+    HORIZON_5S_STEPS,
+    MIN_SCORE_OUTSIDE_TRUST_REGION,
     PAST_COLUMNS,
+    SCORE_DECAY,
     SPEED_SCALE_HIGH_MPS,
     SPEED_SCALE_LOW_MPS,
     SPEED_SCALE_MIN,
@@ -15,6 +22,8 @@ from wod_e2e.schema import (
     TRUST_REGION_LATERAL_M,
     TRUST_REGION_LONGITUDINAL_RATIO,
 )
+
+RFS_STEPS = (HORIZON_3S_STEPS - 1, HORIZON_5S_STEPS - 1)  # the waypoints the score checks: 3 s and 5 s
 
 
 def winner_takes_all_loss(trajectories: torch.Tensor, logits: torch.Tensor,
@@ -52,15 +61,41 @@ def _winner_takes_all(errors: torch.Tensor, logits: torch.Tensor) -> tuple[torch
 def trust_region_distances(trajectories: torch.Tensor, future: torch.Tensor,
                            initial_speed: torch.Tensor) -> torch.Tensor:
     """[B, K, T] how far each predicted waypoint is from the logged future's, in the Rater Feedback
-    Score's own units: its offset along and across the log's heading there, each over the score's
-    tolerance, sqrt((lng / lng_tolerance)^2 + (lat / lat_tolerance)^2).
+    Score's own units: sqrt((lng / lng_tolerance)^2 + (lat / lat_tolerance)^2) of
+    `trust_region_offsets`. So a metre sideways costs four along the path, as it does in the score.
+    Arguments as `trust_region_offsets`."""
+    along, across = trust_region_offsets(trajectories, future, initial_speed)
+    return torch.sqrt(along.square() + across.square())
+
+
+def log_rater_feedback(trajectories: torch.Tensor, future: torch.Tensor, initial_speed: torch.Tensor) -> torch.Tensor:
+    """[B, K] each mode's Rater Feedback Score with the logged future as the frame's one rater, scored
+    BEST_RATER_SCORE: the per-mode score of model.evaluation.metrics.padded_rater_feedback (its tests
+    pin the two together), in torch, so that it runs where the network does. At the two waypoints the
+    score checks, `trust_region_offsets`' tolerances are its thresholds: the normalised distance is
+    the larger of the two offsets, the score decays SCORE_DECAY per tolerance beyond 1, the horizons
+    are averaged, and a mode outside the region at either is floored at
+    MIN_SCORE_OUTSIDE_TRUST_REGION. Arguments as `trust_region_offsets`."""
+    along, across = trust_region_offsets(trajectories, future, initial_speed)
+    checked = list(RFS_STEPS)
+    normalised = torch.maximum(along[..., checked].abs(), across[..., checked].abs())  # [B, K, H]
+    score = (BEST_RATER_SCORE * SCORE_DECAY ** (normalised - 1.0).clamp(min=0.0)).mean(-1)  # [B, K]
+    inside = (normalised <= 1.0).all(-1)  # [B, K]: inside the log's region at both horizons
+    return torch.where(inside, score, score.clamp(min=MIN_SCORE_OUTSIDE_TRUST_REGION))
+
+
+def trust_region_offsets(trajectories: torch.Tensor, future: torch.Tensor,
+                         initial_speed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """([B, K, T], [B, K, T]) each predicted waypoint's offset from the logged future's, along and
+    across the log's heading there, each over the Rater Feedback Score's tolerance at that time
+    (signed: lng / lng_tolerance, lat / lat_tolerance).
 
     trajectories [B, K, T, 2] and future [B, T, 2] metres, initial_speed [B] m/s (the norm of the
     last past velocity). The heading at waypoint t is the log's displacement from t - 1 (from the
     origin at t = 0); where it does not move it keeps the last one, (1, 0) before any, as the score
     takes a rater's. The lateral tolerance is the score's 3 s one (1.0 m) up to 3 s, then linear to
     its 5 s one (1.8 m) at 5 s; the longitudinal one 4x that; both scaled by the initial speed as
-    the score scales them. So a metre sideways costs four along the path, as it does in the score.
+    the score scales them.
     """
     steps = future.shape[1]
     previous = torch.cat([torch.zeros_like(future[:, :1]), future[:, :-1]], dim=1)
@@ -83,7 +118,7 @@ def trust_region_distances(trajectories: torch.Tensor, future: torch.Tensor,
                    / (SPEED_SCALE_HIGH_MPS - SPEED_SCALE_LOW_MPS)).clamp(SPEED_SCALE_MIN, 1.0)  # [B]
     lat_tolerance = speed_scale[:, None, None] * lateral  # [B, 1, T]
     lng_tolerance = TRUST_REGION_LONGITUDINAL_RATIO * lat_tolerance
-    return torch.sqrt((along / lng_tolerance).square() + (across / lat_tolerance).square())
+    return along / lng_tolerance, across / lat_tolerance
 
 
 def trust_region_loss(trajectories: torch.Tensor, logits: torch.Tensor, future: torch.Tensor,
@@ -104,5 +139,19 @@ def training_loss(name: str, trajectories: torch.Tensor, logits: torch.Tensor, f
     metres, past [B, 16, 6] (its last velocity is the initial speed the trust regions scale with)."""
     if name == "ade":
         return winner_takes_all_loss(trajectories, logits, future)
+    return trust_region_loss(trajectories, logits, future, initial_speed(past))
+
+
+def mode_scorer_loss(scores: torch.Tensor, trajectories: torch.Tensor, future: torch.Tensor,
+                     past: torch.Tensor) -> torch.Tensor:
+    """The mode scorer's loss, a scalar: the mean squared error, in units of BEST_RATER_SCORE, of its
+    scores [B, K] against each mode's `log_rater_feedback`. trajectories [B, K, T, 2] (the planner's,
+    detached here: the target teaches the planner nothing), future [B, T, 2] metres, past [B, 16, 6]."""
+    target = log_rater_feedback(trajectories.detach(), future, initial_speed(past))  # [B, K]
+    return ((scores - target) / BEST_RATER_SCORE).square().mean()
+
+
+def initial_speed(past: torch.Tensor) -> torch.Tensor:
+    """[B] m/s: the norm of the last past velocity of past [B, 16, 6], which the trust regions scale with."""
     velocity = past[:, -1, PAST_COLUMNS.index("vx"):PAST_COLUMNS.index("vy") + 1]  # [B, 2]
-    return trust_region_loss(trajectories, logits, future, velocity.norm(dim=-1))
+    return velocity.norm(dim=-1)
