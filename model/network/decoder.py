@@ -61,15 +61,19 @@ class IntentDecoder(nn.Module):
     def outputs(self, x: torch.Tensor) -> torch.Tensor:
         return x[:, 0]  # [B, 1, e] -> [B, e]: the heads read the one query's output
 
+    def mode_features(self, x: torch.Tensor) -> torch.Tensor:
+        return x[:, None].expand(-1, self.modes, -1)  # [B, e] -> [B, K, e]: every mode's is the one output
+
     def query_attention(self, weights: torch.Tensor, logits: torch.Tensor,
                         modes: torch.Tensor | None) -> torch.Tensor:
         """The attention [B, Q, L] of the query that made the (top-1) mode: [B, L], here the one query's."""
         return weights[:, 0]
 
-    def forward(self, query: torch.Tensor, context: torch.Tensor,
-                need_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    def forward(self, query: torch.Tensor, context: torch.Tensor, need_weights: bool = False
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """query [B, d_intent] and context [B, L, d] -> (normalised trajectories [B, K, T, 2], logits
-        [B, K], both float32, and where asked the cross-attention [B, Q, L] averaged over heads)."""
+        [B, K], what the heads read to make each mode [B, K, e], all float32, and where asked the
+        cross-attention [B, Q, L] averaged over heads)."""
         batch = query.shape[0]
         query = self.queries(query)  # [B, Q, e]
         context = self.context_norm(self.context_in(context))  # [B, L, e]
@@ -88,7 +92,7 @@ class IntentDecoder(nn.Module):
             trajectories = self.trajectory_head(x).view(batch, self.modes, FUTURE_STEPS, 2)
             logits = (self.logit_head(x).view(batch, self.modes) if self.logit_head is not None
                       else x.new_zeros(batch, 1))  # [B, K]
-        return trajectories, logits, weights
+        return trajectories, logits, self.mode_features(x), weights
 
 
 class ModeDecoder(IntentDecoder):
@@ -109,6 +113,9 @@ class ModeDecoder(IntentDecoder):
 
     def outputs(self, x: torch.Tensor) -> torch.Tensor:
         return x  # [B, K, e]: each query's output is its mode's
+
+    def mode_features(self, x: torch.Tensor) -> torch.Tensor:
+        return x  # [B, K, e]
 
     def query_attention(self, weights: torch.Tensor, logits: torch.Tensor,
                         modes: torch.Tensor | None) -> torch.Tensor:

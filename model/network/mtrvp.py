@@ -14,11 +14,13 @@ The three variants of the paper share everything but how the image reaches the d
     context.py        the scene context (`variant`): image and states side by side, or Vision Fusion
     query.py          the decoder's query (`variant`, `intent`): the intent, or fused with CLIP and DINOv2
     decoder.py        the trajectory decoder (`decoder`): one intent query or K mode queries; the heads
-    loss.py           winner-takes-all, the training loss
+    scorer.py         the mode scorer (`mode_scorer`): each mode's expected score, from the decoder, detached
+    loss.py           winner-takes-all, the training loss; the mode scorer's
     legacy.py         the names and order of checkpoints from before this package
 The forward pass is theirs in that order: past states -> state tokens; image (and past frames) ->
 image tokens; both -> scene context; intent (and CLIP, DINOv2) -> query; query over context ->
-K trajectories and their logits, mapped back to metres. `context_attention` gives the same
+K trajectories and their logits, mapped back to metres (and, where asked, the mode scorer's score
+of each). `context_attention` gives the same
 prediction with where the decoder's (top-1) query looks: its attention weights over the context,
 which only that path asks MultiheadAttention for.
 
@@ -49,6 +51,7 @@ from model.network.inputs import PastFrames, StateEncoder, image_input
 from model.network.legacy import legacy_order, rename_legacy_keys
 from model.network.normalization import InputNormalization, Normalization
 from model.network.query import IntentEmbedding, IntentQuery, LinearIntent, QueryFusion
+from model.network.scorer import ModeScorer
 from wod_e2e.schema import PAST_STEPS
 
 
@@ -93,6 +96,7 @@ class ModelConfig:
     intent: str = "embedding"  # embedding | linear (the paper's), see query.py
     decoder: str = "intent"  # intent (the paper's) | modes, see decoder.py
     image_history: tuple[float, ...] = ()  # seconds before the frame of each past frame's images, see inputs.py
+    mode_scorer: bool = False  # a head scoring each mode's expected RFS, beside the planner, see scorer.py
     # Dropout in every attention and MLP. The paper does not give one; 0.1 is the transformer
     # default and matters on the demo's ~1.5 k frames, where the model would otherwise memorise.
     dropout: float = 0.1
@@ -193,6 +197,8 @@ class MTRVP(nn.Module):
         self.decoder = DECODER_PARTS[config.decoder](config)
         # created after everything else, so that the rest initialises as without history
         self.past_frames = PastFrames(config.image_history, config.d_model) if config.image_history else None
+        # created after even that: the planner initialises as without the scorer
+        self.mode_scorer = ModeScorer(config) if config.mode_scorer else None
         self.register_load_state_dict_pre_hook(rename_legacy_keys)  # checkpoints of model/mtrvp.py load too
 
     def named_parameters(self, prefix: str = "", recurse: bool = True,
@@ -201,21 +207,30 @@ class MTRVP(nn.Module):
         checkpoint, and of clip_grad_norm_'s sum of the gradients' norms. `parameters()` reads it."""
         return legacy_order(super().named_parameters(prefix, recurse, remove_duplicate), prefix)
 
+    def clipping_groups(self) -> list[list[nn.Parameter]]:
+        """The planner's parameters (in `parameters()`' order), then the mode scorer's where it has one:
+        the groups whose gradients training clips each to its own norm, so that the scorer's gradient
+        never scales the planner's."""
+        scorer = list(self.mode_scorer.parameters()) if self.mode_scorer is not None else []
+        planner = [p for p in self.parameters() if all(p is not q for q in scorer)]
+        return [planner, scorer] if scorer else [planner]
+
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
     def forward(self, past: torch.Tensor, intent: torch.Tensor, embeddings: dict[str, torch.Tensor],
                 tokens: dict[str, torch.Tensor] | None = None, history: torch.Tensor | None = None,
-                history_present: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                history_present: torch.Tensor | None = None, mode_scores: bool = False) -> tuple[torch.Tensor, ...]:
         """past [B, 16, 6] metres, intent [B] int64, embeddings encoder -> [B, D] float16, and for a
         grid model tokens encoder -> [B, T, C] float16; with image_history the image encoder's past
         frames [B, H, D] (grid: [B, H, T, C]) float16 and which of them exist [B, H] bool.
 
-        Returns (trajectories [B, K, T, 2] metres in the t=0 ego frame, logits [B, K]).
+        Returns (trajectories [B, K, T, 2] metres in the t=0 ego frame, logits [B, K]), and with
+        `mode_scores` (a model with a mode scorer only) the scorer's [B, K] third.
         """
-        trajectories, logits, _ = self._predict(past, intent, embeddings, tokens, history, history_present,
-                                                need_weights=False)
-        return trajectories, logits
+        trajectories, logits, scores, _ = self._predict(past, intent, embeddings, tokens, history, history_present,
+                                                        need_weights=False, mode_scores=mode_scores)
+        return (trajectories, logits, scores) if mode_scores else (trajectories, logits)
 
     def context_attention(self, past: torch.Tensor, intent: torch.Tensor, embeddings: dict[str, torch.Tensor],
                           tokens: dict[str, torch.Tensor] | None = None,
@@ -229,19 +244,22 @@ class MTRVP(nn.Module):
         if self.training:
             raise RuntimeError("context_attention reads the attention in eval mode (call .eval()): "
                                "dropout would drop some of its weights")
-        trajectories, logits, (decoder, fusion) = self._predict(past, intent, embeddings, tokens, history,
-                                                                history_present, need_weights=True)
+        trajectories, logits, _, (decoder, fusion) = self._predict(past, intent, embeddings, tokens, history,
+                                                                   history_present, need_weights=True)
         decoder = self.decoder.query_attention(decoder, logits, modes)  # [B, L]
         image_tokens = decoder.shape[1] - PAST_STEPS if self.context.holds_image else 0
         return ContextAttention(trajectories, logits, decoder, image_tokens, fusion, 1 + len(self.config.image_history))
 
     def _predict(self, past: torch.Tensor, intent: torch.Tensor, embeddings: dict[str, torch.Tensor],
                  tokens: dict[str, torch.Tensor] | None, history: torch.Tensor | None,
-                 history_present: torch.Tensor | None, need_weights: bool
-                 ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor | None, torch.Tensor | None]]:
-        """`forward`, and where asked the attention weights averaged over heads: the decoder's
-        [B, Q, L] over the context and Vision Fusion's [B, P, T] (None elsewhere). Without them the
-        attention keeps its fast kernels."""
+                 history_present: torch.Tensor | None, need_weights: bool, mode_scores: bool = False
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None,
+                            tuple[torch.Tensor | None, torch.Tensor | None]]:
+        """`forward`'s trajectories, logits and mode scores (None unless asked), and where asked the
+        attention weights averaged over heads: the decoder's [B, Q, L] over the context and Vision
+        Fusion's [B, P, T] (None elsewhere). Without them the attention keeps its fast kernels."""
+        if mode_scores and self.mode_scorer is None:
+            raise ValueError("this model has no mode scorer to score its modes (ModelConfig.mode_scorer)")
         config, norm = self.config, self.normalization
         cached = tokens if config.token_encoders else embeddings  # encoder -> what this model reads of its images
         images = {name: norm.image(name, cached[name]) for name in config.encoders}  # [B, T, C] or [B, D]
@@ -253,6 +271,8 @@ class MTRVP(nn.Module):
             image = torch.cat([image, past_images], dim=1)  # [B, (1 + H) t, d]
         context, fusion_weights = self.context(states, image, self.state, need_weights)  # [B, L, d]
         query = self.query(intent, images)  # [B, d_intent]
-        trajectories, logits, decoder_weights = self.decoder(query, context, need_weights)  # [B, K, T, 2], [B, K]
+        # [B, K, T, 2], [B, K], [B, K, e]
+        trajectories, logits, features, decoder_weights = self.decoder(query, context, need_weights)
+        scores = self.mode_scorer(features, trajectories, logits) if mode_scores else None  # [B, K]
         # float32 (the heads'), and elementwise, which autocast leaves as it is
-        return norm.future(trajectories), logits, (decoder_weights, fusion_weights)  # metres
+        return norm.future(trajectories), logits, scores, (decoder_weights, fusion_weights)  # metres
