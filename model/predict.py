@@ -1,8 +1,10 @@
-"""Predictions from a trained run: K trajectories with probabilities.
+"""Predictions from a trained run: K trajectories with probabilities (and, from a run trained with
+`train --mode-scorer`, the mode scorer's score of each).
 
     run = load_run("runs/mtrvp", checkpoint="best", device="cuda")  # model/checkpoint.py
     data = load_split(cache, "val", run.encoders, run.token_encoders)
     trajectories, probabilities = run.predict(data)  # [N, K, 20, 2] metres, [N, K]
+    trajectories, probabilities, scores = run.predict(data, mode_scores=True)  # scores [N, K], or None
     attention = run.attention(data, rows)  # where the decoder looks in a few frames (report)
 
 Several runs predict as one with model/ensemble.py (`load_ensemble`): their modes pooled.
@@ -30,37 +32,46 @@ PREDICT_BATCH_SIZE = 1024
 
 @torch.no_grad()
 def _predict(model: MTRVP, data: SplitData, rows: torch.Tensor | None, batch_size: int,
-             scores: Callable[[torch.Tensor], torch.Tensor]) -> tuple[np.ndarray, np.ndarray]:
-    """(trajectories [M, K, 20, 2] float32 metres, scores(logits [b, K]) of each chunk) for the frames
-    at `rows` [M] (all frames if None), in eval mode whatever the model was in."""
+             transform: Callable[[torch.Tensor], torch.Tensor],
+             mode_scores: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(trajectories [M, K, 20, 2] float32 metres, transform(logits [b, K]) of each chunk, and with
+    `mode_scores` the mode scorer's scores [M, K], None for a model without one or when not asked) for
+    the frames at `rows` [M] (all frames if None), in eval mode whatever the model was in."""
     was_training = model.training
     model.eval()
     device = next(model.parameters()).device
     rows = torch.arange(len(data)) if rows is None else rows
-    trajectories, outputs = [], []
+    scored = mode_scores and model.mode_scorer is not None
+    trajectories, outputs, scores = [], [], []
     for chunk in rows.split(batch_size):
         batch = data.batch(chunk.to(data.past.device), model.config.encoders, model.config.token_encoders,
                            model.config.history_encoder).to(device)
-        predicted, logits = model(batch.past, batch.intent, batch.embeddings, batch.tokens, batch.history,
-                                  batch.history_present)  # [b, K, T, 2], [b, K]
+        predicted, logits, *scorer = model(batch.past, batch.intent, batch.embeddings, batch.tokens, batch.history,
+                                           batch.history_present, mode_scores=scored)  # [b, K, T, 2], [b, K]
         trajectories.append(predicted.float().cpu())
-        outputs.append(scores(logits.float()).cpu())
+        outputs.append(transform(logits.float()).cpu())
+        scores.extend(score.float().cpu() for score in scorer)  # [b, K], where asked of a model with a scorer
     model.train(was_training)
-    return torch.cat(trajectories).numpy(), torch.cat(outputs).numpy()
+    return (torch.cat(trajectories).numpy(), torch.cat(outputs).numpy(),
+            torch.cat(scores).numpy() if scored else None)
 
 
 def predict_rows(model: MTRVP, data: SplitData, rows: torch.Tensor | None = None,
-                 batch_size: int = PREDICT_BATCH_SIZE, temperature: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+                 batch_size: int = PREDICT_BATCH_SIZE, temperature: float = 1.0,
+                 mode_scores: bool = False) -> tuple[np.ndarray, ...]:
     """(trajectories [M, K, 20, 2] float32 metres, probabilities [M, K] float32) for the frames at
     `rows` [M] (all frames if None), in float32 and eval mode whatever the model was in; the
-    probabilities softmax(logits / temperature), the model's own at 1."""
-    return _predict(model, data, rows, batch_size, lambda logits: (logits / temperature).softmax(dim=-1))
+    probabilities softmax(logits / temperature), the model's own at 1; with `mode_scores` a third,
+    the mode scorer's scores [M, K] float32 (None for a model without one)."""
+    trajectories, probabilities, scores = _predict(
+        model, data, rows, batch_size, lambda logits: (logits / temperature).softmax(dim=-1), mode_scores)
+    return (trajectories, probabilities, scores) if mode_scores else (trajectories, probabilities)
 
 
 def predict_logits(model: MTRVP, data: SplitData, rows: torch.Tensor | None = None,
                    batch_size: int = PREDICT_BATCH_SIZE) -> tuple[np.ndarray, np.ndarray]:
     """(trajectories [M, K, 20, 2], logits [M, K]) float32, as `predict_rows` but before the softmax."""
-    return _predict(model, data, rows, batch_size, lambda logits: logits)
+    return _predict(model, data, rows, batch_size, lambda logits: logits)[:2]
 
 
 @torch.no_grad()
@@ -113,17 +124,25 @@ class TrainedRun:
         return self.model.num_parameters()
 
     @property
+    def has_mode_scorer(self) -> bool:
+        """Trained with `train --mode-scorer`: `predict(..., mode_scores=True)` gives each mode's score."""
+        return self.model_config.mode_scorer
+
+    @property
     def uses_public_model_pretraining(self) -> bool:
         return any(bool(meta.get("pretrained")) for meta in self.encoder_metadata.values())
 
     def predict(self, data: SplitData, blank_images: bool = False, batch_size: int = PREDICT_BATCH_SIZE,
-                rows: np.ndarray | None = None, temperature: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+                rows: np.ndarray | None = None, temperature: float = 1.0,
+                mode_scores: bool = False) -> tuple[np.ndarray, ...]:
         """(trajectories [M, K, 20, 2] float32 metres in the t=0 ego frame, probabilities [M, K]) of the
         frames at `rows` [M] (all N without), their past frames joined over the whole split; the
-        probabilities softmax(logits / temperature), the model's own at 1 (model/ensemble.py fits one)."""
+        probabilities softmax(logits / temperature), the model's own at 1 (model/ensemble.py fits one);
+        with `mode_scores` a third, the mode scorer's [M, K] (None where the run has none,
+        `has_mode_scorer`)."""
         rows = None if rows is None else torch.as_tensor(rows)
         return predict_rows(self.model, self._input(data, blank_images), rows, batch_size=batch_size,
-                            temperature=temperature)
+                            temperature=temperature, mode_scores=mode_scores)
 
     def predict_logits(self, data: SplitData, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(trajectories [M, K, 20, 2], logits [M, K]) float32 of the frames at `rows` [M], as `predict`

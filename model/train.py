@@ -69,12 +69,12 @@ from model.checkpoint import (
     resume_from,
     save_checkpoint,
 )
-from model.evaluation.metrics import ade_against_log
-from model.network.loss import LOSSES, training_loss
+from model.evaluation.metrics import ade_against_log, padded_rater_feedback
+from model.network.loss import LOSSES, mode_scorer_loss, training_loss
 from model.network.mtrvp import DECODERS, IMAGE_TOKENS, INTENT_ENCODINGS, MTRVP, SIZES, VARIANTS, ModelConfig
 from model.network.normalization import Normalization
 from model.predict import predict_rows
-from wod_e2e.schema import FUTURE_STEPS, PAST_COLUMNS, SPLITS
+from wod_e2e.schema import BEST_RATER_SCORE, FUTURE_STEPS, PAST_COLUMNS, SPLITS
 
 try:
     from torch.utils.tensorboard import SummaryWriter
@@ -123,6 +123,9 @@ class TrainConfig:
                               "logged future) or trust-region (the Rater Feedback Score's: along and across the "
                               "log's heading, each over the score's tolerance, so that a metre sideways costs four "
                               "along it)", choices=LOSSES)
+    mode_scorer: bool = option(False, "also train a mode scorer: a head that predicts each mode's Rater Feedback "
+                                      "Score against the logged future from the decoder's features, detached (the "
+                                      "planner trains exactly as without it), for `score`/`submit --select learned`")
     blank_images: bool = option(False, "replace every embedding by the encoder's all-black-panorama "
                                         "embedding, in training and evaluation")
     size: str = option("paper", "network size preset: paper (d_model 768, 4 layers) or compact "
@@ -216,7 +219,8 @@ def model_config(config: TrainConfig, data: SplitData | None = None) -> ModelCon
     overrides = {name: getattr(config, name) for name in MODEL_SIZE_FIELDS if getattr(config, name) is not None}
     result = ModelConfig(variant=config.variant, image_encoder=config.image_encoder, modes=config.modes,
                          intent=config.intent, image_tokens=config.image_tokens, decoder=config.decoder,
-                         image_history=tuple(config.image_history), **{**SIZES[config.size], **overrides})
+                         image_history=tuple(config.image_history), mode_scorer=config.mode_scorer,
+                         **{**SIZES[config.size], **overrides})
     if data is not None:
         result.embedding_dims = {name: int(data.embeddings[name].shape[1]) for name in result.encoders}
         result.token_layouts = {name: data.tokens[name].layout for name in result.token_encoders}
@@ -268,8 +272,10 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
 
     progress = progress_bar(total=total_steps, initial=start_step, desc=f"train {config.variant}",
                             disable=not (place.master and show_progress), dynamic_ncols=True)
-    # loss, regression, classification since the last log, and rank 0's say on evaluating now
-    log_sums = torch.zeros(4, device=device)
+    # the loss and its parts since the last log (the mode scorer's where it trains one), and rank 0's say
+    # on evaluating now
+    logged_parts = ("regression", "classification", *(("mode_scorer",) if config.mode_scorer else ()))
+    log_sums = torch.zeros(1 + len(logged_parts) + 1, device=device)
     logged_steps, postfix = 0, {}
     train_seconds, evaluation_seconds, last_evaluation = 0.0, 0.0, 0.0
     # this rank's share of each step's batch, its streamed tokens read ahead (features/dataset.py)
@@ -283,24 +289,30 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
             for group in optimizer.param_groups:
                 group["lr"] = lr
             with autocast:
-                trajectories, logits = model(batch.past, batch.intent, batch.embeddings, batch.tokens, batch.history,
-                                             batch.history_present)  # float32 metres
+                # float32 metres, logits, and where the run trains a mode scorer its scores [B, K]
+                trajectories, logits, *scores = model(batch.past, batch.intent, batch.embeddings, batch.tokens,
+                                                      batch.history, batch.history_present,
+                                                      mode_scores=config.mode_scorer)
             loss, parts = training_loss(config.loss, trajectories, logits, batch.future, batch.past)
+            if config.mode_scorer:  # it reads the planner's outputs detached: its loss moves its own weights only
+                parts["mode_scorer"] = mode_scorer_loss(scores[0], trajectories, batch.future, batch.past)
+                loss = loss + parts["mode_scorer"]
             optimizer.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             if config.grad_clip > 0:
                 scaler.unscale_(optimizer)
-                torch.nn.utils.clip_grad_norm_(raw_model.parameters(), config.grad_clip)
+                for parameters in raw_model.clipping_groups():  # each clipped to its own norm
+                    torch.nn.utils.clip_grad_norm_(parameters, config.grad_clip)
             scaler.step(optimizer)
             scaler.update()
-            log_sums[:3] += torch.stack([loss.detach(), parts["regression"], parts["classification"]])
+            log_sums[:-1] += torch.stack([loss.detach(), *(parts[name].detach() for name in logged_parts)])
             logged_steps += 1
             progress.update()
 
             done = step + 1
             evaluate_now = done == total_steps or (config.eval_every is not None and done % config.eval_every == 0)
             if done % config.log_every == 0 or done == total_steps:
-                log_sums[3] = float(place.master and config.eval_every is None and evaluation_due(
+                log_sums[-1] = float(place.master and config.eval_every is None and evaluation_due(
                     time.perf_counter() - tick, last_evaluation, config.eval_budget))
                 means, budget_allows = _mean_losses(log_sums, logged_steps, place)
                 if not all(map(math.isfinite, means)):  # all-reduced: every rank stops here together
@@ -309,7 +321,7 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
                 evaluate_now = evaluate_now or budget_allows
                 if place.master:
                     outputs.log({"step": done, "epoch": done / steps_per_epoch, "lr": lr, "loss": means[0],
-                                 "regression": means[1], "classification": means[2]})
+                                 **dict(zip(logged_parts, means[1:]))})
                     postfix["loss"] = f"{means[0]:.3f}"
                     progress.set_postfix(postfix)
                 log_sums.zero_()
@@ -585,12 +597,12 @@ def evaluation_due(seconds_since: float, last_cost: float, budget: float) -> boo
 
 
 def _mean_losses(log_sums: torch.Tensor, steps: int, place: Processes) -> tuple[list[float], bool]:
-    """[4] loss sums of `steps` steps on every rank and rank 0's say on evaluating now -> (the three
-    means over all ranks, the say), by one collective: every rank learns rank 0's verdict."""
+    """The loss sums of `steps` steps on every rank and rank 0's say on evaluating now, last -> (the
+    losses' means over all ranks, the say), by one collective: every rank learns rank 0's verdict."""
     if place.launched:
         dist.all_reduce(log_sums)
     sums = log_sums.tolist()
-    return [value / (steps * place.world_size) for value in sums[:3]], sums[3] > 0
+    return [value / (steps * place.world_size) for value in sums[:-1]], sums[-1] > 0
 
 
 def _diverged(what: str, outputs: _RunDirectory | None, progress) -> UsageError:
@@ -636,11 +648,18 @@ def _evaluate_and_checkpoint(step: int, model: MTRVP, optimizer: torch.optim.Opt
 
 
 def evaluate(model: MTRVP, data: SplitData, rows: torch.Tensor) -> dict[str, float]:
-    """Holdout ADE@3s/5s against the log: top-1 and min over the top 5 and 10 modes."""
-    trajectories, probabilities = predict_rows(model, data, rows)
+    """Holdout ADE@3s/5s against the log: top-1 and min over the top 5 and 10 modes; with a mode scorer
+    its loss too (`mode_scorer_loss`, the target by the metric's own code)."""
+    trajectories, probabilities, mode_scores = predict_rows(model, data, rows, mode_scores=True)
     future = data.future[rows.to(data.future.device)].cpu().numpy()
-    return {f"holdout_{name}": float(values.mean())
-            for name, values in ade_against_log(trajectories, probabilities, future).items()}
+    record = {f"holdout_{name}": float(values.mean())
+              for name, values in ade_against_log(trajectories, probabilities, future).items()}
+    if mode_scores is not None:
+        log_as_rater = np.full((len(future), 1), BEST_RATER_SCORE)  # [M, 1]
+        speed = data.initial_speed[rows.to(data.initial_speed.device)].cpu().numpy()
+        target = padded_rater_feedback(trajectories, probabilities, future[:, None], log_as_rater, speed).mode_scores
+        record["holdout_mode_scorer"] = float((((mode_scores - target) / BEST_RATER_SCORE) ** 2).mean())
+    return record
 
 
 def _weights_fingerprint(model: MTRVP) -> torch.Tensor:

@@ -14,8 +14,8 @@ import zarr
 
 from bench.train import one_thread
 from common.errors import UsageError
-from features import outputs
 from common.processes import Processes
+from features import outputs
 from model.checkpoint import (
     DATA_FINGERPRINT,
     checkpoint_path,
@@ -95,18 +95,35 @@ training.train(training.TrainConfig(**config))
 """
 
 
-@pytest.fixture(scope="module")
-def uninterrupted(cache, tmp_path_factory) -> TrainConfig:
+def _uninterrupted(cache, tmp_path_factory, **changes) -> TrainConfig:
     """A run trained without interruption, dropout on (so that resuming must restore the RNG state too)."""
-    whole = config(cache, tmp_path_factory.mktemp("whole") / "run", dropout=0.1)
+    whole = config(cache, tmp_path_factory.mktemp("whole") / "run", dropout=0.1, **changes)
     with one_thread():
         train(whole)
     return whole
 
 
+@pytest.fixture(scope="module")
+def uninterrupted(cache, tmp_path_factory) -> TrainConfig:
+    return _uninterrupted(cache, tmp_path_factory)
+
+
 @pytest.mark.parametrize("kill_at", ["a random step", "mid-checkpoint"])
 def test_a_run_killed_at_a_random_point_and_resumed_ends_bit_exact_like_an_uninterrupted_one(
         uninterrupted, tmp_path, kill_at):
+    _kill_and_resume(uninterrupted, tmp_path, kill_at)
+
+
+def test_a_run_with_a_mode_scorer_killed_and_resumed_ends_bit_exact_like_an_uninterrupted_one(
+        cache, tmp_path_factory, tmp_path):
+    scored = _uninterrupted(cache, tmp_path_factory, mode_scorer=True)
+    assert any(name.startswith("mode_scorer.") for name in torch.load(checkpoint_path(scored.out, "last"),
+                                                                       weights_only=True)["model"])
+    _kill_and_resume(scored, tmp_path, "a random step")
+
+
+def _kill_and_resume(uninterrupted: TrainConfig, tmp_path: Path, kill_at: str) -> None:
+    """Kill a run like `uninterrupted` at `kill_at`, resume it, and compare the two bit for bit."""
     # A random step after the first checkpoint (before it there is nothing to resume), or while the
     # second last.pt is written. Only the killed run needs a process of its own.
     interrupted = dataclasses.replace(uninterrupted, out=str(tmp_path / "killed"))
