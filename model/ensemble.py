@@ -88,18 +88,29 @@ class Ensemble:
     def uses_public_model_pretraining(self) -> bool:
         return any(member.uses_public_model_pretraining for member in self.members)
 
+    @property
+    def has_mode_scorer(self) -> bool:
+        """Whether every member scores its modes (`train --mode-scorer`): `--select learned` needs it."""
+        return all(member.has_mode_scorer for member in self.members)
+
     def predict(self, data: SplitData, blank_images: bool = False, batch_size: int = PREDICT_BATCH_SIZE,
-                rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                rows: np.ndarray | None = None, mode_scores: bool = False) -> tuple[np.ndarray, ...]:
         """(trajectories [M, K, 20, 2] float32 metres, probabilities [M, K]) of the frames at `rows` [M]
         (all N without), K the members' modes together, member after member: each member's
         probabilities (softmax(logits / T) with its temperature where calibrated) divided by the
-        number of members. `data` holds the embeddings and tokens of every member (`encoders`)."""
+        number of members; with `mode_scores` a third, the members' mode scores [M, K] side by side
+        (None unless every member has a mode scorer). `data` holds the embeddings and tokens of every
+        member (`encoders`)."""
         temperatures = self.temperatures or (1.0,) * len(self.members)
-        predictions = [member.predict(data, blank_images, batch_size, rows, temperature)
+        predictions = [member.predict(data, blank_images, batch_size, rows, temperature, mode_scores=True)
                        for member, temperature in zip(self.members, temperatures)]
-        trajectories = np.concatenate([trajectory for trajectory, _ in predictions], axis=1)
-        probabilities = np.concatenate([probability for _, probability in predictions], axis=1)
-        return trajectories, probabilities / len(self.members)
+        trajectories = np.concatenate([trajectory for trajectory, _, _ in predictions], axis=1)
+        probabilities = np.concatenate([probability for _, probability, _ in predictions], axis=1)
+        if not mode_scores:
+            return trajectories, probabilities / len(self.members)
+        scores = (np.concatenate([score for _, _, score in predictions], axis=1) if self.has_mode_scorer
+                  else None)
+        return trajectories, probabilities / len(self.members), scores
 
     def describe(self) -> list[dict]:
         """Each member as metrics.json records it: its run, checkpoint, step, modes (and temperature)."""

@@ -29,7 +29,7 @@ from model.evaluation.baselines import BASELINES
 from model.evaluation.bootstrap import Interval, describe
 from model.evaluation.metric_set import ScoringTargets, bootstrap_for, compare, frame_metrics, metric_set, summarize
 from model.evaluation.metrics import rated_frames
-from model.evaluation.select import CALIBRATED_SELECTIONS, SELECTIONS, select_modes
+from model.evaluation.select import CALIBRATED_SELECTIONS, SELECTIONS, check_selection, select_modes
 from model.report import html, plots
 from model.submission import SELECTIONS_HELP, check_predictions, read_submission
 from wod_e2e.schema import SPLITS
@@ -77,14 +77,17 @@ class ScoreConfig:
         self.run = run_paths(self.run)
 
 
-def _save_predictions(path: Path, frame_names, trajectories: np.ndarray, probabilities: np.ndarray) -> None:
+def _save_predictions(path: Path, frame_names, trajectories: np.ndarray, probabilities: np.ndarray,
+                      mode_scores: np.ndarray | None) -> None:
+    scored = {} if mode_scores is None else {"mode_scores": mode_scores}
     with atomic_file(path) as tmp, open(tmp, "wb") as f:
         np.savez_compressed(f, frame_names=np.asarray(frame_names, dtype=str), trajectories=trajectories,
-                            probabilities=probabilities)
+                            probabilities=probabilities, **scored)
 
 
 def load_predictions(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(frame_names [N], trajectories [N, K, 20, 2], probabilities [N, K]) saved by `score`."""
+    """(frame_names [N], trajectories [N, K, 20, 2], probabilities [N, K]) saved by `score` (a run with a
+    mode scorer saves its scores [N, K] too, as `mode_scores`)."""
     with np.load(path) as saved:
         return saved["frame_names"].astype(object), saved["trajectories"], saved["probabilities"]
 
@@ -144,24 +147,27 @@ def score(config: ScoreConfig) -> dict:
         raise UsageError("give --run RUN (a training run) or --submission FILE.tar.gz")
     out = Path(config.out) if config.out is not None else _default_out(config)
     predictors = _predictors(config, config.device or default_device())
+    for predictor in predictors.values():  # before anything is predicted
+        check_selection(config.select, predictor.has_mode_scorer, config.run[0])
     first = next(iter(predictors.values()))
     data = load_split(config.cache, config.split, first.encoders, first.token_encoders)
     targets_all = ScoringTargets.read(config.cache, config.split)
     targets = targets_all.select(data.frame_names)
 
-    def selected_metrics(trajectories: np.ndarray, probabilities: np.ndarray) -> tuple[np.ndarray, dict]:
-        selected = select_modes(trajectories, probabilities, targets.initial_speed, config.select)  # [N]
+    def selected_metrics(trajectories: np.ndarray, probabilities: np.ndarray,
+                         mode_scores: np.ndarray | None) -> tuple[np.ndarray, dict]:
+        selected = select_modes(trajectories, probabilities, targets.initial_speed, config.select, mode_scores)  # [N]
         return selected, frame_metrics(trajectories, probabilities, targets, selected)
 
     model_values, blank_values, shown = [], [], None
     for seed, predictor in predictors.items():
-        trajectories, probabilities = predictor.predict(data)
+        trajectories, probabilities, mode_scores = predictor.predict(data, mode_scores=True)  # scores None without one
         where = out / SEED_DIR.format(seed) if isinstance(seed, int) else out
-        _save_predictions(where / PREDICTIONS_FILE, data.frame_names, trajectories, probabilities)
-        selected, values = selected_metrics(trajectories, probabilities)
+        _save_predictions(where / PREDICTIONS_FILE, data.frame_names, trajectories, probabilities, mode_scores)
+        selected, values = selected_metrics(trajectories, probabilities, mode_scores)
         shown = shown or (trajectories, probabilities, selected)  # the report draws the first seed's frames
         model_values.append(values)
-        blank_values.append(selected_metrics(*predictor.predict(data, blank_images=True))[1])
+        blank_values.append(selected_metrics(*predictor.predict(data, blank_images=True, mode_scores=True))[1])
     model, blank = _stack(model_values), _stack(blank_values)
     save_frame_metrics(out / FRAME_METRICS_FILE, data.frame_names, {"model": model, "evaluated_blank": blank})
 

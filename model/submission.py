@@ -34,7 +34,7 @@ from features.dataset import load_split
 from features.kinematics import read_kinematics
 from model.ensemble import calibrate, ensemble_members, load_ensemble, run_paths
 from model.evaluation.metrics import top1
-from model.evaluation.select import CALIBRATED_SELECTIONS, SELECTIONS, select_modes
+from model.evaluation.select import CALIBRATED_SELECTIONS, SELECTIONS, check_selection, select_modes
 from wod_e2e import schema
 from wod_e2e.frames import frame_key, frame_name
 from wod_e2e.shards import load_submission_frames
@@ -46,7 +46,8 @@ _PARAMETER_SUFFIXES = ((10**12, "T"), (10**9, "B"), (10**6, "M"), (10**3, "K"))
 # The --select choices in words, for `submit` and `score`.
 SELECTIONS_HELP = ("argmax the most probable; mbr the one with the highest expected RFS against the predicted "
                    "modes; consensus the one inside whose trust regions the most probability lies; calibrated the "
-                   "most probable once each run's probabilities are calibrated on its own holdout frames")
+                   "most probable once each run's probabilities are calibrated on its own holdout frames; learned "
+                   "the one the run's mode scorer (train --mode-scorer) scores highest")
 
 
 @dataclasses.dataclass
@@ -199,6 +200,7 @@ def submit(config: SubmitConfig) -> dict:
                          f"{Path(config.out) / config.method_name}.tar.gz")
     predictor = load_ensemble(ensemble_members(config.run, config.ensemble), config.checkpoint,
                               config.device or default_device())
+    check_selection(config.select, predictor.has_mode_scorer, config.run[0])
     if config.select in CALIBRATED_SELECTIONS:
         predictor = calibrate(predictor, config.cache)
     data = load_split(config.cache, TEST_SPLIT, predictor.encoders, predictor.token_encoders)
@@ -208,8 +210,10 @@ def submit(config: SubmitConfig) -> dict:
     listed = np.flatnonzero([frame_key(name) in wanted for name in data.frame_names])  # [M] of the split's N
     # Only the listed frames are predicted (1,505 of the release's 205 k test frames), each with its past
     # frames from the whole split.
-    trajectories, probabilities = predictor.predict(data, rows=listed)  # [M, K, 20, 2], [M, K]
-    selected = select_modes(trajectories, probabilities, data.initial_speed.numpy()[listed], config.select)  # [M]
+    # [M, K, 20, 2], [M, K], [M, K] (None without a mode scorer)
+    trajectories, probabilities, mode_scores = predictor.predict(data, rows=listed, mode_scores=True)
+    selected = select_modes(trajectories, probabilities, data.initial_speed.numpy()[listed], config.select,
+                            mode_scores)  # [M]
     submitted = top1(trajectories, probabilities, selected)  # [M, 20, 2]
 
     encoder_parameters = sum(int(meta.get("parameters", 0)) for meta in predictor.encoder_metadata.values())

@@ -30,6 +30,8 @@ TRAIN = "tests/model/test_train.py"
 CHECKPOINT = "tests/model/test_checkpoint.py"
 PREPROCESS = "tests/pipeline/test_preprocess.py"
 SCORE = "tests/model/test_score.py"
+MODE_SCORER = "tests/model/test_mode_scorer.py"
+PLANNER_UNCHANGED_TEST = "test_the_planner_trains_bit_for_bit_as_without_the_mode_scorer"
 SUBMISSION_TEST = "test_the_submission_counts_the_frozen_encoders_and_names_the_pretrained_ones"
 ENSEMBLE = "tests/model/test_ensemble.py"
 ENSEMBLE_MODES_TEST = "test_an_ensembles_modes_are_its_members_modes_each_weighed_by_one_over_the_members"
@@ -82,6 +84,14 @@ MUTANTS = [
            "return normalised", (NORMALIZATION_TEST,)),
     Mutant("winner_is_the_worst_mode", "winner-takes-all regresses the farthest mode", "model/network/loss.py",
            "winner = errors.argmin(dim=1)", "winner = errors.argmax(dim=1)", ("tests/model/network/test_loss.py",)),
+    Mutant("scorer_target_without_floor", "the mode scorer's target is not floored at 4.0 outside the trust region",
+           "model/network/loss.py", "score.clamp(min=MIN_SCORE_OUTSIDE_TRUST_REGION)", "score",
+           ("tests/model/network/test_loss.py::test_the_scorers_target_is_pinned_to_the_metric_on_random_frames",)),
+    Mutant("scorer_reads_the_planners_graph", "the mode scorer's loss trains the planner through its inputs",
+           "model/network/scorer.py", "torch.cat([features.detach(), trajectories.detach().flatten(2),",
+           "torch.cat([features, trajectories.flatten(2),",
+           ("tests/model/network/test_scorer.py::test_the_scorers_loss_reaches_its_own_weights_only",
+            f"{MODE_SCORER}::{PLANNER_UNCHANGED_TEST}")),
     Mutant("cells_share_their_weights", "the cells token sees every cell as their mean: where a cell is is lost",
            "model/network/inputs.py",
            "return self.project(tokens.flatten(-2))[..., None, :]  # [..., T C] -> [..., 1, width]",
@@ -111,6 +121,9 @@ MUTANTS = [
            (f"{TRAIN}::{WEIGHT_DECAY_TEST}",)),
     Mutant("no_grad_clip", "--grad-clip is never applied", "model/train.py", "if config.grad_clip > 0:",
            "if config.grad_clip < 0:", (f"{TRAIN}::test_gradients_are_clipped_to_the_global_norm",)),
+    Mutant("scorer_in_the_planners_clip", "the mode scorer's gradient enters the planner's clipping norm",
+           "model/train.py", "for parameters in raw_model.clipping_groups():",
+           "for parameters in [list(raw_model.parameters())]:", (f"{MODE_SCORER}::{PLANNER_UNCHANGED_TEST}",)),
     Mutant("epochs_as_steps", "--epochs is taken as a number of steps", "model/train.py",
            "config.steps or (config.epochs or DEFAULT_EPOCHS) * steps_per_epoch",
            "config.steps or config.epochs or DEFAULT_EPOCHS * steps_per_epoch",
@@ -149,8 +162,16 @@ MUTANTS = [
             f"{PREPROCESS}::test_killed_run_resumes_to_the_same_result")),
     # --- scoring and the submission ----------------------------------------------------------------
     Mutant("blank_evaluation_sees_images", "`score`'s same-checkpoint blank-image evaluation uses the real images",
-           "model/score.py", "predictor.predict(data, blank_images=True)", "predictor.predict(data)",
+           "model/score.py", "predictor.predict(data, blank_images=True, mode_scores=True)",
+           "predictor.predict(data, blank_images=False, mode_scores=True)",
            (f"{SCORE}::test_blank_images_are_the_same_checkpoint_fed_each_encoders_blank_embedding",)),
+    Mutant("learned_is_argmax", "--select learned submits the most probable mode, not the highest scored",
+           "model/evaluation/select.py",
+           "return _highest_scored(np.asarray(mode_scores, dtype=np.float64), probabilities)",
+           "return most_probable_modes(trajectories, probabilities, initial_speed)",
+           ("tests/model/evaluation/test_select.py::"
+            "test_learned_submits_the_mode_the_scorer_scores_highest_whatever_the_probabilities",
+            f"{MODE_SCORER}::test_score_and_submit_select_the_mode_the_scorer_scores_highest")),
     Mutant("parameters_without_encoders", "the submission's parameter count leaves out the frozen encoders",
            "model/submission.py", "format_parameter_count(predictor.num_parameters + encoder_parameters)",
            "format_parameter_count(predictor.num_parameters)", (f"{SCORE}::{SUBMISSION_TEST}",)),

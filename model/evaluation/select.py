@@ -4,6 +4,9 @@
     mbr         minimum Bayes risk: the mode whose expected RFS under the predicted distribution is highest
     consensus   the mode the most probability agrees with: inside whose trust regions the most lies
     calibrated  the most probable mode once each run's probabilities are calibrated (`fit_temperature`)
+    learned     the mode the run's mode scorer (`train --mode-scorer`, model/network/scorer.py) scores
+                highest: its prediction of each mode's RFS, learned on the training split against the
+                logged future as a rater scored 10
 
 The K modes may be one run's or an ensemble's, all its members' modes pooled (model/ensemble.py).
 
@@ -30,16 +33,22 @@ frames as the cross-entropy of the mode its training loss makes the winner (`fit
 that the pooled probabilities of an ensemble's members are comparable. The calibration happens where
 the members predict (model/ensemble.py, `CALIBRATED_SELECTIONS`); the choice is then an argmax.
 
+Every selection is called with the frame's trajectories, probabilities, initial speed and the mode
+scorer's scores (None for a run without one), and reads those it needs.
+
 Shapes: B frames, K modes, T = 20 waypoints.
 """
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
+from common.errors import UsageError
 from model.evaluation.metrics import padded_rater_feedback
+from wod_e2e.schema import BEST_RATER_SCORE
 
-MBR_RATER_SCORE = 10.0  # each mode stands for a rater who would give it the best score
 # Expected scores this close (out of 10) are ties, so that summing the same terms in another order
 # cannot change the choice; a tie goes to the more probable mode, then to the first.
 TIE_TOLERANCE = 1e-9
@@ -52,7 +61,7 @@ def _modes_as_raters(trajectories: np.ndarray, probabilities: np.ndarray, initia
     if trajectories.ndim != 4:
         raise ValueError(f"trajectories must be [B, K, T, 2], got {trajectories.shape}")
     num_frames, num_modes = trajectories.shape[:2]
-    rater_scores = np.full((num_frames, 1), MBR_RATER_SCORE)  # [B, 1]
+    rater_scores = np.full((num_frames, 1), BEST_RATER_SCORE)  # [B, 1]: each mode a rater giving it the best score
     for rater in range(num_modes):
         yield rater, padded_rater_feedback(trajectories, probabilities, trajectories[:, rater:rater + 1],
                                            rater_scores, initial_speed)
@@ -84,8 +93,8 @@ def consensus_support(trajectories: np.ndarray, probabilities: np.ndarray,
     return support
 
 
-def most_probable_modes(trajectories: np.ndarray, probabilities: np.ndarray,
-                        initial_speed: np.ndarray) -> np.ndarray:
+def most_probable_modes(trajectories: np.ndarray, probabilities: np.ndarray, initial_speed: np.ndarray,
+                        mode_scores: np.ndarray | None = None) -> np.ndarray:
     """[B] int64 the mode with the highest of the probabilities [B, K] (the first on ties)."""
     return np.argmax(np.asarray(probabilities), axis=1)
 
@@ -97,30 +106,50 @@ def _highest(values: np.ndarray, probabilities: np.ndarray) -> np.ndarray:
     return np.argmax(np.where(tied, np.asarray(probabilities, dtype=np.float64), -np.inf), axis=1)
 
 
-def mbr_modes(trajectories: np.ndarray, probabilities: np.ndarray, initial_speed: np.ndarray) -> np.ndarray:
+def mbr_modes(trajectories: np.ndarray, probabilities: np.ndarray, initial_speed: np.ndarray,
+              mode_scores: np.ndarray | None = None) -> np.ndarray:
     """[B] int64 the mode with the highest `expected_rater_feedback`; ties (within TIE_TOLERANCE) go to
     the more probable mode, then to the first. Arguments as `expected_rater_feedback`."""
     return _highest(expected_rater_feedback(trajectories, probabilities, initial_speed), probabilities)
 
 
-def consensus_modes(trajectories: np.ndarray, probabilities: np.ndarray, initial_speed: np.ndarray) -> np.ndarray:
+def consensus_modes(trajectories: np.ndarray, probabilities: np.ndarray, initial_speed: np.ndarray,
+                    mode_scores: np.ndarray | None = None) -> np.ndarray:
     """[B] int64 the mode with the highest `consensus_support`; ties as `mbr_modes`."""
     return _highest(consensus_support(trajectories, probabilities, initial_speed), probabilities)
 
 
-# name -> (trajectories, probabilities, speed) -> [B]; "calibrated" is the argmax of calibrated
-# probabilities (CALIBRATED_SELECTIONS: whoever predicts calibrates them first).
+def learned_modes(trajectories: np.ndarray, probabilities: np.ndarray, initial_speed: np.ndarray,
+                  mode_scores: np.ndarray | None = None) -> np.ndarray:
+    """[B] int64 the mode with the highest of the mode scorer's scores [B, K], ties as `mbr_modes`'."""
+    if mode_scores is None:
+        raise ValueError("the learned selection ranks the modes by a mode scorer's scores, and none were given")
+    return _highest(np.asarray(mode_scores, dtype=np.float64), probabilities)
+
+
+# name -> (trajectories, probabilities, speed, mode scores) -> [B]; "calibrated" is the argmax of
+# calibrated probabilities (CALIBRATED_SELECTIONS: whoever predicts calibrates them first).
 SELECTIONS = {"argmax": most_probable_modes, "mbr": mbr_modes, "consensus": consensus_modes,
-              "calibrated": most_probable_modes}
+              "calibrated": most_probable_modes, "learned": learned_modes}
 CALIBRATED_SELECTIONS = ("calibrated",)  # the selections whose probabilities are softmax(logits / T)
+SCORED_SELECTIONS = ("learned",)  # those that need the run's mode scorer (`train --mode-scorer`)
+
+
+def check_selection(selection: str, has_mode_scorer: bool, checkpoint: str | os.PathLike) -> None:
+    """Refuse in one line (UsageError) a selection that needs a mode scorer, for the run of `checkpoint`
+    trained without one: `score` and `submit` ask before they predict anything."""
+    if selection in SCORED_SELECTIONS and not has_mode_scorer:
+        raise UsageError(f"--select {selection} submits the mode a mode scorer scores highest, and {checkpoint} has "
+                         "none: train the run with --mode-scorer")
 
 
 def select_modes(trajectories: np.ndarray, probabilities: np.ndarray, initial_speed: np.ndarray,
-                 selection: str) -> np.ndarray:
-    """[B] int64 the index of each frame's submitted mode by the named selection (SELECTIONS)."""
+                 selection: str, mode_scores: np.ndarray | None = None) -> np.ndarray:
+    """[B] int64 the index of each frame's submitted mode by the named selection (SELECTIONS); mode_scores
+    [B, K] the mode scorer's, where the run has one."""
     if selection not in SELECTIONS:
         raise ValueError(f"unknown selection {selection!r}: one of {', '.join(SELECTIONS)}")
-    return SELECTIONS[selection](trajectories, probabilities, initial_speed)
+    return SELECTIONS[selection](trajectories, probabilities, initial_speed, mode_scores)
 
 
 # The temperatures `fit_temperature` searches: far beyond any a trained run needs, so that a bound

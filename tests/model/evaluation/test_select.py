@@ -1,9 +1,11 @@
 import numpy as np
 import pytest
 
+from common.errors import UsageError
 from model.evaluation.select import (
     SELECTIONS,
     TEMPERATURE_RANGE,
+    check_selection,
     consensus_modes,
     consensus_support,
     expected_rater_feedback,
@@ -142,7 +144,7 @@ def test_consensus_ties_go_to_the_more_probable_mode_then_to_the_first():
 def test_one_mode_is_the_only_choice_of_every_selection():
     modes = np.stack([_straight(3.0, 1.0), _straight(8.0)])[:, None]  # two frames of one mode
     for selection in SELECTIONS:
-        assert select_modes(modes, np.ones((2, 1)), np.array([3.0, 8.0]), selection).tolist() == [0, 0]
+        assert select_modes(modes, np.ones((2, 1)), np.array([3.0, 8.0]), selection, np.ones((2, 1))).tolist() == [0, 0]
 
 
 def _sampled_winners(rng, logits: np.ndarray, temperature: float) -> np.ndarray:
@@ -178,3 +180,29 @@ def test_calibration_of_one_mode_or_of_always_right_logits():
     assert fit_temperature(logits, logits.argmax(axis=1)) == TEMPERATURE_RANGE[0]
     with pytest.raises(ValueError, match="need logits"):
         fit_temperature(np.zeros((0, 3)), np.zeros(0, dtype=int))
+
+
+def test_learned_submits_the_mode_the_scorer_scores_highest_whatever_the_probabilities():
+    rng = np.random.default_rng(3)
+    predictions, probabilities, _, _, speeds = random_frames(rng, 12, 5)
+    scores = rng.uniform(4, 10, (12, 5)).astype(np.float32)  # as the scorer gives them
+    chosen = select_modes(predictions, probabilities, speeds, "learned", scores)
+    np.testing.assert_array_equal(chosen, scores.argmax(1))
+    assert (chosen != probabilities.argmax(1)).any()  # so the scores, not the probabilities, chose
+    # the scores alone: moving the modes or their probabilities changes nothing
+    np.testing.assert_array_equal(select_modes(-predictions, probabilities[:, ::-1], speeds, "learned", scores), chosen)
+    # equal scores go to the more probable mode, then to the first
+    tied = np.array([[7.0, 9.0, 9.0, 9.0]] * 2)
+    assert select_modes(predictions[:2, :4], np.array([[0.1, 0.2, 0.4, 0.3], [0.25] * 4]), speeds[:2], "learned",
+                        tied).tolist() == [2, 1]
+
+
+def test_learned_is_refused_without_a_mode_scorer_and_the_others_need_none():
+    with pytest.raises(UsageError, match=r"^--select learned .* runs/plain/checkpoints/best.pt has none: train the run "
+                                         r"with --mode-scorer$"):
+        check_selection("learned", False, "runs/plain/checkpoints/best.pt")
+    check_selection("learned", True, "runs/scored/checkpoints/best.pt")
+    for selection in ("argmax", "mbr"):
+        check_selection(selection, False, "runs/plain/checkpoints/best.pt")
+    with pytest.raises(ValueError, match="mode scorer's scores"):
+        select_modes(np.zeros((1, 2, 20, 2)), np.full((1, 2), 0.5), np.zeros(1), "learned")
