@@ -106,11 +106,12 @@ class Ensemble:
                        for member, temperature in zip(self.members, temperatures)]
         trajectories = np.concatenate([trajectory for trajectory, _, _ in predictions], axis=1)
         probabilities = np.concatenate([probability for _, probability, _ in predictions], axis=1)
+        probabilities = probabilities / len(self.members)  # each member weighs the same; a frame's sum to 1
         if not mode_scores:
-            return trajectories, probabilities / len(self.members)
+            return trajectories, probabilities
         scores = (np.concatenate([score for _, _, score in predictions], axis=1) if self.has_mode_scorer
                   else None)
-        return trajectories, probabilities / len(self.members), scores
+        return trajectories, probabilities, scores
 
     def describe(self) -> list[dict]:
         """Each member as metrics.json records it: its run, checkpoint, step, modes (and temperature)."""

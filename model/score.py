@@ -148,7 +148,7 @@ def score(config: ScoreConfig) -> dict:
     out = Path(config.out) if config.out is not None else _default_out(config)
     predictors = _predictors(config, config.device or default_device())
     for predictor in predictors.values():  # before anything is predicted
-        check_selection(config.select, predictor.has_mode_scorer, config.run[0])
+        check_selection(config.select, predictor.members)
     first = next(iter(predictors.values()))
     data = load_split(config.cache, config.split, first.encoders, first.token_encoders)
     targets_all = ScoringTargets.read(config.cache, config.split)

@@ -200,7 +200,7 @@ def submit(config: SubmitConfig) -> dict:
                          f"{Path(config.out) / config.method_name}.tar.gz")
     predictor = load_ensemble(ensemble_members(config.run, config.ensemble), config.checkpoint,
                               config.device or default_device())
-    check_selection(config.select, predictor.has_mode_scorer, config.run[0])
+    check_selection(config.select, predictor.members)
     if config.select in CALIBRATED_SELECTIONS:
         predictor = calibrate(predictor, config.cache)
     data = load_split(config.cache, TEST_SPLIT, predictor.encoders, predictor.token_encoders)

@@ -41,7 +41,7 @@ Shapes: B frames, K modes, T = 20 waypoints.
 
 from __future__ import annotations
 
-import os
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -135,11 +135,13 @@ CALIBRATED_SELECTIONS = ("calibrated",)  # the selections whose probabilities ar
 SCORED_SELECTIONS = ("learned",)  # those that need the run's mode scorer (`train --mode-scorer`)
 
 
-def check_selection(selection: str, has_mode_scorer: bool, checkpoint: str | os.PathLike) -> None:
-    """Refuse in one line (UsageError) a selection that needs a mode scorer, for the run of `checkpoint`
-    trained without one: `score` and `submit` ask before they predict anything."""
-    if selection in SCORED_SELECTIONS and not has_mode_scorer:
-        raise UsageError(f"--select {selection} submits the mode a mode scorer scores highest, and {checkpoint} has "
+def check_selection(selection: str, runs: Iterable) -> None:
+    """Refuse in one line (UsageError) a selection that needs a mode scorer when one of the trained
+    `runs` that would predict (model.predict.TrainedRun: its has_mode_scorer and checkpoint) has none:
+    `score` and `submit` ask before they predict anything."""
+    lacking = [run.checkpoint for run in runs if not run.has_mode_scorer]
+    if selection in SCORED_SELECTIONS and lacking:
+        raise UsageError(f"--select {selection} submits the mode a mode scorer scores highest, and {lacking[0]} has "
                          "none: train the run with --mode-scorer")
 
 

@@ -1,3 +1,5 @@
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -198,11 +200,13 @@ def test_learned_submits_the_mode_the_scorer_scores_highest_whatever_the_probabi
 
 
 def test_learned_is_refused_without_a_mode_scorer_and_the_others_need_none():
+    plain = SimpleNamespace(has_mode_scorer=False, checkpoint="runs/plain/checkpoints/best.pt")
+    scored = SimpleNamespace(has_mode_scorer=True, checkpoint="runs/scored/checkpoints/best.pt")
     with pytest.raises(UsageError, match=r"^--select learned .* runs/plain/checkpoints/best.pt has none: train the run "
                                          r"with --mode-scorer$"):
-        check_selection("learned", False, "runs/plain/checkpoints/best.pt")
-    check_selection("learned", True, "runs/scored/checkpoints/best.pt")
+        check_selection("learned", [scored, plain])  # an ensemble: every member needs one
+    check_selection("learned", [scored, scored])
     for selection in ("argmax", "mbr"):
-        check_selection(selection, False, "runs/plain/checkpoints/best.pt")
+        check_selection(selection, [plain])
     with pytest.raises(ValueError, match="mode scorer's scores"):
         select_modes(np.zeros((1, 2, 20, 2)), np.full((1, 2), 0.5), np.zeros(1), "learned")
