@@ -295,6 +295,26 @@ class SplitData:
         history = torch.from_numpy(np.stack(columns, axis=1).astype(np.int64).reshape(len(self), len(offsets)))
         return dataclasses.replace(self, history_offsets=offsets, history=history.to(self.past.device))
 
+    def select(self, rows: np.ndarray) -> SplitData:
+        """The frames at `rows` [M] int64 only, in that order (the sequences they leave, re-coded).
+        Past frames are looked up again among the selected: select whole sequences to keep them."""
+        def take(values: torch.Tensor) -> torch.Tensor:
+            return values.index_select(0, torch.from_numpy(rows).to(values.device))
+
+        sequences, codes = np.unique(self.sequence_codes.cpu().numpy()[rows], return_inverse=True)
+        selected = dataclasses.replace(
+            self, frame_names=self.frame_names[rows], sequence_ids=self.sequence_ids[sequences],
+            sequence_codes=torch.from_numpy(codes.astype(np.int64)).to(self.sequence_codes.device),
+            frame_index=take(self.frame_index), past=take(self.past), intent=take(self.intent),
+            future=take(self.future), has_future=take(self.has_future), initial_speed=take(self.initial_speed),
+            scenario_cluster=self.scenario_cluster[rows],
+            embeddings={name: take(values) for name, values in self.embeddings.items()},
+            rater_trajectories=self.rater_trajectories.take(pa.array(rows)),
+            rater_scores=self.rater_scores.take(pa.array(rows)),
+            tokens={name: tokens.select(rows) for name, tokens in self.tokens.items()},
+            history_offsets=(), history=None)
+        return selected.with_image_history(self.history_offsets)
+
     def with_blank_images(self) -> SplitData:
         """The same frames, every embedding and token replaced by its encoder's blank-panorama one.
 
