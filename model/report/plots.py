@@ -125,7 +125,8 @@ def training_curves(rows: list[dict]) -> bytes:
         ade_axis.plot(*_series(rows, key), marker=".", label=FIGURE_LABELS.get(figure_key, figure_key))
     ade_axis.set(xlabel="step", ylabel="holdout ADE (m)")
     for axis in (loss_axis, ade_axis):
-        axis.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+        if axis.get_lines():  # a run without a holdout (--holdout 0, `tune`) has no ADE curve
+            axis.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     return _png(figure)
 
 
