@@ -56,6 +56,11 @@ def _train():
     return train
 
 
+def _tune():
+    from model import tune
+    return tune
+
+
 def _score():
     from model import score
     return score
@@ -106,6 +111,11 @@ COMMANDS = {
     "train": Command("train an MTR-VP variant from the cache",
                      "Train from cached kinematics and embeddings (never a JPEG). For DDP run it under "
                      "torchrun: torchrun --nproc_per_node=G cli.py train ...", _train),
+    "tune": Command("fine-tune a run towards the raters on part of val, the rest held out",
+                    "Fine-tune RUN on the rated frames of --fraction of the val sequences (split by sequence, "
+                    "within each scenario cluster, by --seed), towards the rater trajectories weighted by their "
+                    "scores; TUNED records the tuned sequences, and `score` and `compare` of it use only the "
+                    "others. Its figures are not comparable with an untuned run's on all of val.", _tune),
     "score": Command("score a run (or a submission file) on a split",
                      "Predict the split; score the model, the model with blank images and the kinematic "
                      "baselines with the official RFS and ADE; write metrics.json, predictions.npz and "

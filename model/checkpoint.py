@@ -41,6 +41,7 @@ CHECKPOINT_NAMES = ("best", "last")
 RESUME_FREE_FIELDS = ("resume", "device", "compile", "cache", "out", "token_placement", "world_size")
 DATA_FINGERPRINT = "data_outputs"  # the saved train config's key for `data_fingerprint`
 OLD_DATA_FINGERPRINT = "data"  # that of runs which hashed the values of their frames
+TUNING = "tuning"  # the saved train config's key for what `tune` tuned a run on (model/tune.py)
 
 
 def checkpoint_path(run_dir: str | os.PathLike, name: str) -> Path:
@@ -108,6 +109,9 @@ def resume_from(path: Path, model: MTRVP, optimizer: torch.optim.Optimizer, scal
 
 def _check_resumable(saved: dict, current: dict, path: Path) -> None:
     saved, current = json.loads(json.dumps(saved)), json.loads(json.dumps(current))  # a tuple saved is a list
+    if TUNING in saved:  # trained on, its checkpoints would no longer say which val sequences it saw
+        raise UsageError(f"{path} is tuned on val sequences (`mtrvp tune`) and is not trained further: train "
+                         "into a new --out")
     if DATA_FINGERPRINT not in saved and OLD_DATA_FINGERPRINT in saved:
         raise UsageError(f"{path} was written before runs knew their data by the cache's manifest, and cannot "
                          "be resumed: train into a new --out (it still scores and submits)")

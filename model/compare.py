@@ -6,7 +6,9 @@ It reads what `score` saved (RUN/score-SPLIT/frame_metrics.npz), so it needs no 
 prediction: comparing two configurations is seconds once both are scored. A run trained with
 `--seeds` compares as one row, its seeds resampled with the sequences: independently for runs trained
 apart, together when both sides were scored from the same checkpoints (one run's predictions with and
-without images, or scored twice with different `--select`), as their metrics.json say.
+without images, or scored twice with different `--select`), as their metrics.json say. Where
+either run is tuned on val sequences (`mtrvp tune`), both are compared on the frames of the other
+sequences only, the frames its score holds; two runs tuned on different sequences are not compared.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from common.options import option
 from model import score
 from model.evaluation.bootstrap import Interval, describe
 from model.evaluation.metric_set import COMPARED_KEYS, ScoringTargets, bootstrap_for, compare
+from model.tune import held_out_frames
 from wod_e2e.schema import SPLITS
 
 PREDICTION_SETS = ("model", "evaluated_blank")  # as `score` saves them: the run as trained, and blind
@@ -48,29 +51,45 @@ def frame_metrics_path(run: Path, split: str) -> Path:
                      "first")
 
 
+def scored_metrics(run: Path, split: str) -> dict:
+    """The metrics.json beside a run's frame_metrics.npz on `split`; {} where there is none."""
+    path = frame_metrics_path(run, split).with_name(score.METRICS_FILE)
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
 def scored_checkpoints(run: Path, split: str) -> dict[str, tuple[str, int]] | None:
     """{seed: (checkpoint, step)} that a run's scores on `split` came from (seed "" for a single run),
     from the metrics.json beside its frame_metrics.npz; None where that file does not say."""
-    path = frame_metrics_path(run, split).with_name(score.METRICS_FILE)
-    if not path.is_file():
-        return None
-    result = json.loads(path.read_text())
+    result = scored_metrics(run, split)
     if "per_seed" in result:
         return {seed: (entry["checkpoint"], entry["step"]) for seed, entry in result["per_seed"].items()}
     return {"": (result["checkpoint"], result["step"])} if "checkpoint" in result else None
 
 
+def tuned_sequences(a: Path, b: Path, split: str) -> list[str] | None:
+    """The val sequences run A or B was tuned on (`mtrvp tune`), as their scores on `split` record
+    them; None where neither was. UsageError where both were, on different sequences."""
+    tuned_a, tuned_b = (scored_metrics(run, split).get("tuning", {}).get("tuned_sequences") for run in (a, b))
+    if tuned_a is not None and tuned_b is not None and tuned_a != tuned_b:
+        raise UsageError(f"{a} and {b} were tuned on different val sequences, so no frames are held out from both "
+                         "alike: compare each with its source run")
+    return tuned_a if tuned_a is not None else tuned_b
+
+
 def compare_scored(cache: str | Path, split: str, a: tuple[Path, str], b: tuple[Path, str],
                    paired_seeds: bool = False) -> dict[str, dict]:
     """model.evaluation.metric_set.compare of the scored predictions a = (run, set) and b, on the frames
-    both were scored on: {key: {"difference", "relative"}} (A minus B, A / B - 1), with "a" and "b" the
-    figures themselves. Seeds are resampled independently unless paired_seeds (one checkpoint's two sets)."""
+    both were scored on (where one is tuned, `tuned_sequences`, those of the other sequences alone):
+    {key: {"difference", "relative"}} (A minus B, A / B - 1), with "a" and "b" the figures themselves.
+    Seeds are resampled independently unless paired_seeds (one checkpoint's two sets)."""
+    tuned = tuned_sequences(a[0], b[0], split)
     sides = []
     for run, which in (a, b):
         names, sets = score.load_frame_metrics(frame_metrics_path(run, split))
         if which not in sets:
             raise UsageError(f"{run}: scores hold no '{which}' predictions (they hold {', '.join(sets)})")
-        sides.append((list(names), sets[which]))
+        kept = held_out_frames(names, tuned) if tuned is not None else slice(None)  # [N]
+        sides.append((list(names[kept]), {key: values[:, kept] for key, values in sets[which].items()}))
     (names, values_a), (names_b, values_b) = sides
     if names != names_b:
         raise UsageError(f"{a[0]} and {b[0]} were scored on different {split} frames "
@@ -96,6 +115,9 @@ def compare_runs(config: CompareConfig) -> dict:
                                 (config.b, config.b_predictions), paired_seeds=same_checkpoints)
     result = {"a": f"{config.a} ({config.a_predictions})", "b": f"{config.b} ({config.b_predictions})",
               "split": config.split, "paired_seeds": same_checkpoints, "comparison": comparison}
+    tuned = tuned_sequences(config.a, config.b, config.split)
+    if tuned is not None:
+        result["tuned_sequences"] = len(tuned)
     if config.out is not None:
         write_json(config.out, result)
     return result
@@ -106,6 +128,9 @@ def format_comparison(result: dict) -> str:
     lines = [f"A = {result['a']}", f"B = {result['b']}"]
     if result["paired_seeds"]:
         lines.append("(A and B come from the same checkpoints: their seeds are resampled together)")
+    if "tuned_sequences" in result:
+        lines.append(f"(on the frames of the sequences held out from tuning only: {result['tuned_sequences']} val "
+                     "sequences tuned on (`mtrvp tune`) are left out on both sides)")
     for key in COMPARED_KEYS:
         if key not in result["comparison"]:
             continue

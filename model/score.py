@@ -9,6 +9,8 @@ A run trained with `--seeds` is one row, each figure the mean over its seeds; wi
 runs given (several `--run`, a `--seeds` run's seeds, or both) predict as one ensemble instead
 (model/ensemble.py), its top-1 chosen among all of their modes, and metrics.json says so under
 `ensemble` (its members, their checkpoints and modes, the selection, the temperatures).
+A run tuned on val's rated frames (`cli.py tune`, model/tune.py) is scored on val's other
+sequences only, and says so.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from model.evaluation.metrics import rated_frames
 from model.evaluation.select import CALIBRATED_SELECTIONS, SELECTIONS, check_selection, select_modes
 from model.report import html, plots
 from model.submission import SELECTIONS_HELP, check_predictions, read_submission
+from model.tune import TUNED_SPLIT, held_out, held_out_note, shared_tuning
 from wod_e2e.schema import SPLITS
 
 PREDICTIONS_FILE = "predictions.npz"
@@ -44,7 +47,7 @@ WITH_IMAGES = "trained and evaluated with images"
 EVALUATED_BLANK = "trained with images, evaluated blank"
 TRAINED_BLANK = "trained and evaluated blank"
 # What makes the figures differ from the leaderboard's: the terminal shows each as a WARNING line.
-WARNINGS = ("partial_coverage", "rfs_clusters_missing")
+WARNINGS = ("partial_coverage", "rfs_clusters_missing", "tuned_on_val")
 # What the terminal and the report say in a line: a figure that cannot be had, or what the split's
 # rated frames are (the release has a val sequence without one and one with two).
 NOTES = ("ade_unavailable", "rfs_unavailable", "rated_frames_per_sequence")
@@ -152,6 +155,11 @@ def score(config: ScoreConfig) -> dict:
     first = next(iter(predictors.values()))
     data = load_split(config.cache, config.split, first.encoders, first.token_encoders)
     targets_all = ScoringTargets.read(config.cache, config.split)
+    without_embeddings = len(targets_all.frame_names) - len(data)
+    runs = [run for predictor in predictors.values() for run in predictor.members]
+    tuning = shared_tuning(runs) if config.split == TUNED_SPLIT else None
+    if tuning is not None:  # tuned on some val sequences (model/tune.py): scored on the others alone
+        sequences, data = len(data.sequence_ids), held_out(data, tuning["tuned_sequences"])
     targets = targets_all.select(data.frame_names)
 
     def selected_metrics(trajectories: np.ndarray, probabilities: np.ndarray,
@@ -174,7 +182,9 @@ def score(config: ScoreConfig) -> dict:
     bootstrap = bootstrap_for(targets)
     result = summarize(model, targets, bootstrap)
     result.update(protocol=TRAINED_BLANK if first.blank_images else WITH_IMAGES, split=config.split, select=config.select,
-                  n_frames_without_embeddings=len(targets_all.frame_names) - len(targets.frame_names))
+                  n_frames_without_embeddings=without_embeddings)
+    if tuning is not None:
+        result.update(tuning=tuning, tuned_on_val=held_out_note(tuning, sequences, len(data.sequence_ids)))
     if config.ensemble:
         members = first.describe()
         result["ensemble"] = {"members": members, "modes": sum(member["modes"] for member in members),

@@ -32,6 +32,7 @@ PREPROCESS = "tests/pipeline/test_preprocess.py"
 SCORE = "tests/model/test_score.py"
 MODE_SCORER = "tests/model/test_mode_scorer.py"
 PLANNER_UNCHANGED_TEST = "test_the_planner_trains_bit_for_bit_as_without_the_mode_scorer"
+TUNE = "tests/model/test_tune.py"
 SUBMISSION_TEST = "test_the_submission_counts_the_frozen_encoders_and_names_the_pretrained_ones"
 ENSEMBLE = "tests/model/test_ensemble.py"
 ENSEMBLE_MODES_TEST = "test_an_ensembles_modes_are_its_members_modes_each_weighed_by_one_over_the_members"
@@ -188,6 +189,21 @@ MUTANTS = [
     Mutant("temperature_not_applied", "an ensemble member's fitted temperature is not applied to its logits",
            "model/predict.py", "lambda logits: (logits / temperature).softmax(dim=-1)",
            "lambda logits: logits.softmax(dim=-1)", (f"{ENSEMBLE}::{CALIBRATION_TEST}",)),
+    # --- tuning on val's raters ------------------------------------------------------------------
+    Mutant("tuning_on_unrated_sequences", "`tune` may tune on a val sequence without a rated frame", "model/tune.py",
+           "eligible = sorted(set(sequence_id[rated]))", "eligible = sorted(set(sequence_id))",
+           (f"{TUNE}::test_the_split_is_by_sequence_deterministic_and_stratified_by_cluster",)),
+    Mutant("tuning_weighs_padded_raters", "the tuning objective weighs a rater repeated by the padding twice",
+           "model/tune.py", "weights = torch.where(real, scores, 0.0)", "weights = scores.clone()",
+           (f"{TUNE}::test_the_objective_weighs_raters_by_score_and_ignores_padding",)),
+    Mutant("tuned_run_scored_on_all_of_val", "`score` of a tuned run also scores the sequences it was tuned on",
+           "model/score.py", "sequences, data = len(data.sequence_ids), held_out(data, tuning[\"tuned_sequences\"])",
+           "sequences = len(data.sequence_ids)",
+           (f"{TUNE}::test_score_of_a_tuned_run_leaves_out_every_frame_of_every_tuned_sequence_and_says_so",)),
+    Mutant("tuned_run_compared_on_all_frames", "`compare` of a tuned run keeps the tuned sequences' frames",
+           "model/compare.py", "kept = held_out_frames(names, tuned) if tuned is not None else slice(None)",
+           "kept = slice(None)",
+           (f"{TUNE}::test_compare_of_a_tuned_run_and_its_source_uses_the_held_out_frames_on_both_sides",)),
     # --- the WOD-E2E format ----------------------------------------------------------------------
     Mutant("inspect_drops_corrupt_records", "`inspect` silently drops corrupt records from its problem list",
            "pipeline/inspect.py", """            self.problems.append(str(error))

@@ -11,7 +11,7 @@ from wod_e2e.shards import find_shards
 from wod_e2e.tfrecord import index_records
 
 ROOT = Path(__file__).resolve().parents[1]
-COMMANDS = ("synth", "inspect", "slim", "preprocess", "train", "score", "submit", "demo", "bench")
+COMMANDS = ("synth", "inspect", "slim", "preprocess", "train", "tune", "score", "submit", "demo", "bench")
 
 
 def _main(capsys, *args) -> tuple[int, str]:
