@@ -11,7 +11,9 @@ Besides its embedding, each encoder offers image tokens [B, T, D_tokens] (`encod
 tokens (`last_hidden_state` without its CLS) average-pooled to a camera-aligned grid
 (features/token_grid.py), the thumbnail its 16x16 cells, 3 values each. ViT and CLIP see the whole
 panorama, so their grid cells are the panorama's; DINOv2's centre crop (224 of 256) leaves out 6 %
-on each side, so its outer columns are a little narrower in the panorama.
+on each side, so its outer columns are a little narrower in the panorama. With `preprocess
+--side-cameras` the side panoramas (SIDE_LEFT | SIDE_RIGHT) join the front ones in the same forward
+batches, and give tokens only, pooled to the grid of as many cells per camera (4x2 beside 6x2).
 
 `load_encoder` builds one from a SPEC: its weights come from a Hub name, a checkpoint directory or
 `tiny` (features/weights.py), and it sees the panorama through its checkpoint's own preprocessing,
@@ -105,8 +107,9 @@ class ThumbnailEncoder(ImageEncoder):
         return thumbnail_embeddings(panoramas, self.grid)
 
     def token_layout(self, grid: TokenGrid) -> dict:
-        """Its own grid's cells, whatever grid the HF encoders pool to: each cell is already a token."""
-        return {"grid": f"{self.grid}x{self.grid}", "dimension": 3, **cell_layout(self.grid, self.grid)}
+        """Its own grid's cells, whatever grid the HF encoders pool to (over a panorama of the grid's
+        cameras): each cell is already a token."""
+        return {"grid": f"{self.grid}x{self.grid}", "dimension": 3, **cell_layout(self.grid, self.grid, grid.cameras)}
 
     def encode_tokens(self, panoramas: np.ndarray, grid: TokenGrid) -> np.ndarray:
         return self.cells(self.encode(panoramas))
@@ -149,14 +152,21 @@ class PretrainedEncoder(ImageEncoder):
         """uint8 RGB [B, S, S, 3] on the device -> (float32 embeddings [B, dim], and with a grid its
         float32 tokens [B, T, hidden], else None) on the device, from one forward pass, queued there:
         nothing waits for the result until it is copied out."""
+        embeddings, hidden = self.forward_pass(panoramas)
+        with torch.inference_mode():
+            tokens = None if grid is None else pool_patches(hidden.float(), grid)
+        return embeddings.float(), tokens
+
+    def forward_pass(self, panoramas: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """uint8 RGB [B, S, S, 3] on the device -> (embeddings [B, dim], the last hidden state
+        [B, 1 + h * w, hidden]) in the autocast dtype, queued on the device."""
         with torch.inference_mode():
             pixels = self.preprocessing(panoramas)  # [B, 3, H, W]
             with torch.autocast(self.device.type, dtype=self.autocast_dtype,
                                 enabled=self.autocast_dtype is not None):
                 output = self.model(pixel_values=pixels)
                 embeddings = self._embedding(output)  # [B, D]
-            tokens = None if grid is None else pool_patches(output.last_hidden_state.float(), grid)
-        return embeddings.float(), tokens
+        return embeddings, output.last_hidden_state
 
 
 def pool_patches(hidden: torch.Tensor, grid: TokenGrid) -> torch.Tensor:
@@ -181,20 +191,32 @@ class EncoderBatches:
     for every encoder, without the host waiting for it; the outputs stay there until `results`, the
     one place that waits for the device, so that the host goes on filling the next batch while the
     device computes this one. Tokens are kept there as float16, the cache's type.
+
+    With side grids, a batch also holds its frames' side panoramas (those that have them): an
+    encoder given a side grid runs once over its front and side panoramas together, or over the
+    side ones alone where its front outputs are not wanted (`front`), and keeps their pooled tokens.
     """
 
     def __init__(self, encoders: dict[str, PretrainedEncoder], batch_size: int, device: torch.device,
-                 grids: dict[str, TokenGrid] | None = None):
+                 grids: dict[str, TokenGrid] | None = None, side_grids: dict[str, TokenGrid] | None = None,
+                 front: set[str] | None = None):
         self.encoders, self.batch_size, self.device = encoders, batch_size, device
         self.grids = grids or {}  # encoder -> the grid of its tokens, for those whose tokens are wanted
+        self.side_grids = side_grids or {}  # encoder -> the grid of its side tokens, for those whose are wanted
+        self.front = set(encoders) if front is None else front  # the encoders whose front outputs are wanted
         self.filling: torch.Tensor | None = None  # [batch_size, S, S, 3] uint8 on the host
         self.filled = 0  # panoramas in it
-        self.embeddings: dict[str, list[torch.Tensor]] = {name: [] for name in encoders}  # [B, D] each
+        self.filling_sides: torch.Tensor | None = None  # [batch_size, S, S, 3] uint8: their side panoramas
+        self.sides_filled = 0
+        self.embeddings: dict[str, list[torch.Tensor]] = {name: [] for name in encoders if name in self.front}
         self.tokens: dict[str, list[torch.Tensor]] = {name: [] for name in self.grids}  # [B, T, C] each
+        self.side_tokens: dict[str, list[torch.Tensor]] = {name: [] for name in self.side_grids}  # [m, T', C]
 
-    def add(self, panoramas: np.ndarray) -> None:
-        """[n, S, S, 3] uint8 RGB, copied."""
+    def add(self, panoramas: np.ndarray, sides: np.ndarray | None = None, with_sides: np.ndarray | None = None) -> None:
+        """[n, S, S, 3] uint8 RGB, copied; with side grids, `sides` [m, S, S, 3] the side panoramas of
+        those frames where `with_sides` [n] bool is True (m of them), in the same order."""
         check_panoramas(panoramas)
+        ends = None if sides is None else np.cumsum(with_sides)  # [n] side panoramas up to each frame
         taken = 0
         while taken < len(panoramas):
             if self.filling is None:
@@ -202,8 +224,15 @@ class EncoderBatches:
                 # copy to the device has finished, so no batch is overwritten while it travels.
                 self.filling = torch.empty((self.batch_size, *panoramas.shape[1:]), dtype=torch.uint8,
                                            pin_memory=self.device.type == "cuda")
+                if self.side_grids:
+                    self.filling_sides = torch.empty(self.filling.shape, dtype=torch.uint8,
+                                                     pin_memory=self.device.type == "cuda")
             part = panoramas[taken:taken + self.batch_size - self.filled]
             self.filling.numpy()[self.filled:self.filled + len(part)] = part
+            if ends is not None:
+                own = sides[ends[taken - 1] if taken else 0:ends[taken + len(part) - 1]]  # those frames' sides
+                self.filling_sides.numpy()[self.sides_filled:self.sides_filled + len(own)] = own
+                self.sides_filled += len(own)
             self.filled += len(part)
             taken += len(part)
             if self.filled == self.batch_size:
@@ -213,32 +242,69 @@ class EncoderBatches:
         """Send the batch being filled, whole or not, to the encoders."""
         if self.filled:
             batch = self.filling[:self.filled]
+            sides = None if self.filling_sides is None else self.filling_sides[:self.sides_filled]
             self.filling, self.filled = None, 0
-            self._run(batch.to(self.device, non_blocking=True) if self.device.type == "cuda" else batch)
+            self.filling_sides, self.sides_filled = None, 0
+            self._run(self._to_device(batch), None if sides is None else self._to_device(sides))
 
-    def results(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    def _to_device(self, batch: torch.Tensor) -> torch.Tensor:
+        return batch.to(self.device, non_blocking=True) if self.device.type == "cuda" else batch
+
+    def results(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], dict[str, np.ndarray]]:
         """(encoder -> [N, D] float32 embeddings, encoder -> [N, T, C] float16 tokens for those given
-        a grid) of every panorama added and flushed, in order; waits for the device, and lets go of
-        its copies of them."""
+        a grid, encoder -> [M, T', C] float16 side tokens for those given a side grid, M the frames
+        that had side panoramas) of every panorama added and flushed, in order; waits for the device,
+        and lets go of its copies of them."""
         embeddings = {name: (torch.cat(batches).cpu().numpy() if batches
                              else np.zeros((0, self.encoders[name].dim), np.float32))
                       for name, batches in self.embeddings.items()}
-        tokens = {}
-        for name, batches in self.tokens.items():
-            layout = self.encoders[name].token_layout(self.grids[name])
-            tokens[name] = (torch.cat(batches).cpu().numpy() if batches else
-                            np.zeros((0, len(layout["camera"]), layout["dimension"]), np.float16))
-        self.embeddings = {name: [] for name in self.encoders}
+        tokens = self._gathered(self.tokens, self.grids)
+        side_tokens = self._gathered(self.side_tokens, self.side_grids)
+        self.embeddings = {name: [] for name in self.embeddings}
         self.tokens = {name: [] for name in self.grids}
-        return embeddings, tokens
+        self.side_tokens = {name: [] for name in self.side_grids}
+        return embeddings, tokens, side_tokens
 
-    def _run(self, batch: torch.Tensor) -> None:
-        """[B, S, S, 3] uint8 on the device through every encoder, queued there."""
+    def _gathered(self, kept: dict[str, list[torch.Tensor]], grids: dict[str, TokenGrid]) -> dict[str, np.ndarray]:
+        """encoder -> its batches' tokens [N, T, C] float16, one array (none: [0, T, C])."""
+        gathered = {}
+        for name, batches in kept.items():
+            layout = self.encoders[name].token_layout(grids[name])
+            gathered[name] = (torch.cat(batches).cpu().numpy() if batches else
+                              np.zeros((0, len(layout["camera"]), layout["dimension"]), np.float16))
+        return gathered
+
+    def _run(self, batch: torch.Tensor, sides: torch.Tensor | None) -> None:
+        """[B, S, S, 3] uint8 on the device, and their frames' side panoramas [m, S, S, 3] where side
+        tokens are wanted, through every encoder, queued there."""
         for name, encoder in self.encoders.items():
-            embeddings, tokens = encoder.embed(batch, self.grids.get(name))
-            self.embeddings[name].append(embeddings)  # [B, D] float32
+            if name not in self.side_grids:
+                embeddings, tokens = encoder.embed(batch, self.grids.get(name))
+            else:
+                embeddings, tokens = self._run_with_sides(name, encoder, batch, sides)
+            if name in self.front:
+                self.embeddings[name].append(embeddings)  # [B, D] float32
             if tokens is not None:
                 self.tokens[name].append(tokens.half())  # [B, T, C] float16
+
+    def _run_with_sides(self, name: str, encoder: PretrainedEncoder, batch: torch.Tensor, sides: torch.Tensor
+                        ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """One forward pass over the front panoramas [B] (where `front` wants them) and the side ones
+        [m]: keeps the side tokens [m, T', C]; returns the front's (embeddings, tokens), None where
+        not wanted."""
+        front = name in self.front
+        images = torch.cat([batch, sides]) if front else sides  # [B + m or m, S, S, 3]
+        if not len(images):
+            return None, None
+        embeddings, hidden = encoder.forward_pass(images)
+        with torch.inference_mode():
+            first = len(batch) if front else 0  # the side panoramas' first row
+            if len(sides):
+                self.side_tokens[name].append(pool_patches(hidden[first:].float(), self.side_grids[name]).half())
+            if not front:
+                return None, None
+            grid = self.grids.get(name)
+            return embeddings[:first].float(), None if grid is None else pool_patches(hidden[:first].float(), grid)
 
 
 def _thumbnail_grid(spec: str | None) -> int:

@@ -4,6 +4,7 @@
     kinematics     CACHE/kinematics/<shard>.parquet
     images/<e>     CACHE/features/<e>/<shard>/            (a Zarr group: embeddings, frame names)
     tokens/<e>     CACHE/features/<e>/<shard>/grid_tokens/
+    side_tokens/<e>  CACHE/features/<e>/<shard>/side_tokens/  (`preprocess --side-cameras`)
 
 What a run reads of a split is known by `fingerprint`, from the manifest (manifest.output_key), so
 that a resumed run can tell its data without reading the values.
@@ -16,7 +17,7 @@ from pathlib import Path
 
 from features import manifest
 from features.kinematics import KINEMATICS_DIR, table_path
-from features.store import TOKENS_GROUP, group_path, shard_groups
+from features.store import TOKEN_GROUPS, group_path, shard_groups
 from wod_e2e.shards import split_of
 
 
@@ -25,7 +26,7 @@ def output_path(cache: str | os.PathLike, stage: str, input_name: str) -> Path:
     if kind == "kinematics":
         return table_path(cache, input_name)
     group = group_path(cache, encoder, input_name)
-    return group / TOKENS_GROUP if kind == "tokens" else group
+    return group / TOKEN_GROUPS[kind] if kind in TOKEN_GROUPS else group
 
 
 def split_inputs(cache: str | os.PathLike, split: str, stage: str) -> list[str]:
@@ -35,7 +36,7 @@ def split_inputs(cache: str | os.PathLike, split: str, stage: str) -> list[str]:
         names = [path.name.removesuffix(".parquet") for path in (Path(cache) / KINEMATICS_DIR).glob("*.parquet")]
     else:
         names = [group.attrs["source_file"] for group in shard_groups(cache, encoder, split)
-                 if kind == "images" or TOKENS_GROUP in group]
+                 if kind == "images" or TOKEN_GROUPS[kind] in group]
     return sorted(name for name in names if split_of(name) == split)
 
 

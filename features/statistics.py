@@ -9,6 +9,7 @@ deviations (what the model normalises its inputs by) come without reading its va
                    future [40]: each waypoint's x and y, over the frames with a logged future
     images/<e>     embeddings [D]
     tokens/<e>     tokens [T C]: each token's each value
+    side_tokens/<e>  tokens [T C]: the same, of the frames that had their side cameras
 
 Preprocess records an output's sums when it commits the output (`record`). A cache made before sums
 were recorded gains them the first time a split is read: `split_statistics` computes what is missing
@@ -32,7 +33,7 @@ from common.errors import UsageError
 from features import manifest
 from features.kinematics import FUTURE_XY_VALUES, table_path
 from features.outputs import output_path, split_inputs
-from features.store import TOKENS_GROUP, TokenFile, shard_groups, token_files
+from features.store import TOKEN_GROUPS, TokenFile, shard_groups, token_files
 from wod_e2e import schema
 
 STATISTICS_DIR = "statistics"  # in manifest.MANIFEST_DIR: what a run knows of its data without reading it
@@ -111,16 +112,19 @@ def _computed(cache: str | os.PathLike, stage: str, input_name: str) -> dict[str
     group = next(g for g in shard_groups(cache, encoder) if g.attrs.get("source_file") == input_name)
     if kind == "images":
         return {"embeddings": Sums.of(group["embeddings"])}
-    tokens = group[TOKENS_GROUP]["tokens"]
+    stored = group[TOKEN_GROUPS[kind]]
+    tokens = stored["tokens"]
+    present = stored["present"][:] if "present" in stored else np.ones(tokens.shape[0], dtype=bool)  # [n]
     width = int(np.prod(tokens.shape[1:]))
     files = token_files(tokens)
-    sums = Sums(0, np.zeros(width), np.zeros(width))
+    sums, first = Sums(0, np.zeros(width), np.zeros(width)), 0
     for source in files if files is not None else [tokens]:
         rows = source.rows if isinstance(source, TokenFile) else source.shape[0]
         for start in range(0, rows, CHUNK_ROWS):
             index = np.arange(start, min(start + CHUNK_ROWS, rows))
             values = source.read(index) if isinstance(source, TokenFile) else source[start:start + len(index)]
-            sums = sums + Sums.of(values.reshape(len(index), width))
+            sums = sums + Sums.of(values.reshape(len(index), width)[present[first + index]])
+        first += rows
     return {"tokens": sums}
 
 

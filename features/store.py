@@ -8,11 +8,16 @@
             tokens       [N, T, C] float16  the same frames' tokens, in the same order
             blank        [T, C]    float16  an all-black panorama's
           attributes: grid, dimension, and per token its camera, row and column (lists of T ints)
+        side_tokens/                      optional (`preprocess --side-cameras`): as grid_tokens, of the
+                                          side panorama (SIDE_LEFT | SIDE_RIGHT), and
+            present      [N]       bool     whether the frame had its side cameras; where not, its row
+                                            holds the blank tokens and is never read (a front-only frame)
 
 A group is written under `CACHE/tmp/` and renamed into place when complete, so a group that exists
 is whole. Its attributes hold the encoder metadata (checkpoint, revision, dimension, pretrained,
-preprocessing, identity), the split and the source shard. `grid_tokens` is renamed into its shard's
-group the same way, so a cache made before tokens existed gains them without rewriting the rest.
+preprocessing, identity), the split and the source shard. `grid_tokens` (and `side_tokens`) is
+renamed into its shard's group the same way, so a cache made before tokens existed gains them
+without rewriting the rest.
 
 Tokens are read a batch of frames at a time, for training sets too big for memory: `tokens` keeps
 each frame in its own chunk, gathered into shards (files) of ROWS_PER_CHUNK frames by Zarr's
@@ -43,6 +48,10 @@ TMP_DIR = "tmp"
 ROWS_PER_CHUNK = 4096
 EMBEDDING_DTYPE = np.float16
 TOKENS_GROUP = "grid_tokens"
+SIDE_TOKENS_GROUP = "side_tokens"
+# a tokens output's kind (its manifest stage's first part) -> its group, and the preprocess options making it
+TOKEN_GROUPS = {"tokens": TOKENS_GROUP, "side_tokens": SIDE_TOKENS_GROUP}
+_TOKEN_OPTIONS = {TOKENS_GROUP: "", SIDE_TOKENS_GROUP: " --side-cameras"}
 
 
 def group_path(cache: str | os.PathLike, encoder: str, source_file: str) -> Path:
@@ -84,14 +93,16 @@ def _write_group(path: Path, split: str, source_file: str, frame_names: list[str
     blank[:] = np.asarray(blank_embedding, dtype=EMBEDDING_DTYPE)
 
 
-def tokens_path(cache: str | os.PathLike, encoder: str, source_file: str) -> Path:
-    return group_path(cache, encoder, source_file) / TOKENS_GROUP
+def tokens_path(cache: str | os.PathLike, encoder: str, source_file: str, group: str = TOKENS_GROUP) -> Path:
+    return group_path(cache, encoder, source_file) / group
 
 
 def write_tokens(cache: str | os.PathLike, encoder: str, source_file: str, frame_names: list[str],
-                 tokens: np.ndarray, blank_tokens: np.ndarray, layout: dict) -> Path:
-    """Write one shard's tokens [N, T, C] into its (existing) embeddings group, atomically; the
-    frames must be the group's, in its order. Returns the tokens group's path."""
+                 tokens: np.ndarray, blank_tokens: np.ndarray, layout: dict, group: str = TOKENS_GROUP,
+                 present: np.ndarray | None = None) -> Path:
+    """Write one shard's tokens [N, T, C] into its (existing) embeddings group as `group`, atomically;
+    the frames must be the group's, in its order (with `present` [N] bool, those of the side tokens'
+    frames that had their cameras). Returns the tokens group's path."""
     parent = group_path(cache, encoder, source_file)
     if not (parent / "zarr.json").is_file():
         raise UsageError(f"{parent} does not exist: the tokens go beside its embeddings, written first")
@@ -103,37 +114,44 @@ def write_tokens(cache: str | os.PathLike, encoder: str, source_file: str, frame
     count, dim = len(layout["camera"]), layout["dimension"]
     if tokens.shape != (len(frame_names), count, dim):
         raise ValueError(f"tokens {tokens.shape} do not fit {len(frame_names)} frames of {count} x {dim}")
-    final = parent / TOKENS_GROUP
+    final = parent / group
     tmp = temporary_path(final, Path(cache) / TMP_DIR)
     tmp.parent.mkdir(parents=True, exist_ok=True)
     try:
         with naming(final, tmp):
-            group = zarr.open_group(tmp, mode="w")
-            group.attrs.update({**layout, "rows": len(frame_names)})
-            array = group.create_array("tokens", shape=tokens.shape, dtype=EMBEDDING_DTYPE, chunks=(1, count, dim),
-                                       shards=(ROWS_PER_CHUNK, count, dim), compressors=None)
+            written = zarr.open_group(tmp, mode="w")
+            written.attrs.update({**layout, "rows": len(frame_names)})
+            array = written.create_array("tokens", shape=tokens.shape, dtype=EMBEDDING_DTYPE, chunks=(1, count, dim),
+                                         shards=(ROWS_PER_CHUNK, count, dim), compressors=None)
             if len(tokens):
                 array[:] = tokens
-            blank = group.create_array("blank", shape=(count, dim), dtype=EMBEDDING_DTYPE)
+            blank = written.create_array("blank", shape=(count, dim), dtype=EMBEDDING_DTYPE)
             blank[:] = np.asarray(blank_tokens, dtype=EMBEDDING_DTYPE)
+            if present is not None:
+                mask = written.create_array("present", shape=(len(frame_names),), dtype=bool,
+                                            chunks=(ROWS_PER_CHUNK,))
+                if len(frame_names):
+                    mask[:] = np.asarray(present, dtype=bool)
             commit(tmp, final)
     finally:
         discard(tmp)
     return final
 
 
-def token_groups(cache: str | os.PathLike, encoder: str, split: str) -> list[zarr.Group]:
-    """The split's tokens groups, one per shard group of `shard_groups` and in its order; refuses a
-    split whose shards lack them or hold different grids."""
+def token_groups(cache: str | os.PathLike, encoder: str, split: str, group: str = TOKENS_GROUP) -> list[zarr.Group]:
+    """The split's tokens groups (`group`: the front panorama's or the side cameras'), one per shard
+    group of `shard_groups` and in its order; refuses a split whose shards lack them or hold
+    different grids."""
     groups = shard_groups(cache, encoder, split)
-    lacking = [group for group in groups if TOKENS_GROUP not in group]
+    lacking = [shard for shard in groups if group not in shard]
     if not groups or lacking:
+        what = "side-camera image tokens" if group == SIDE_TOKENS_GROUP else "image tokens"
+        options = f"--splits {split} --stages images --encoders {encoder}{_TOKEN_OPTIONS[group]}"
         raise UsageError(
-            f"no '{encoder}' image tokens for split '{split}'"
+            f"no '{encoder}' {what} for split '{split}'"
             f"{f' in {lacking[0].store_path}' if lacking else ''}: run "
-            f"{manifest.preprocess_hint(cache, f'--splits {split} --stages images --encoders {encoder}')} "
-            f"(it adds only the tokens)")
-    tokens = [group[TOKENS_GROUP] for group in groups]
+            f"{manifest.preprocess_hint(cache, options)} (it adds only the tokens)")
+    tokens = [shard[group] for shard in groups]
     layouts = {_layout_key(t.attrs) for t in tokens}
     if len(layouts) > 1:
         raise UsageError(f"{Path(cache) / FEATURES_DIR / encoder} mixes token grids ({len(layouts)}); rerun "

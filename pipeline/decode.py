@@ -1,5 +1,5 @@
 """The workers of the preprocess stages: a run of records in; kinematics rows, panoramas and
-thumbnail features out.
+thumbnail features out (with `--side-cameras` the side panoramas and their thumbnails too).
 
 Kept apart from the stage runner so that a worker process imports only what it uses (no torch, no
 transformers): with the spawn start method each worker imports this module afresh.
@@ -7,8 +7,9 @@ transformers): with the spawn start method each worker imports this module afres
 A chunk's panoramas (16 of 442 KB) do not cross the pipe: the worker writes them into a block of
 shared memory that the main process made for that chunk (`PanoramaSlots`), and the main process
 copies them from there once, into the encoders' batch. Pickled, they were copied five times on the
-way, in the one process that feeds every encoder. Where /dev/shm has no room for the blocks (a
-container's default 64 MB), the panoramas are pickled as before, and a warning says so.
+way, in the one process that feeds every encoder; the side panoramas follow the front ones in the
+same block, which is then twice the size. Where /dev/shm has no room for the blocks (a container's
+default 64 MB), the panoramas are pickled as before, and a warning says so.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ import pyarrow as pa
 from common.errors import BadInput
 from common.workers import process_pool
 from features.kinematics import kinematics_table
-from features.panorama import PANORAMA_SIZE, front_panorama
+from features.panorama import PANORAMA_SIZE, front_panorama, side_panorama
 from features.thumbnail import thumbnail_embeddings
 from wod_e2e.frames import parse_frame
 from wod_e2e.tfrecord import read_records
@@ -59,6 +60,13 @@ class Chunk:
     clusters: dict[str, str]  # sequence id -> scenario cluster (val only)
     skip: bool  # record bad input and go on, instead of raising
     slot: str | None = None  # the shared-memory block to write the panoramas into (`PanoramaSlots`)
+    side_panoramas: bool = False  # return the frames' side panoramas too (for the main process's encoders)
+    side_thumbnail_grid: int | None = None  # compute the thumbnail feature of each side panorama on this grid
+
+    @property
+    def sides(self) -> bool:
+        """Whether each frame with a panorama needs its side one: its lack is bad input for those outputs."""
+        return self.side_panoramas or self.side_thumbnail_grid is not None
 
 
 @dataclasses.dataclass
@@ -70,6 +78,14 @@ class ChunkResult:
     skipped_kinematics: list[dict]
     skipped_images: list[dict]
     in_slot: int = 0  # panoramas written into the chunk's slot instead (n)
+    # With `Chunk.sides`: which of the n frames have their side panorama [n] bool, those m panoramas
+    # [m, S, S, 3] uint8 (or after the n in the slot) and their thumbnails [m, grid * grid * 3], and
+    # the frames without, skipped by the side outputs only.
+    with_sides: np.ndarray | None = None
+    side_panoramas: np.ndarray | None = None
+    side_thumbnails: np.ndarray | None = None
+    skipped_sides: list[dict] = dataclasses.field(default_factory=list)
+    sides_in_slot: int = 0
 
 
 def skip_entry(error: BadInput) -> dict:
@@ -85,9 +101,10 @@ def skip_entry(error: BadInput) -> dict:
 def read_chunk(chunk: Chunk) -> ChunkResult:
     """Parse the chunk's records into kinematics rows and/or panoramas; bad input is raised, or
     recorded and skipped (a frame that does not parse is skipped by both stages, a frame whose
-    camera JPEG does not decode only by the images stage)."""
-    skipped_kinematics, skipped_images = [], []
-    images = chunk.panoramas or chunk.thumbnail_grid is not None
+    camera JPEG does not decode only by the images stage, a frame without its side cameras only by
+    the side outputs)."""
+    skipped_kinematics, skipped_images, skipped_sides = [], [], []
+    images = chunk.panoramas or chunk.thumbnail_grid is not None or chunk.sides
 
     def bad(error: BadInput, for_kinematics: bool = True) -> None:
         if not chunk.skip:
@@ -99,6 +116,7 @@ def read_chunk(chunk: Chunk) -> ChunkResult:
 
     record_index = {offset: chunk.start_index + k for k, offset in enumerate(chunk.offsets)}
     frames, frame_offsets, names, panoramas = [], [], [], []
+    with_sides, side_panoramas = [], []
     records = (read_records(chunk.path, on_bad=bad, start_offset=chunk.offsets[0],
                             start_index=chunk.start_index, count=len(chunk.offsets)) if chunk.offsets else ())
     for offset, payload in records:
@@ -114,14 +132,20 @@ def read_chunk(chunk: Chunk) -> ChunkResult:
                 names.append(frame.name)
             except BadInput as error:
                 bad(error.located(**location, frame=frame.name), for_kinematics=False)
+            else:
+                if chunk.sides:
+                    side = _side_panorama(frame, chunk.skip, skipped_sides, **location)
+                    with_sides.append(side is not None)
+                    side_panoramas += [side] if side is not None else []
         if chunk.kinematics:
             # Without its images the frame no longer holds the record's payload (megabytes of JPEGs):
             # the reader can reuse that memory for the next record instead of faulting in fresh pages.
             frames.append(dataclasses.replace(frame, images={}) if images else frame)
             frame_offsets.append(offset)
     in_slot = len(panoramas) if panoramas and chunk.panoramas and chunk.slot is not None else 0
+    sides_in_slot = len(side_panoramas) if in_slot and chunk.side_panoramas else 0
     if in_slot:
-        np.stack(panoramas, out=_attached(chunk.slot, in_slot))
+        np.stack(panoramas + side_panoramas[:sides_in_slot], out=_attached(chunk.slot, in_slot + sides_in_slot))
     return ChunkResult(
         kinematics=(kinematics_table(frames, frame_offsets, chunk.split, Path(chunk.path).name, chunk.clusters)
                     if chunk.kinematics else None),
@@ -131,14 +155,37 @@ def read_chunk(chunk: Chunk) -> ChunkResult:
                     if panoramas and chunk.thumbnail_grid is not None else None),
         skipped_kinematics=skipped_kinematics,
         skipped_images=skipped_images,
-        in_slot=in_slot)
+        in_slot=in_slot,
+        with_sides=np.asarray(with_sides, dtype=bool) if chunk.sides else None,
+        side_panoramas=(np.stack(side_panoramas) if side_panoramas and chunk.side_panoramas and not sides_in_slot
+                        else None),
+        side_thumbnails=(thumbnail_embeddings(side_panoramas, chunk.side_thumbnail_grid)
+                         if side_panoramas and chunk.side_thumbnail_grid is not None else None),
+        skipped_sides=skipped_sides,
+        sides_in_slot=sides_in_slot)
+
+
+def _side_panorama(frame, skip: bool, skipped: list[dict], **location) -> np.ndarray | None:
+    """The frame's side panorama; where it has not the side cameras (a front-only copy) or one does
+    not decode, the error is raised, or with `skip` recorded in `skipped` and None returned."""
+    try:
+        return side_panorama(frame.images, PANORAMA_SIZE)
+    except BadInput as error:
+        error = dataclasses.replace(error.located(**location, frame=frame.name),
+                                    detail=f"{error.detail} (--side-cameras reads them; --on-error skip leaves "
+                                           "such frames without side tokens)")
+        if not skip:
+            raise error from None
+        skipped.append(skip_entry(error))
+        return None
 
 
 _slots_here: dict[str, shared_memory.SharedMemory] = {}  # in a worker: the main process's blocks it opened
 
 
 def _attached(name: str, count: int) -> np.ndarray:
-    """[count, S, S, 3] uint8, the start of the main process's block `name`, opened once a worker."""
+    """[count, S, S, 3] uint8, the start of the main process's block `name`, opened once a worker
+    (the chunk's panoramas, then its side panoramas)."""
     if name not in _slots_here:
         _slots_here[name] = shared_memory.SharedMemory(name)
     return np.ndarray((count, PANORAMA_SIZE, PANORAMA_SIZE, 3), np.uint8, buffer=_slots_here[name].buf)
@@ -149,11 +196,11 @@ class PanoramaSlots:
     process (and, were it killed, removed by Python's resource tracker, which it registered them
     with). A context manager."""
 
-    def __init__(self, count: int):
+    def __init__(self, count: int, per_record: int = 1):
         self.blocks = {}
         try:
             for _ in range(count):
-                block = shared_memory.SharedMemory(create=True, size=RECORDS_PER_CHUNK * PANORAMA_BYTES)
+                block = shared_memory.SharedMemory(create=True, size=per_record * RECORDS_PER_CHUNK * PANORAMA_BYTES)
                 self.blocks[block.name] = block
         except BaseException:
             self.close()
@@ -161,12 +208,14 @@ class PanoramaSlots:
         self.free = list(self.blocks)
 
     @staticmethod
-    def fit(count: int) -> bool:
-        """Whether `count` blocks fit the room /dev/shm has (writing past its end kills the process)."""
+    def fit(count: int, per_record: int = 1) -> bool:
+        """Whether `count` blocks of `per_record` panoramas a record fit the room /dev/shm has
+        (writing past its end kills the process)."""
         if not os.path.isdir(SHARED_MEMORY):
             return False
         room = os.statvfs(SHARED_MEMORY)
-        return count * RECORDS_PER_CHUNK * PANORAMA_BYTES <= SHARED_MEMORY_SPARE * room.f_bavail * room.f_frsize
+        blocks = count * per_record * RECORDS_PER_CHUNK * PANORAMA_BYTES
+        return blocks <= SHARED_MEMORY_SPARE * room.f_bavail * room.f_frsize
 
     def view(self, name: str, count: int) -> np.ndarray:
         """[count, S, S, 3] uint8: what a worker wrote into block `name`, valid until it is given out again."""
@@ -205,11 +254,13 @@ class WorkerPool:
     def __exit__(self, *exc_info) -> None:
         self._processes.close()
 
-    def map(self, chunks: Iterable[Chunk], frames_in_flight: int = 0) -> Iterator[tuple[Chunk, ChunkResult]]:
+    def map(self, chunks: Iterable[Chunk], frames_in_flight: int = 0,
+            panoramas_per_record: int = 1) -> Iterator[tuple[Chunk, ChunkResult]]:
         """(chunk, result) in the order of `chunks`, which is read lazily: the next chunk is taken
         as each result is handed out, so a stream of several shards keeps the workers busy across
         the shards' ends. In flight: two chunks per worker, and at least `frames_in_flight` records.
-        A result's panoramas are a view of shared memory, valid until the next result is asked for."""
+        A result's panoramas are a view of shared memory, valid until the next result is asked for;
+        each block holds `panoramas_per_record` a record (2 where chunks ask for side panoramas)."""
         if self.pool is None:
             yield from ((chunk, read_chunk(chunk)) for chunk in chunks)
             return
@@ -217,12 +268,12 @@ class WorkerPool:
         remaining = iter(chunks)
         with contextlib.ExitStack() as stack:
             slots, needed = None, window + 1  # those in flight, and the one being handed out
-            if PanoramaSlots.fit(needed):
-                slots = stack.enter_context(PanoramaSlots(needed))
+            if PanoramaSlots.fit(needed, panoramas_per_record):
+                slots = stack.enter_context(PanoramaSlots(needed, panoramas_per_record))
             else:
                 logger.warning("%s has no room for %d MB of panoramas in flight: they cross the pipe instead, "
                                "which costs the main process more (give a container --shm-size)",
-                               SHARED_MEMORY, needed * RECORDS_PER_CHUNK * PANORAMA_BYTES >> 20)
+                               SHARED_MEMORY, needed * panoramas_per_record * RECORDS_PER_CHUNK * PANORAMA_BYTES >> 20)
 
             def submit(chunk: Chunk) -> tuple[Chunk, concurrent.futures.Future]:
                 if slots is not None and chunk.panoramas:
@@ -238,7 +289,9 @@ class WorkerPool:
                     if following is not None:
                         pending.append(submit(following))
                     if result.in_slot:
-                        result = dataclasses.replace(result, panoramas=slots.view(chunk.slot, result.in_slot))
+                        held = slots.view(chunk.slot, result.in_slot + result.sides_in_slot)  # fronts, then sides
+                        result = dataclasses.replace(result, panoramas=held[:result.in_slot], side_panoramas=(
+                            held[result.in_slot:] if result.sides_in_slot else result.side_panoramas))
                     yield chunk, result
                     if chunk.slot is not None:
                         slots.free.append(chunk.slot)  # used: a chunk to come may have it

@@ -7,8 +7,8 @@ byte offset, frame and field; the command exits 1 when there is any. What is che
   reading resumes at the next intact one, and the bytes and records lost are counted;
 - every frame's fields, as `parse_frame` validates them (names, intent, state arrays, raters);
 - the cameras: every frame has the panorama cameras and every camera the shard's first frame has
-  (a front-only copy, whose frames all lack the same five cameras, is fine), and every image has a
-  calibration;
+  (a front-only copy, whose frames all lack the same five cameras, is fine, and so is one that keeps
+  the side cameras too), and every image has a calibration;
 - every JPEG's header (start and end markers, the size it declares against its calibration); the
   JPEGs of each shard's first frame (or, with `--decode all`, of every frame) are decoded in full.
 Paths may be directories (their shards are read); side files that a glob such as `WOD_E2E/val_*`

@@ -11,7 +11,11 @@ For each input shard, one pass computes whatever of its outputs is missing or st
 Stage 1 also stores each encoder's image tokens (`--token-grid`), from the forward pass that gives
 the embedding, as their own output `tokens/<encoder>` inside the embeddings' group with its own
 manifest entry: a cache made without them gains them by running the encoders again and writing
-the tokens only.
+the tokens only. With `--side-cameras` the workers also make each frame's side panorama (SIDE_LEFT |
+SIDE_RIGHT), which goes through the encoders in the same batches as the front one, and its tokens,
+pooled to as many cells per camera, are the output `side_tokens/<encoder>` beside them; a frame
+without the side cameras (a front-only copy) is bad input for that output only. A cache gains them
+by one more run, which puts only the side panoramas through the encoders.
 
 A few threads index the shards ahead (one small read per record: slow on network storage), and
 every shard's chunks reach the workers as one stream, so the workers do not wait at a shard's end;
@@ -47,8 +51,16 @@ from features import manifest, statistics
 from features.encoder_names import CHECKPOINT_SPEC, DEFAULT_CHECKPOINTS, ENCODERS, THUMBNAIL_GRID
 from features.kinematics import kinematics_table, table_path, write_kinematics
 from features.panorama import PANORAMA_SIZE
-from features.store import EMBEDDING_DTYPE, group_path, shard_groups, tokens_path, write_embeddings, write_tokens
-from features.token_grid import DEFAULT_TOKEN_GRID, NO_TOKENS, TokenGrid
+from features.store import (
+    EMBEDDING_DTYPE,
+    SIDE_TOKENS_GROUP,
+    group_path,
+    shard_groups,
+    tokens_path,
+    write_embeddings,
+    write_tokens,
+)
+from features.token_grid import DEFAULT_TOKEN_GRID, NO_TOKENS, SIDE_CAMERAS, TokenGrid
 from pipeline.decode import RECORDS_PER_CHUNK, Chunk, ChunkResult, WorkerPool, skip_entry
 from pipeline.lock import cache_lock
 from wod_e2e import schema
@@ -63,6 +75,7 @@ ON_ERROR = ("fail", "skip")
 KINEMATICS_VERSION = 1  # bump when the table's content or schema changes
 IMAGES_VERSION = 2  # bump when the panorama or the stored arrays change
 TOKENS_VERSION = 1  # bump when the stored tokens change
+SIDE_TOKENS_VERSION = 1  # bump when the side panorama or its stored tokens change
 INDEXING_THREADS = 8  # shards indexed ahead at once: a small read per record, bound by storage latency
 FRAMES_IN_FLIGHT_BATCHES = 2  # records in the workers: at least this many encoder batches
 IN_WORKERS = "thumbnail"  # the encoder that the decode workers compute, beside the panorama
@@ -83,6 +96,10 @@ class PreprocessConfig:
                                                  "average-pooled to COLUMNSxROWS over the panorama (columns a "
                                                  "multiple of the 3 cameras; the thumbnail stores its cells); "
                                                  f"'{NO_TOKENS}': no tokens")
+    side_cameras: bool = option(False, "also store each encoder's image tokens of the side cameras: SIDE_LEFT | "
+                                       "SIDE_RIGHT stitched as the front panorama is, pooled to as many cells per "
+                                       "camera as --token-grid (6x2: 4x2), for `train --side-tokens`; a frame "
+                                       "without them (a front-only copy) is bad input for those tokens only")
     device: str | None = option(None, "where encoders run: cpu, cuda (each local rank its GPU) or cuda:N (local "
                                       "rank r on GPU N + r); default: cuda when available")
     precision: str = option("auto", "what the encoders compute in, one for the whole cache so that shards made on "
@@ -102,6 +119,11 @@ class PreprocessConfig:
     def grid(self) -> TokenGrid | None:
         return None if self.token_grid == NO_TOKENS else TokenGrid.parse(self.token_grid)
 
+    @property
+    def side_grid(self) -> TokenGrid | None:
+        """The side panorama's grid: as many cells per camera as the front one's."""
+        return self.grid.on_cameras(SIDE_CAMERAS) if self.side_cameras and self.grid is not None else None
+
     def validate(self) -> None:
         """Refuse, before any work, a config that cannot run as asked (UsageError: one line, exit 2)."""
         unknown = [s for s in self.stages if s not in STAGES]
@@ -117,6 +139,9 @@ class PreprocessConfig:
             raise UsageError(f"--workers must be 0 (in the main process) or more, got {self.workers}")
         if self.device is not None:
             check_device_spec(self.device)
+        if self.side_cameras and self.grid is None:
+            raise UsageError(f"--side-cameras stores tokens on the --token-grid's cells per camera: give a grid, "
+                             f"not --token-grid {NO_TOKENS}")
 
     def checkpoints(self) -> dict[str, str]:
         """encoder -> the checkpoint asked for, for the encoders given one."""
@@ -127,13 +152,13 @@ class PreprocessConfig:
 class _Output:
     """One output of one shard that this run must (re)compute."""
 
-    stage: str  # "kinematics", "images/<encoder>" or "tokens/<encoder>"
+    stage: str  # "kinematics", "images/<encoder>", "tokens/<encoder>" or "side_tokens/<encoder>"
     path: Path
     config: dict
 
     @property
     def kind(self) -> str:
-        """"kinematics", "images" or "tokens"."""
+        """"kinematics", "images", "tokens" or "side_tokens"."""
         return self.stage.split("/", 1)[0]
 
     @property
@@ -173,12 +198,17 @@ def _plan(shard: Shard, config: PreprocessConfig, encoders: dict,
                 wanted.append(_Output(f"tokens/{name}", tokens_path(config.cache, name, shard.name), {
                     "stage": "tokens", "version": TOKENS_VERSION, "panorama_size": PANORAMA_SIZE,
                     "encoder": encoder.identity, "layout": encoder.token_layout(config.grid)}))
+            if config.side_grid is not None:
+                wanted.append(_Output(f"side_tokens/{name}", tokens_path(config.cache, name, shard.name,
+                                                                         SIDE_TOKENS_GROUP), {
+                    "stage": "side_tokens", "version": SIDE_TOKENS_VERSION, "panorama_size": PANORAMA_SIZE,
+                    "encoder": encoder.identity, "layout": encoder.token_layout(config.side_grid)}))
     current = {o.stage: manifest.current_entry(config.cache, o.stage, identity, o.config, o.path)
                for o in wanted if not config.force}
     # Rewriting an embeddings group removes the tokens inside it: they are rewritten too.
     rewritten = {o.encoder for o in wanted if o.kind == "images" and current.get(o.stage) is None}
     for o in wanted:
-        if o.kind == "tokens" and o.encoder in rewritten:
+        if o.kind in ("tokens", "side_tokens") and o.encoder in rewritten:
             current[o.stage] = None
     return [o for o in wanted if current.get(o.stage) is None], [e for e in current.values() if e is not None]
 
@@ -200,6 +230,9 @@ class _ShardRun:
     thumbnails: list[np.ndarray] = dataclasses.field(default_factory=list)
     skipped_kinematics: list[dict] = dataclasses.field(default_factory=list)
     skipped_images: list[dict] = dataclasses.field(default_factory=list)
+    with_sides: list[np.ndarray] = dataclasses.field(default_factory=list)  # [n] bool a chunk, with side outputs
+    side_thumbnails: list[np.ndarray] = dataclasses.field(default_factory=list)
+    skipped_sides: list[dict] = dataclasses.field(default_factory=list)  # frames without their side cameras
 
     @property
     def kinematics_output(self) -> _Output | None:
@@ -214,14 +247,19 @@ class _ShardRun:
         return {o.encoder: o for o in self.outputs if o.kind == "tokens"}
 
     @property
+    def side_outputs(self) -> dict[str, _Output]:
+        return {o.encoder: o for o in self.outputs if o.kind == "side_tokens"}
+
+    @property
     def encoders_needed(self) -> set[str]:
-        """The encoders whose embeddings or tokens this shard writes."""
+        """The encoders whose embeddings or tokens of the front panorama this shard writes."""
         return set(self.image_outputs) | set(self.token_outputs)
 
     def release(self) -> None:
         """Drop what the shard's outputs were made of (host and device), once they are committed."""
         self.tables, self.names, self.thumbnails = [], [], []
         self.skipped_kinematics, self.skipped_images = [], []
+        self.with_sides, self.side_thumbnails, self.skipped_sides = [], [], []
         self.batches = None
 
     def add(self, result: ChunkResult) -> None:
@@ -229,17 +267,23 @@ class _ShardRun:
             self.tables.append(result.kinematics)
         self.names.extend(result.frame_names)
         if result.panoramas is not None:
-            self.batches.add(result.panoramas)
+            self.batches.add(result.panoramas, result.side_panoramas, result.with_sides)
         if result.thumbnails is not None:
             self.thumbnails.append(result.thumbnails)
         self.skipped_kinematics.extend(result.skipped_kinematics)
         self.skipped_images.extend(result.skipped_images)
+        if result.with_sides is not None:
+            self.with_sides.append(result.with_sides)
+            self.skipped_sides.extend(result.skipped_sides)
+        if result.side_thumbnails is not None:
+            self.side_thumbnails.append(result.side_thumbnails)
 
 
 def _encoder_batches(outputs: list[_Output], encoders: dict, batch_size: int, device,
-                     grid: TokenGrid | None) -> EncoderBatches | None:
+                     grid: TokenGrid | None, side_grid: TokenGrid | None) -> EncoderBatches | None:
     """The batches of the encoders that run in this process (all but IN_WORKERS), for the shard's
-    outputs that need them; with the grid for those whose tokens it writes."""
+    outputs that need them; with the grid for those whose tokens it writes, the side grid for those
+    whose side tokens, and the front panoramas through those whose embeddings or tokens it writes."""
     names = {o.encoder for o in outputs if o.encoder is not None}
     in_process = {name: encoders[name] for name in sorted(names) if name != IN_WORKERS}
     if not in_process:
@@ -247,7 +291,10 @@ def _encoder_batches(outputs: list[_Output], encoders: dict, batch_size: int, de
     from features.encoders import EncoderBatches  # loaded with the encoders already
 
     tokens = {o.encoder for o in outputs if o.kind == "tokens"}
-    return EncoderBatches(in_process, batch_size, device, {name: grid for name in tokens if name in in_process})
+    sides = {o.encoder for o in outputs if o.kind == "side_tokens"}
+    front = {o.encoder for o in outputs if o.kind in ("images", "tokens")}
+    return EncoderBatches(in_process, batch_size, device, {name: grid for name in tokens if name in in_process},
+                          {name: side_grid for name in sides if name in in_process}, front & set(in_process))
 
 
 def _index(path: Path) -> tuple[list[tuple[int, int, int]], list[BadInput]]:
@@ -287,12 +334,14 @@ def _chunks(runs: list[_ShardRun], indexing: concurrent.futures.Executor, config
         run.records = len(records)
         bar.total = (bar.total or 0) + len(records)
         bar.refresh()
-        shard, images = run.shard, run.encoders_needed
+        shard, images, sides = run.shard, run.encoders_needed, run.side_outputs
         chunks = [Chunk(path=str(shard.path), split=shard.split, start_index=part[0][0] if part else 0,
                         offsets=[offset for _, offset, _ in part],
                         kinematics=run.kinematics_output is not None, panoramas=run.batches is not None,
                         thumbnail_grid=thumbnail_grid if IN_WORKERS in images else None,
-                        clusters=clusters if shard.split == "val" else {}, skip=skip)
+                        clusters=clusters if shard.split == "val" else {}, skip=skip,
+                        side_panoramas=run.batches is not None and bool(run.batches.side_grids),
+                        side_thumbnail_grid=thumbnail_grid if IN_WORKERS in sides else None)
                   for part in _contiguous_runs(records)]
         run.chunks_left = len(chunks)
         yield from chunks
@@ -308,7 +357,8 @@ def _process_shards(plans: list[tuple[Shard, list[_Output]]], config: Preprocess
     records are in flight."""
     thumbnail = encoders.get(IN_WORKERS)
     runs = [_ShardRun(shard=shard, identity=shard.identity(), outputs=outputs,
-                      batches=_encoder_batches(outputs, encoders, config.batch_size, device, config.grid))
+                      batches=_encoder_batches(outputs, encoders, config.batch_size, device, config.grid,
+                                               config.side_grid))
             for shard, outputs in plans]
     by_path = {str(run.shard.path): run for run in runs}
     frames = 0
@@ -317,7 +367,9 @@ def _process_shards(plans: list[tuple[Shard, list[_Output]]], config: Preprocess
         stream = _chunks(runs, indexing, config, thumbnail.grid if thumbnail else None, clusters, bar)
         committed = time.perf_counter()
         with _Writer() as writer:
-            for chunk, result in workers.map(stream, frames_in_flight=FRAMES_IN_FLIGHT_BATCHES * config.batch_size):
+            sides = any(run.side_outputs for run in runs)  # the shared-memory blocks take side panoramas too
+            for chunk, result in workers.map(stream, frames_in_flight=FRAMES_IN_FLIGHT_BATCHES * config.batch_size,
+                                             panoramas_per_record=1 + sides):
                 run = by_path[chunk.path]
                 run.add(result)
                 bar.update(len(chunk.offsets))
@@ -388,11 +440,16 @@ def _commit(run: _ShardRun, config: PreprocessConfig, encoders: dict, blanks: di
                              table.num_rows, run.skipped_kinematics, seconds)
         statistics.record(config.cache, "kinematics", shard.name, statistics.kinematics_sums(table))
         _count(tallies["kinematics"], table.num_rows, run.skipped_kinematics)
-    embeddings, tokens = run.batches.results() if run.batches is not None else ({}, {})  # waits for the device
+    # waits for the device
+    embeddings, tokens, side_tokens = run.batches.results() if run.batches is not None else ({}, {}, {})
     if IN_WORKERS in run.encoders_needed:
         embeddings[IN_WORKERS] = (np.concatenate(run.thumbnails) if run.thumbnails
                                   else np.zeros((0, encoders[IN_WORKERS].dim), np.float32))
         tokens[IN_WORKERS] = encoders[IN_WORKERS].cells(embeddings[IN_WORKERS])
+    if IN_WORKERS in run.side_outputs:
+        side_tokens[IN_WORKERS] = encoders[IN_WORKERS].cells(
+            np.concatenate(run.side_thumbnails) if run.side_thumbnails
+            else np.zeros((0, encoders[IN_WORKERS].dim), np.float32))
     for name, output in run.image_outputs.items():
         write_embeddings(config.cache, name, shard.name, shard.split, run.names, embeddings[name], blanks[name][0],
                          encoders[name].metadata | {"identity": encoders[name].identity})
@@ -409,6 +466,28 @@ def _commit(run: _ShardRun, config: PreprocessConfig, encoders: dict, blanks: di
         stored = np.asarray(tokens[name], dtype=EMBEDDING_DTYPE).reshape(len(run.names), -1)
         statistics.record(config.cache, output.stage, shard.name, {"tokens": statistics.Sums.of(stored)})
         _count(tallies[output.stage], len(run.names), run.skipped_images)
+    if run.side_outputs:
+        _commit_side_tokens(run, config, side_tokens, blanks, tallies, seconds)
+
+
+def _commit_side_tokens(run: _ShardRun, config: PreprocessConfig, side_tokens: dict[str, np.ndarray],
+                        blanks: dict, tallies: dict[str, StageTally], seconds: float) -> None:
+    """Write the shard's side tokens, a row per frame of its embeddings group: the M frames that had
+    their side cameras [M, T', C] in their rows, the blank panorama's in the others (`present`)."""
+    shard = run.shard
+    present = np.concatenate(run.with_sides) if run.with_sides else np.zeros(0, dtype=bool)  # [N]
+    skipped = sorted(run.skipped_images + run.skipped_sides, key=lambda s: s["offset"])
+    for name, output in run.side_outputs.items():
+        blank = np.asarray(blanks[name][2], dtype=EMBEDDING_DTYPE)  # [T', C]
+        stored = np.repeat(blank[None], len(run.names), axis=0)  # [N, T', C]
+        stored[present] = side_tokens[name]
+        write_tokens(config.cache, name, shard.name, run.names, stored, blank, output.config["layout"],
+                     SIDE_TOKENS_GROUP, present)
+        manifest.write_entry(config.cache, output.stage, shard.path, run.identity, output.config, output.path,
+                             int(present.sum()), skipped, seconds)
+        rows = stored[present].reshape(int(present.sum()), blank.size)
+        statistics.record(config.cache, output.stage, shard.name, {"tokens": statistics.Sums.of(rows)})
+        _count(tallies[output.stage], int(present.sum()), skipped)
 
 
 def _precision(config: PreprocessConfig, device, writable: bool) -> str:
@@ -492,16 +571,17 @@ def preprocess(config: PreprocessConfig, progress: bool = True) -> dict:
         if plans and not writable:
             raise UsageError(f"cache {config.cache} is read-only here, and {sum(len(o) for _, o in plans)} outputs "
                              f"of {len(plans)} shards need writing: give a --cache this process can write")
-        per_encoder = 1 + (config.grid is not None)  # embeddings, and tokens
+        per_encoder = 1 + (config.grid is not None) + (config.side_grid is not None)  # embeddings, tokens, sides
         up_to_date = (len(shards) * (("kinematics" in config.stages) + per_encoder * len(encoders))
                       - sum(len(o) for _, o in plans))
         tallies = collections.defaultdict(StageTally)
         frames_read, processing_seconds = 0, 0.0
         workers = config.workers if config.workers is not None else cores_per_rank(place)
         if plans:
-            # encoder -> (the blank panorama's embedding, and its tokens when tokens are stored)
+            # encoder -> (the blank panorama's embedding, and its tokens and side tokens when those are stored)
             blanks = {name: (encoder.blank_embedding(),
-                             None if config.grid is None else encoder.blank_tokens(config.grid))
+                             None if config.grid is None else encoder.blank_tokens(config.grid),
+                             None if config.side_grid is None else encoder.blank_tokens(config.side_grid))
                       for name, encoder in encoders.items()}
             processing = time.perf_counter()
             with (WorkerPool(workers) as pool,
@@ -528,12 +608,13 @@ def format_summary(summary: dict) -> str:
              f"already up to date) from {summary['shards']} shards: {summary['frames_read']} frames "
              f"in {summary['seconds']:.1f} s ({summary['frames_per_second']:.1f} frames/s once loaded, "
              f"{summary['workers']} decode workers)"]
+    width = max([18, *map(len, summary["stages"])])  # side_tokens/thumbnail is longer than the others
     for stage, tally in summary["stages"].items():
         skipped = ", ".join(f"{n} {reason}" for reason, n in tally["skipped"].items()) or "none"
         if tally["lost_frames"]:
             skipped += (f" ({'at least ' if not tally['lost_frames_known'] else ''}{tally['lost_frames']} "
                         f"frames lost, {tally['lost_bytes']} bytes unreadable)")
-        lines.append(f"  {stage:<18} {tally['rows']:>8} frames in {tally['outputs']} outputs, skipped: {skipped}")
+        lines.append(f"  {stage:<{width}} {tally['rows']:>8} frames in {tally['outputs']} outputs, skipped: {skipped}")
     return "\n".join(lines) + note
 
 

@@ -1,7 +1,9 @@
 """`cli.py slim`: a copy of a WOD-E2E directory that keeps only some cameras, for users short of disk.
 
 By default the three front cameras stay, what MTR-VP reads (0.44 of the bytes of a real frame):
-the same file names, the same format, every shard and side file. Each record is rewritten at the
+the same file names, the same format, every shard and side file. `--cameras` keeps others: with
+SIDE_LEFT and SIDE_RIGHT too (`WITH_SIDE_CAMERAS`) the copy holds what `preprocess --side-cameras`
+reads. Each record is rewritten at the
 wire level (`frames.keep_cameras`): every field but the dropped cameras' images is copied byte for
 byte, unknown fields included.
 
@@ -39,13 +41,16 @@ from wod_e2e.tfrecord import encode_record, read_records
 RECORD_DIR = ".slim"  # hidden, so the copy's top level is laid out exactly like the release
 SLIM_VERSION = 1  # bump when what a copy holds changes
 FRONT_CAMERAS = ("FRONT", "FRONT_LEFT", "FRONT_RIGHT")
+WITH_SIDE_CAMERAS = (*FRONT_CAMERAS, *(schema.CameraName(c).name for c in schema.SIDE_PANORAMA_CAMERAS))
 
 
 @dataclasses.dataclass
 class SlimConfig:
     data: Path = option(help="WOD-E2E directory to copy", must_exist=True)
     out: Path = option(help="directory of the copy (created); it gets the same file names")
-    cameras: tuple[str, ...] = option(FRONT_CAMERAS, "cameras to keep", choices=tuple(c.name for c in schema.CameraName))
+    cameras: tuple[str, ...] = option(FRONT_CAMERAS, f"cameras to keep; {','.join(WITH_SIDE_CAMERAS)} keeps those "
+                                                     "`preprocess --side-cameras` reads too",
+                                      choices=tuple(c.name for c in schema.CameraName))
     splits: tuple[str, ...] = option(schema.SPLITS, "splits to copy", choices=schema.SPLITS)
     workers: int = option(min(8, os.cpu_count() or 1), "processes, each copying one shard at a time "
                           "(1: in this process)")

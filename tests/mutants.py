@@ -216,6 +216,11 @@ MUTANTS = [
            "PANORAMA_CAMERAS = (CameraName.FRONT_LEFT, CameraName.FRONT, CameraName.FRONT_RIGHT)",
            "PANORAMA_CAMERAS = (CameraName.FRONT_RIGHT, CameraName.FRONT, CameraName.FRONT_LEFT)",
            ("tests/features/test_panorama.py",)),
+    Mutant("side_panorama_left_right_swapped", "the side panorama's left and right cameras swapped",
+           "wod_e2e/schema.py", "SIDE_PANORAMA_CAMERAS = (CameraName.SIDE_LEFT, CameraName.SIDE_RIGHT)",
+           "SIDE_PANORAMA_CAMERAS = (CameraName.SIDE_RIGHT, CameraName.SIDE_LEFT)",
+           ("tests/features/test_panorama.py::"
+            "test_side_cameras_fill_their_halves_left_to_right_and_stay_out_of_the_front_panorama",)),
     Mutant("holdout_by_frame", "the holdout split draws frames, not sequences", "features/dataset.py",
            "in_holdout = torch.from_numpy(np.isin(codes.numpy(), held))",
            "in_holdout = torch.from_numpy(np.random.default_rng(seed).random(len(codes)) < fraction)",

@@ -57,6 +57,8 @@ class CameraName(enum.IntEnum):
 
 # The cameras the planner sees, left to right as they are stitched into the panorama.
 PANORAMA_CAMERAS = (CameraName.FRONT_LEFT, CameraName.FRONT, CameraName.FRONT_RIGHT)
+# The side cameras, left to right as they are stitched into the side panorama (`preprocess --side-cameras`).
+SIDE_PANORAMA_CAMERAS = (CameraName.SIDE_LEFT, CameraName.SIDE_RIGHT)
 
 # (width, height) of each camera in the real data, before any synthetic image scale.
 CAMERA_SIZES = {

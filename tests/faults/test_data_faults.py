@@ -20,12 +20,15 @@ import cli
 from common.errors import BadInput
 from features import manifest
 from features.kinematics import read_kinematics
-from features.store import read_embeddings
+from features.store import SIDE_TOKENS_GROUP, read_embeddings, shard_groups
 from pipeline.inspect import summarize_shards
 from pipeline.preprocess import PreprocessConfig, preprocess
+from pipeline.slim import FRONT_CAMERAS
 from tests.faults.conftest import SMALL_FILESYSTEM_BYTES
+from wod_e2e.frames import keep_cameras, parse_frame
+from wod_e2e.schema import CameraName
 from wod_e2e.shards import find_shards
-from wod_e2e.tfrecord import FRAMING_BYTES, index_records
+from wod_e2e.tfrecord import FRAMING_BYTES, index_records, read_records, write_records
 
 
 def _main(capsys, *args) -> tuple[int, str, str]:
@@ -194,6 +197,8 @@ def test_a_read_only_cache_that_is_up_to_date_succeeds_and_one_with_work_is_refu
     (("preprocess", "--device", "cpu:1"), "device 'cpu:1': choose cpu, cuda or cuda:N"),
     (("preprocess", "--batch-size", "0"), "--batch-size must be at least 1, got 0"),
     (("preprocess", "--workers", "-1"), "--workers must be 0 (in the main process) or more, got -1"),
+    (("preprocess", "--token-grid", "none", "--side-cameras"),
+     "--side-cameras stores tokens on the --token-grid's cells per camera: give a grid, not --token-grid none"),
     (("synth", "--out", "{file}"), "--out {file} is a file, not a directory"),
     (("slim", "--out", "{file}"), "--out {file} is a file, not a directory"),
     (("inspect", "{empty}"), ("no shards in {empty} (named like 'training_<stamp>.tfrecord-00000-of-00263', "
@@ -215,6 +220,31 @@ def test_a_path_or_option_that_cannot_work_is_one_line_exit_2_and_writes_nothing
     status, _, err = _main(capsys, command, *args, "--quiet")
     assert status == 2 and err.strip() == f"mtrvp {command}: error: {expected.format(file=file, empty=empty)}"
     assert _files(cache) == before and file.read_text() == "not a directory" and not any(empty.iterdir())
+
+
+def test_a_frame_without_its_side_cameras_fails_the_side_tokens_in_one_line_or_only_they_skip_it(synthetic_data,
+                                                                                                tmp_path, capsys):
+    shard = _one_val_shard(synthetic_data, tmp_path)
+    records = [payload for _, payload in read_records(shard)]
+    records[2] = keep_cameras(records[2], frozenset(int(CameraName[name]) for name in FRONT_CAMERAS))  # a front3 frame
+    write_records(shard, records)
+    frame, offset = parse_frame(records[2]).name, list(index_records(shard))[2][1]
+    status, _, err = _main(capsys, "preprocess", "--data", shard.parent, "--cache", tmp_path / "fail", "--encoders",
+                           "thumbnail", "--side-cameras", "--workers", "0", "--quiet")
+    (line,) = err.strip().splitlines()
+    assert status == 1 and line.startswith(
+        f"mtrvp preprocess: bad input: {shard}, record 2, byte {offset}, frame {frame}, field images[SIDE_LEFT]: "
+        "missing camera: no image for SIDE_LEFT, SIDE_RIGHT (--side-cameras reads them"), line
+    summary = preprocess(PreprocessConfig(data=shard.parent, cache=tmp_path / "skip", encoders=("thumbnail",),
+                                          side_cameras=True, on_error="skip", workers=0), progress=False)
+    skipped = {stage: tally["skipped"] for stage, tally in summary["stages"].items()}
+    assert skipped == {"kinematics": {}, "images/thumbnail": {}, "tokens/thumbnail": {},
+                       "side_tokens/thumbnail": {"missing camera": 1}}  # bad input for that output only
+    group = shard_groups(tmp_path / "skip", "thumbnail", "val")[0]
+    names, present = group["frame_names"][:], group[SIDE_TOKENS_GROUP]["present"][:]
+    assert len(names) == len(records) and list(names[~present]) == [frame]
+    (entry,) = manifest.read_entry(tmp_path / "skip", "side_tokens/thumbnail", shard.name)["skipped"]
+    assert (entry["record"], entry["offset"], entry["frame"]) == (2, offset, frame)
 
 
 def test_a_rerun_without_the_checkpoint_option_reuses_the_one_recorded_in_the_cache(synthetic_data, tmp_path,

@@ -14,9 +14,10 @@ from features.panorama import (
     decode_camera,
     front_panorama,
     reference_panorama,
+    side_panorama,
 )
 from tests.support.images import scene_jpeg, solid_jpeg
-from wod_e2e.schema import CAMERA_SIZES, PANORAMA_CAMERAS, CameraName
+from wod_e2e.schema import CAMERA_SIZES, PANORAMA_CAMERAS, SIDE_PANORAMA_CAMERAS, CameraName
 
 # FRONT_LEFT red, FRONT green, FRONT_RIGHT blue (RGB): a swapped camera or channel order shows.
 SOLID_COLOURS = {CameraName.FRONT_LEFT: (200, 30, 30), CameraName.FRONT: (30, 200, 30),
@@ -120,3 +121,31 @@ def test_broken_jpeg_names_the_camera(broken):
 def test_panorama_smaller_than_its_cameras_is_a_usage_error():
     with pytest.raises(UsageError):
         front_panorama(solid_cameras(), size=2)
+
+
+# SIDE_LEFT yellow, SIDE_RIGHT cyan: a swapped camera shows.
+SIDE_COLOURS = {CameraName.SIDE_LEFT: (200, 200, 30), CameraName.SIDE_RIGHT: (30, 200, 200)}
+
+
+def test_side_cameras_fill_their_halves_left_to_right_and_stay_out_of_the_front_panorama():
+    images = solid_cameras() | {camera: solid_jpeg(colour, 60, 90) for camera, colour in SIDE_COLOURS.items()}
+    panorama = side_panorama(images, size=48)
+    assert panorama.shape == (48, 48, 3) and panorama.dtype == np.uint8
+    # As the car sees its sides from above, front up: SIDE_LEFT on the left, SIDE_RIGHT on the right.
+    for half, (camera, colour) in zip(np.split(panorama.astype(int), 2, axis=1), SIDE_COLOURS.items(), strict=True):
+        assert np.abs(half - colour).max() <= JPEG_TOLERANCE, camera.name
+    np.testing.assert_array_equal(front_panorama(images, 48), front_panorama(solid_cameras(), 48))
+
+
+def test_the_side_panorama_matches_its_full_resolution_definition():
+    images = {camera: scene_jpeg(seed, 243, 270) for seed, camera in enumerate(SIDE_PANORAMA_CAMERAS)}
+    fast, reference = side_panorama(images, 96), reference_panorama(images, 96, SIDE_PANORAMA_CAMERAS)
+    assert fast.shape == reference.shape == (96, 96, 3)
+    assert cv2.PSNR(fast, reference) >= 30.0
+
+
+def test_a_frame_without_its_side_cameras_names_them():
+    with pytest.raises(BadInput) as caught:
+        side_panorama(solid_cameras())  # a front-only frame
+    assert caught.value.reason == MISSING_CAMERA and caught.value.field == "images[SIDE_LEFT]"
+    assert "no image for SIDE_LEFT, SIDE_RIGHT" in str(caught.value)

@@ -21,9 +21,16 @@ from features import manifest, outputs, statistics
 from features.encoder_names import ENCODERS, TINY_CHECKPOINTS
 from features.encoders import EncoderBatches, load_encoder
 from features.kinematics import KINEMATICS_DIR, KINEMATICS_SCHEMA, read_kinematics, table_path
-from features.panorama import front_panorama
-from features.store import TOKENS_GROUP, group_path, read_blank_embedding, read_embeddings, shard_groups
-from features.token_grid import DEFAULT_TOKEN_GRID, TokenGrid
+from features.panorama import front_panorama, side_panorama
+from features.store import (
+    SIDE_TOKENS_GROUP,
+    TOKENS_GROUP,
+    group_path,
+    read_blank_embedding,
+    read_embeddings,
+    shard_groups,
+)
+from features.token_grid import DEFAULT_TOKEN_GRID, SIDE_CAMERAS, TokenGrid
 from pipeline import decode
 from pipeline import preprocess as preprocess_module
 from pipeline.decode import RECORDS_PER_CHUNK, Chunk, WorkerPool
@@ -187,6 +194,52 @@ def test_a_cache_without_tokens_gains_them_alone(synthetic_data, tmp_path):
         _run(synthetic_data, cache, encoders=("vit",), vit="tiny", splits=("val",), token_grid="4x2")
 
 
+def test_a_cache_without_side_tokens_gains_them_alone_the_side_panoramas_pooled_tokens(synthetic_data, tmp_path):
+    cache, options = tmp_path / "cache", dict(encoders=("thumbnail", "vit"), vit="tiny", splits=("val",))
+    _run(synthetic_data, cache, **options)
+    before = _outputs(cache)
+    # the thumbnail's alone (the workers make its side cells: no encoder runs here), then the ViT's
+    added = [_run(synthetic_data, cache, **options | {"encoders": (name,)}, side_cameras=True)
+             for name in ("thumbnail", "vit")]
+    assert [set(summary["stages"]) for summary in added] == [{"side_tokens/thumbnail"}, {"side_tokens/vit"}]
+    assert [summary["outputs_written"] for summary in added] == [len(find_shards(synthetic_data, ("val",)))] * 2
+    after = _outputs(cache)
+    assert all(after[path] == mtime for path, mtime in before.items())  # the rest untouched
+    assert _run(synthetic_data, cache, **options, side_cameras=True)["outputs_written"] == 0
+    # The side panorama's tokens, pooled to the front grid's cells per camera: 4x2, two columns a side camera.
+    shard = find_shards(synthetic_data, ("val",))[0]
+    frames = [parse_frame(payload) for _, payload in read_records(shard.path)][:3]
+    sides = np.stack([side_panorama(frame.images) for frame in frames])
+    grid = TokenGrid.parse(DEFAULT_TOKEN_GRID).on_cameras(SIDE_CAMERAS)
+    for name in ("vit", "thumbnail"):
+        encoder = load_encoder(name, TINY_CHECKPOINTS.get(name), backbones_dir=cache / "backbones")
+        group = shard_groups(cache, name, "val")[0]
+        stored = group[SIDE_TOKENS_GROUP]
+        rows = [list(group["frame_names"][:]).index(frame.name) for frame in frames]
+        np.testing.assert_allclose(stored["tokens"][rows].astype(np.float32), encoder.encode_tokens(sides, grid),
+                                   rtol=2e-3, atol=2e-3)
+        np.testing.assert_allclose(stored["blank"][:].astype(np.float32), encoder.blank_tokens(grid), rtol=2e-3,
+                                   atol=2e-3)
+        assert stored["present"][:].all() and stored["present"].shape == group["frame_names"].shape
+    vit = shard_groups(cache, "vit", "val")[0][SIDE_TOKENS_GROUP]
+    assert vit["tokens"].shape[1:] == (8, 32) and vit.attrs["grid"] == "4x2"
+    assert vit.attrs["camera"] == [0, 0, 1, 1] * 2 and vit.attrs["column"] == list(range(4)) * 2
+    for name in outputs.split_inputs(cache, "val", "side_tokens/vit"):  # their sums recorded as they were written
+        recorded, computed = (statistics._recorded(cache, "side_tokens/vit", name),
+                              statistics._computed(cache, "side_tokens/vit", name))
+        assert recorded["tokens"].count == computed["tokens"].count
+        np.testing.assert_allclose(recorded["tokens"].total, computed["tokens"].total, rtol=1e-9)
+    # Made in one run, the side panoramas in the front ones' forward batches: the same arrays.
+    together = tmp_path / "together"
+    _run(synthetic_data, together, **options, side_cameras=True, batch_size=5)
+    for one, other in zip(shard_groups(cache, "vit", "val"), shard_groups(together, "vit", "val"), strict=True):
+        for array in ("embeddings", f"{TOKENS_GROUP}/tokens", f"{SIDE_TOKENS_GROUP}/tokens"):
+            np.testing.assert_allclose(one[array][:].astype(np.float32), other[array][:].astype(np.float32),
+                                       rtol=1e-2, atol=1e-3, err_msg=array)
+    with pytest.raises(UsageError, match="--side-cameras stores tokens on the --token-grid's cells per camera"):
+        _run(synthetic_data, together, **options, side_cameras=True, token_grid="none")
+
+
 def test_rerun_does_nothing_and_new_inputs_only_add_work(synthetic_data, tmp_path):
     data = _copy(synthetic_data, tmp_path)
     cache = tmp_path / "cache"
@@ -240,18 +293,23 @@ def test_the_worker_stream_gives_the_cache_of_the_inline_path(synthetic_data, sy
 
 def test_without_room_in_shared_memory_the_panoramas_cross_the_pipe_alike(synthetic_data, tmp_path, monkeypatch,
                                                                         caplog):
-    shared = _run(synthetic_data, tmp_path / "shared", encoders=("vit",), vit="tiny", splits=("val",), workers=2)
-    monkeypatch.setattr(decode.PanoramaSlots, "fit", staticmethod(lambda count: False))
+    # the side panoramas too, which follow the front ones in the same shared-memory block
+    options = dict(encoders=("vit",), vit="tiny", splits=("val",), workers=2, side_cameras=True)
+    shared = _run(synthetic_data, tmp_path / "shared", **options)
+    monkeypatch.setattr(decode.PanoramaSlots, "fit", staticmethod(lambda count, per_record: False))
     with caplog.at_level(logging.WARNING, logger="pipeline.decode"):
-        piped = _run(synthetic_data, tmp_path / "piped", encoders=("vit",), vit="tiny", splits=("val",), workers=2)
+        piped = _run(synthetic_data, tmp_path / "piped", **options)
     assert "cross the pipe instead" in caplog.text and piped["frames_read"] == shared["frames_read"]
     for cache in ("shared", "piped"):
         names, embeddings = read_embeddings(tmp_path / cache, "vit", "val")
+        sides = [group[SIDE_TOKENS_GROUP]["tokens"][:] for group in shard_groups(tmp_path / cache, "vit", "val")]
         if cache == "shared":
-            expected = (names, embeddings)
+            expected = (names, embeddings, sides)
         else:
             assert list(names) == list(expected[0])
             np.testing.assert_array_equal(embeddings, expected[1])
+            for side, expected_side in zip(sides, expected[2], strict=True):
+                np.testing.assert_array_equal(side, expected_side)
     assert not [name for name in os.listdir("/dev/shm") if name.startswith("psm_")]  # every block removed
 
 
@@ -283,7 +341,8 @@ def _corrupt_record(path: Path, record: int) -> int:
     return offset
 
 
-def test_nothing_of_a_committed_shard_is_still_referenced(synthetic_data, tmp_path, monkeypatch):
+@pytest.mark.parametrize("side_cameras", [False, True])
+def test_nothing_of_a_committed_shard_is_still_referenced(synthetic_data, tmp_path, monkeypatch, side_cameras):
     # Every shard's results (kinematics tables, thumbnails, panoramas, the encoders' outputs) are
     # watched by weak references; when a shard is committed, those of every shard before it must be gone.
     watched: dict[str, list[weakref.ref]] = {}
@@ -291,12 +350,13 @@ def test_nothing_of_a_committed_shard_is_still_referenced(synthetic_data, tmp_pa
     committed, alive_at_commit = [], []
 
     def watched_add(run, result):
-        objects = [result.kinematics, result.thumbnails, result.panoramas]
+        objects = [result.kinematics, result.thumbnails, result.panoramas, result.side_panoramas,
+                   result.side_thumbnails, result.with_sides]
         watched.setdefault(run.shard.name, []).extend(weakref.ref(o) for o in objects if o is not None)
         add(run, result)
 
     def watched_results(batches):
-        for lists in (batches.embeddings, batches.tokens):  # the device tensors it gathered
+        for lists in (batches.embeddings, batches.tokens, batches.side_tokens):  # the device tensors it gathered
             for tensors in lists.values():
                 watched.setdefault(current[0], []).extend(weakref.ref(tensor) for tensor in tensors)
         return results(batches)
@@ -313,7 +373,7 @@ def test_nothing_of_a_committed_shard_is_still_referenced(synthetic_data, tmp_pa
     monkeypatch.setattr(preprocess_module._ShardRun, "add", watched_add)
     monkeypatch.setattr(EncoderBatches, "results", watched_results)
     monkeypatch.setattr(preprocess_module, "_commit", watched_commit)
-    _run(synthetic_data, tmp_path / "cache", encoders=("thumbnail", "vit"), vit="tiny")
+    _run(synthetic_data, tmp_path / "cache", encoders=("thumbnail", "vit"), vit="tiny", side_cameras=side_cameras)
     assert len(committed) == len(find_shards(synthetic_data)) >= 4
     assert all(watched[name] for name in committed)  # there was something to watch in every shard
     assert alive_at_commit == [0] * len(committed)

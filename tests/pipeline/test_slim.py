@@ -111,6 +111,17 @@ def test_a_rerun_copies_only_what_changed(synthetic_data, tmp_path):
     assert all(set(f.images) == {int(schema.CameraName.FRONT)} for f in _frames(out / changed.name))
 
 
+def test_a_copy_with_the_side_cameras_keeps_those_five_and_inspects_clean(synthetic_data, tmp_path):
+    data, out = _small_copy(synthetic_data, tmp_path), tmp_path / "out"
+    summary = slim.slim(slim.SlimConfig(data=data, out=out, workers=1, cameras=slim.WITH_SIDE_CAMERAS), progress=False)
+    assert summary["cameras"] == ["FRONT", "FRONT_LEFT", "FRONT_RIGHT", "SIDE_LEFT", "SIDE_RIGHT"]
+    five = {int(schema.CameraName[name]) for name in slim.WITH_SIDE_CAMERAS}
+    for shard in find_shards(out):
+        assert all(set(frame.images) == five for frame in _frames(shard.path))
+    inspected = summarize_shards([out], progress=False)
+    assert inspected["problems"] == [] and inspected["frames"] == sum(len(_frames(s.path)) for s in find_shards(data))
+
+
 def test_workers_give_the_same_bytes(synthetic_data, tmp_path):
     data = _small_copy(synthetic_data, tmp_path)
     for workers in (1, 2):
