@@ -16,6 +16,10 @@ They are `ImageTokens`: read from the cache's Zarr arrays a batch of frames at a
 its own chunk: a read of T x C x 2 bytes), or, where they fit the device (`SplitData.to`), copied to
 it shard by shard, never whole in host memory.
 
+The side cameras' tokens (`load_split(..., side_tokens=...)`, `preprocess --side-cameras`) are
+`ImageTokens` too, kept and read beside the front ones (`SplitData.side_tokens`, `Batch.side_tokens`);
+a frame preprocessed without its side cameras has none, and a split loaded with them leaves it out.
+
 Past frames (`SplitData.with_image_history`): a frame's images some seconds earlier are those of
 the frame of the same sequence whose index is that many FRAME_HZ steps lower; `history` [N, H]
 holds its row per offset, -1 where the split has no such frame, and a batch gathers their
@@ -44,7 +48,15 @@ import zarr
 from common.errors import BadInput, UsageError
 from features import manifest
 from features.kinematics import KINEMATICS_DIR, read_kinematics
-from features.store import TokenFile, encoder_metadata, read_blank_embedding, read_embeddings, token_files, token_groups
+from features.store import (
+    SIDE_TOKENS_GROUP,
+    TokenFile,
+    encoder_metadata,
+    read_blank_embedding,
+    read_embeddings,
+    token_files,
+    token_groups,
+)
 from wod_e2e.schema import FRAME_HZ, FUTURE_STEPS, PAST_COLUMNS, PAST_STEPS
 
 CHUNK_ROWS = 65536  # whole-split scans (statistics, finite checks) go this many rows at a time
@@ -54,6 +66,7 @@ RESIDENT_FRACTION = 0.5  # auto: tokens go to the device when they take at most 
 PREFETCH_BATCHES = 4  # batches whose streamed tokens are read ahead of the step that uses them
 READ_THREADS = 2  # threads reading them: a read waits on the disk more than on the CPU
 HISTORY = "history"  # `SplitData.read_streamed`'s key for the past frames' tokens
+SIDE = "side/"  # `SplitData.read_streamed`'s prefix of an encoder's side-camera tokens
 DUPLICATE_FRAME = "duplicate frame"
 NON_FINITE = "non-finite value"
 
@@ -77,13 +90,15 @@ class Batch:
     # and which past frames exist [B, H] bool (where not, the values are meaningless)
     history: torch.Tensor | None = None
     history_present: torch.Tensor | None = None
+    side_tokens: dict[str, torch.Tensor] = dataclasses.field(default_factory=dict)  # encoder -> [B, T', C] float16
 
     def to(self, device: torch.device | str) -> Batch:
         def move(value: torch.Tensor | None) -> torch.Tensor | None:
             return None if value is None else moved(value, device)
         return Batch(move(self.past), move(self.intent), move(self.future),
                      {name: move(e) for name, e in self.embeddings.items()},
-                     {name: move(t) for name, t in self.tokens.items()}, move(self.history), move(self.history_present))
+                     {name: move(t) for name, t in self.tokens.items()}, move(self.history), move(self.history_present),
+                     {name: move(t) for name, t in self.side_tokens.items()})
 
 
 def moved(tensor: torch.Tensor, device: torch.device | str) -> torch.Tensor:
@@ -217,20 +232,23 @@ class SplitData:
     tokens: dict[str, ImageTokens] = dataclasses.field(default_factory=dict)  # encoder -> [N, T, C]
     history_offsets: tuple[float, ...] = ()  # seconds, those of `history`'s columns
     history: torch.Tensor | None = None  # [N, H] int64 row of the frame that many seconds earlier, or -1
+    side_tokens: dict[str, ImageTokens] = dataclasses.field(default_factory=dict)  # encoder -> [N, T', C]
 
     def __len__(self) -> int:
         return len(self.frame_names)
 
     def batch(self, index: torch.Tensor, encoders: Sequence[str] | None = None, tokens: Sequence[str] = (),
-              history_encoder: str | None = None, read: dict[str, torch.Tensor] | None = None) -> Batch:
+              history_encoder: str | None = None, read: dict[str, torch.Tensor] | None = None,
+              side_tokens: Sequence[str] = ()) -> Batch:
         """The frames at `index` [B] int64 (on the tensors' device), with the given embeddings (all
-        without a list) and the given encoders' tokens; with `history_encoder`, that encoder's
-        images (its tokens where they are asked for, else its embeddings) of the past frames.
-        Tokens that are not resident come from `read` (`read_streamed` of these frames, done ahead
-        of time by a `BatchStream`), else they are read from the cache now."""
+        without a list) and the given encoders' tokens (and side-camera tokens); with
+        `history_encoder`, that encoder's images (its tokens where they are asked for, else its
+        embeddings) of the past frames. Tokens that are not resident come from `read`
+        (`read_streamed` of these frames, done ahead of time by a `BatchStream`), else they are read
+        from the cache now."""
         names = self.embeddings if encoders is None else encoders
-        if read is None and self.streams(tokens, history_encoder):
-            read = self.read_streamed(index.cpu().numpy(), tokens, history_encoder)
+        if read is None and self.streams(tokens, history_encoder, side_tokens):
+            read = self.read_streamed(index.cpu().numpy(), tokens, history_encoder, side_tokens=side_tokens)
         history = present = None
         if history_encoder is not None:
             if self.history is None:
@@ -249,24 +267,32 @@ class SplitData:
                      self.future.index_select(0, index),
                      {name: self.embeddings[name].index_select(0, index) for name in names},
                      {name: self.tokens[name].gather(index) if self.tokens[name].resident
-                      else moved(read[name], index.device) for name in tokens}, history, present)
+                      else moved(read[name], index.device) for name in tokens}, history, present,
+                     {name: self.side_tokens[name].gather(index) if self.side_tokens[name].resident
+                      else moved(read[SIDE + name], index.device) for name in side_tokens})
 
-    def streams(self, tokens: Sequence[str], history_encoder: str | None = None) -> bool:
-        """Whether a batch of these tokens (and past frames) reads from the cache."""
+    def streams(self, tokens: Sequence[str], history_encoder: str | None = None,
+                side_tokens: Sequence[str] = ()) -> bool:
+        """Whether a batch of these tokens (and past frames, and side-camera tokens) reads from the cache."""
         wanted = {*tokens, *((history_encoder,) if history_encoder in tokens else ())}
-        return any(not self.tokens[name].resident for name in wanted)
+        return (any(not self.tokens[name].resident for name in wanted)
+                or any(not self.side_tokens[name].resident for name in side_tokens))
 
     def read_streamed(self, rows: np.ndarray, tokens: Sequence[str], history_encoder: str | None = None,
-                      pin: bool = False, history: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+                      pin: bool = False, history: np.ndarray | None = None,
+                      side_tokens: Sequence[str] = ()) -> dict[str, torch.Tensor]:
         """The tokens of the frames at `rows` [B] int64 that are read from the cache, as host tensors
-        (in pinned memory where `pin`, for an asynchronous copy to a GPU): encoder -> [B, T, C], and
-        HISTORY -> [B H, T, C], the past frames' of `history_encoder` (a missing one: row 0's), whose
-        rows come from `history`, a host copy of `self.history` [N, H] (taken here if not given)."""
+        (in pinned memory where `pin`, for an asynchronous copy to a GPU): encoder -> [B, T, C],
+        SIDE + encoder -> [B, T', C] its side-camera tokens, and HISTORY -> [B H, T, C], the past
+        frames' of `history_encoder` (a missing one: row 0's), whose rows come from `history`, a
+        host copy of `self.history` [N, H] (taken here if not given)."""
         def host(values: np.ndarray) -> torch.Tensor:
             tensor = torch.from_numpy(values)
             return tensor.pin_memory() if pin else tensor
 
         read = {name: host(self.tokens[name].read(rows)) for name in tokens if not self.tokens[name].resident}
+        read |= {SIDE + name: host(self.side_tokens[name].read(rows)) for name in side_tokens
+                 if not self.side_tokens[name].resident}
         if history_encoder in tokens and not self.tokens[history_encoder].resident:
             history = self.history.cpu().numpy() if history is None else history
             past_rows = history[rows].clip(min=0).reshape(-1)  # [B H]
@@ -322,7 +348,8 @@ class SplitData:
         """
         blank = {name: self.blank_embeddings[name].expand(len(self), -1) for name in self.embeddings}
         return dataclasses.replace(self, embeddings=blank,
-                                   tokens={name: tokens.blanked() for name, tokens in self.tokens.items()})
+                                   tokens={name: tokens.blanked() for name, tokens in self.tokens.items()},
+                                   side_tokens={name: tokens.blanked() for name, tokens in self.side_tokens.items()})
 
     def to(self, device: torch.device | str, token_placement: str = "auto") -> SplitData:
         """A copy whose tensors live on `device` (a GPU holds a whole split easily); image tokens
@@ -332,13 +359,14 @@ class SplitData:
         return dataclasses.replace(
             self, **tensors, embeddings={k: _view_to(v, device) for k, v in self.embeddings.items()},
             blank_embeddings={k: v.to(device) for k, v in self.blank_embeddings.items()},
-            tokens={k: v.to(device, token_placement) for k, v in self.tokens.items()})
+            tokens={k: v.to(device, token_placement) for k, v in self.tokens.items()},
+            side_tokens={k: v.to(device, token_placement) for k, v in self.side_tokens.items()})
 
     def nbytes(self) -> int:
         """Bytes held: tensors (an expanded view counts once), Arrow columns and the Python strs."""
         tensors = [self.sequence_codes, self.frame_index, self.past, self.intent, self.future, self.has_future,
                    self.initial_speed, *self.embeddings.values(), *self.blank_embeddings.values(),
-                   *(t.values for t in self.tokens.values() if t.values is not None)]
+                   *(t.values for t in (*self.tokens.values(), *self.side_tokens.values()) if t.values is not None)]
         storages = {t.untyped_storage().data_ptr(): t.untyped_storage().nbytes() for t in tensors}
         strings = sum(map(sys.getsizeof, self.frame_names)) + self.frame_names.nbytes
         return (sum(storages.values()) + strings + self.scenario_cluster.nbytes
@@ -354,12 +382,13 @@ class BatchStream:
 
     def __init__(self, data: SplitData, steps: Iterable[np.ndarray], device: torch.device | str,
                  encoders: Sequence[str] | None = None, tokens: Sequence[str] = (),
-                 history_encoder: str | None = None):
+                 history_encoder: str | None = None, side_tokens: Sequence[str] = ()):
         self.data, self.device = data, torch.device(device)
         self.encoders, self.tokens, self.history_encoder = encoders, tuple(tokens), history_encoder
+        self.side_tokens = tuple(side_tokens)
         self.steps = iter(steps)
         self.pin = self.device.type == "cuda"
-        streams = data.streams(self.tokens, history_encoder)
+        streams = data.streams(self.tokens, history_encoder, self.side_tokens)
         self.pool = concurrent.futures.ThreadPoolExecutor(READ_THREADS) if streams else None
         self.history = data.history.cpu().numpy() if streams and data.history is not None else None
         self.pending: collections.deque = collections.deque()
@@ -370,7 +399,8 @@ class BatchStream:
         rows = next(self.steps, None)
         if rows is not None:
             read = None if self.pool is None else self.pool.submit(
-                self.data.read_streamed, rows, self.tokens, self.history_encoder, self.pin, self.history)
+                self.data.read_streamed, rows, self.tokens, self.history_encoder, self.pin, self.history,
+                self.side_tokens)
             self.pending.append((rows, read))
 
     def __iter__(self) -> BatchStream:
@@ -384,7 +414,7 @@ class BatchStream:
         index = torch.from_numpy(rows)
         index = moved(index.pin_memory() if self.pin else index, self.device)
         return self.data.batch(index, self.encoders, self.tokens, self.history_encoder,
-                               read=None if read is None else read.result())
+                               read=None if read is None else read.result(), side_tokens=self.side_tokens)
 
     def __enter__(self) -> BatchStream:
         return self
@@ -426,13 +456,15 @@ def _check_finite(values: np.ndarray | torch.Tensor, table: pa.Table, field: str
 
 
 def load_split(cache: str | os.PathLike, split: str, encoders: Sequence[str] = (),
-               tokens: Sequence[str] = ()) -> SplitData:
+               tokens: Sequence[str] = (), side_tokens: Sequence[str] = ()) -> SplitData:
     """Load a split's kinematics and the given encoders' embeddings, joined by frame name, and the
-    image tokens of `tokens` (among `encoders`), to be read from the cache (see `SplitData.to`).
+    image tokens of `tokens` and the side-camera tokens of `side_tokens` (both among `encoders`), to
+    be read from the cache (see `SplitData.to`).
 
-    Frames missing from an encoder's embeddings (their images were skipped in preprocessing) are
-    dropped with a warning saying how many. Raises UsageError naming the preprocess command when the
-    kinematics or an encoder are absent, BadInput on duplicate frame names or non-finite values.
+    Frames missing from an encoder's embeddings (their images were skipped in preprocessing), or
+    without side-camera tokens where those are asked for, are dropped with a warning saying how
+    many. Raises UsageError naming the preprocess command when the kinematics, an encoder or its
+    tokens are absent, BadInput on duplicate frame names or non-finite values.
     """
     manifest.check_single_dataset(cache)
     table = read_kinematics(cache, split, columns=_KINEMATICS_COLUMNS)
@@ -459,8 +491,19 @@ def load_split(cache: str | os.PathLike, split: str, encoders: Sequence[str] = (
                            "and are left out", int((~present).sum()), len(names), split, encoder)
         keep &= present
         rows[encoder] = (positions.fill_null(0).to_numpy(zero_copy_only=False), embeddings)
+    side_groups = {}
+    for encoder in dict.fromkeys(side_tokens):
+        if encoder not in rows:
+            raise UsageError(f"side-camera tokens of '{encoder}' asked for without its embeddings")
+        side_groups[encoder] = token_groups(cache, encoder, split, SIDE_TOKENS_GROUP)
+        with_sides = np.concatenate([group["present"][:] for group in side_groups[encoder]])[rows[encoder][0]]
+        if not with_sides[keep].all():
+            logger.warning("%d of %d '%s' frames have no '%s' side-camera tokens (preprocessed without their side "
+                           "cameras) and are left out", int((~with_sides[keep]).sum()), len(names), split, encoder)
+        keep &= with_sides
     if not keep.any():
-        raise UsageError(f"no '{split}' frame of {cache} has embeddings of all of {list(rows)}")
+        raise UsageError(f"no '{split}' frame of {cache} has embeddings of all of {list(rows)}"
+                         f"{f' and side-camera tokens of {list(side_groups)}' if side_groups else ''}")
     kept = np.flatnonzero(keep)
     if len(kept) < len(keep):
         table, past, future, has_future = table.take(pa.array(kept)), past[kept], future[kept], has_future[kept]
@@ -475,7 +518,9 @@ def load_split(cache: str | os.PathLike, split: str, encoders: Sequence[str] = (
     for encoder in dict.fromkeys(tokens):
         if encoder not in rows:
             raise UsageError(f"tokens of '{encoder}' asked for without its embeddings")
-        image_tokens[encoder] = _image_tokens(cache, encoder, split, rows[encoder][0][kept])
+        image_tokens[encoder] = _image_tokens(token_groups(cache, encoder, split), rows[encoder][0][kept])
+    side_image_tokens = {encoder: _image_tokens(groups, rows[encoder][0][kept])
+                         for encoder, groups in side_groups.items()}
 
     # Sequence ids as integer codes into their sorted list, so grouping never depends on file order.
     encoded = pc.dictionary_encode(table["sequence_id"].combine_chunks())
@@ -502,13 +547,13 @@ def load_split(cache: str | os.PathLike, split: str, encoders: Sequence[str] = (
         encoder_metadata=metadata,
         rater_trajectories=table["rater_trajectories"],
         rater_scores=table["rater_scores"],
-        tokens=image_tokens)
+        tokens=image_tokens,
+        side_tokens=side_image_tokens)
 
 
-def _image_tokens(cache, encoder: str, split: str, positions: np.ndarray) -> ImageTokens:
-    """The tokens of the encoder's frames at `positions` [N] (rows of its shards' groups, concatenated
-    in `read_embeddings` order), to be read from the cache."""
-    groups = token_groups(cache, encoder, split)
+def _image_tokens(groups: list[zarr.Group], positions: np.ndarray) -> ImageTokens:
+    """The tokens of an encoder's frames at `positions` [N] (rows of its shards' groups, concatenated
+    in `read_embeddings` order) in its tokens `groups` (`token_groups`), to be read from the cache."""
     sources, starts = [], [0]  # each source's first row among the concatenated groups
     for group in groups:
         array = group["tokens"]

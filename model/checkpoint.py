@@ -80,10 +80,12 @@ def save_checkpoint(checkpoint: dict, path: Path) -> None:
 
 def data_fingerprint(cache: str | os.PathLike, split: str, network: ModelConfig) -> str:
     """What the run learns from: the manifest's record of the outputs of `split` it reads (its
-    kinematics, its encoders' embeddings and tokens), by `features.outputs.fingerprint`. Where the
-    cache lives or how its path was typed does not enter; no value is read."""
+    kinematics, its encoders' embeddings and tokens, side-camera tokens too), by
+    `features.outputs.fingerprint`. Where the cache lives or how its path was typed does not enter;
+    no value is read."""
     stages = ["kinematics", *(f"images/{name}" for name in network.encoders),
-              *(f"tokens/{name}" for name in network.token_encoders)]
+              *(f"tokens/{name}" for name in network.token_encoders),
+              *(f"side_tokens/{name}" for name in network.side_token_encoders)]
     return outputs.fingerprint(cache, split, stages)
 
 

@@ -1,7 +1,7 @@
 """Several trained runs predicting as one: an ensemble, whose modes are all of its members' modes.
 
     ensemble = load_ensemble(ensemble_members([RUN_A, RUN_B], ensemble=True), "best", "cuda")
-    data = load_split(cache, "val", ensemble.encoders, ensemble.token_encoders)
+    data = load_split(cache, "val", ensemble.encoders, ensemble.token_encoders, ensemble.side_token_encoders)
     trajectories, probabilities = ensemble.predict(data)  # [N, K_A + K_B, 20, 2], [N, K_A + K_B]
     ensemble = calibrate(ensemble, cache)  # each member's temperature, fitted on its own holdout
 
@@ -64,6 +64,11 @@ class Ensemble:
     def token_encoders(self) -> tuple[str, ...]:
         """The encoders whose image tokens any member reads."""
         return tuple(dict.fromkeys(name for member in self.members for name in member.token_encoders))
+
+    @property
+    def side_token_encoders(self) -> tuple[str, ...]:
+        """The encoders whose side-camera tokens any member reads (`train --side-tokens`)."""
+        return tuple(dict.fromkeys(name for member in self.members for name in member.side_token_encoders))
 
     @property
     def blank_images(self) -> bool:
@@ -171,7 +176,7 @@ def calibrate(ensemble: Ensemble, cache: str | os.PathLike) -> Ensemble:
             raise UsageError(f"{path} was not trained on the '{split}' split of {cache} as it is now: --select "
                              "calibrated fits its temperature on the frames it held out, and needs the cache it "
                              "was trained on")
-        key = (split, member.encoders, member.token_encoders)
+        key = (split, member.encoders, member.token_encoders, member.side_token_encoders)  # as train loaded it
         if key not in splits:
             splits[key] = load_split(cache, *key)
         temperatures.append(holdout_temperature(member, splits[key]))

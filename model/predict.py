@@ -2,7 +2,7 @@
 `train --mode-scorer`, the mode scorer's score of each).
 
     run = load_run("runs/mtrvp", checkpoint="best", device="cuda")  # model/checkpoint.py
-    data = load_split(cache, "val", run.encoders, run.token_encoders)
+    data = load_split(cache, "val", run.encoders, run.token_encoders, run.side_token_encoders)
     trajectories, probabilities = run.predict(data)  # [N, K, 20, 2] metres, [N, K]
     trajectories, probabilities, scores = run.predict(data, mode_scores=True)  # scores [N, K], or None
     attention = run.attention(data, rows)  # where the decoder looks in a few frames (report)
@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from common.errors import UsageError
-from features.dataset import SplitData
+from features.dataset import ImageTokens, SplitData
 from model.network.mtrvp import MTRVP, ContextAttention, ModelConfig
 from model.network.normalization import Normalization
 
@@ -45,9 +45,10 @@ def _predict(model: MTRVP, data: SplitData, rows: torch.Tensor | None, batch_siz
     trajectories, outputs, scores = [], [], []
     for chunk in rows.split(batch_size):
         batch = data.batch(chunk.to(data.past.device), model.config.encoders, model.config.token_encoders,
-                           model.config.history_encoder).to(device)
+                           model.config.history_encoder, side_tokens=model.config.side_token_encoders).to(device)
         predicted, logits, *scorer = model(batch.past, batch.intent, batch.embeddings, batch.tokens, batch.history,
-                                           batch.history_present, mode_scores=scored)  # [b, K, T, 2], [b, K]
+                                           batch.history_present, batch.side_tokens,
+                                           mode_scores=scored)  # [b, K, T, 2], [b, K]
         trajectories.append(predicted.float().cpu())
         outputs.append(transform(logits.float()).cpu())
         scores.extend(score.float().cpu() for score in scorer)  # [b, K], where asked of a model with a scorer
@@ -83,9 +84,9 @@ def attention_rows(model: MTRVP, data: SplitData, rows: torch.Tensor,
     model.eval()
     device = next(model.parameters()).device
     batch = data.batch(rows.to(data.past.device), model.config.encoders, model.config.token_encoders,
-                       model.config.history_encoder).to(device)
+                       model.config.history_encoder, side_tokens=model.config.side_token_encoders).to(device)
     attention = model.context_attention(batch.past, batch.intent, batch.embeddings, batch.tokens, modes, batch.history,
-                                        batch.history_present)
+                                        batch.history_present, batch.side_tokens)
     model.train(was_training)
     return dataclasses.replace(attention, **{name: value.float().cpu() for name, value in vars(attention).items()
                                              if isinstance(value, torch.Tensor)})
@@ -113,6 +114,11 @@ class TrainedRun:
     def token_encoders(self) -> tuple[str, ...]:
         """The encoders whose image tokens `predict` needs in its SplitData."""
         return self.model_config.token_encoders
+
+    @property
+    def side_token_encoders(self) -> tuple[str, ...]:
+        """The encoders whose side-camera tokens `predict` needs in its SplitData (`train --side-tokens`)."""
+        return self.model_config.side_token_encoders
 
     @property
     def blank_images(self) -> bool:
@@ -155,6 +161,18 @@ class TrainedRun:
         return attention_rows(self.model, self._input(data, blank_images), torch.as_tensor(rows),
                               None if modes is None else torch.as_tensor(modes))
 
+    def _check_tokens(self, layouts: dict[str, dict], loaded: dict[str, ImageTokens], what: str, short: str,
+                      argument: str) -> None:
+        """Refuse `loaded` tokens (SplitData.tokens or .side_tokens) that are not the run's `layouts`:
+        absent (load_split's `argument` names them), or of another grid."""
+        for name, layout in layouts.items():
+            if name not in loaded:
+                raise UsageError(f"{self.checkpoint} reads '{name}' {what}: load the split with {argument} "
+                                 f"{list(layouts)}")
+            if loaded[name].layout != layout:
+                raise UsageError(f"the cache's '{name}' {short} (grid {loaded[name].layout.get('grid')}) are not "
+                                 f"the ones {self.checkpoint} was trained on (grid {layout.get('grid')})")
+
     def _input(self, data: SplitData, blank_images: bool) -> SplitData:
         """`data` checked against what the model was trained on; blank where asked or trained so."""
         for name in self.encoders:
@@ -166,12 +184,8 @@ class TrainedRun:
             if trained != given:
                 raise UsageError(f"the cache's '{name}' embeddings ({given}) are not the ones "
                                  f"{self.checkpoint} was trained on ({trained})")
-        for name, layout in self.model_config.token_layouts.items():
-            if name not in data.tokens:
-                raise UsageError(f"{self.checkpoint} reads '{name}' image tokens: load the split with tokens "
-                                 f"{list(self.token_encoders)}")
-            if data.tokens[name].layout != layout:
-                raise UsageError(f"the cache's '{name}' tokens (grid {data.tokens[name].layout.get('grid')}) are not "
-                                 f"the ones {self.checkpoint} was trained on (grid {layout.get('grid')})")
+        self._check_tokens(self.model_config.token_layouts, data.tokens, "image tokens", "tokens", "tokens")
+        self._check_tokens(self.model_config.side_token_layouts, data.side_tokens, "side-camera tokens",
+                           "side-camera tokens", "side_tokens")
         data = data.with_image_history(self.model_config.image_history)  # the frames' own past frames, joined here
         return data.with_blank_images() if blank_images or self.blank_images else data

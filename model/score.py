@@ -153,7 +153,8 @@ def score(config: ScoreConfig) -> dict:
     for predictor in predictors.values():  # before anything is predicted
         check_selection(config.select, predictor.members)
     first = next(iter(predictors.values()))
-    data = load_split(config.cache, config.split, first.encoders, first.token_encoders)
+    data = load_split(config.cache, config.split, first.encoders, first.token_encoders,
+                      first.side_token_encoders)
     targets_all = ScoringTargets.read(config.cache, config.split)
     without_embeddings = len(targets_all.frame_names) - len(data)
     runs = [run for predictor in predictors.values() for run in predictor.members]

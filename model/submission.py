@@ -203,7 +203,8 @@ def submit(config: SubmitConfig) -> dict:
     check_selection(config.select, predictor.members)
     if config.select in CALIBRATED_SELECTIONS:
         predictor = calibrate(predictor, config.cache)
-    data = load_split(config.cache, TEST_SPLIT, predictor.encoders, predictor.token_encoders)
+    data = load_split(config.cache, TEST_SPLIT, predictor.encoders, predictor.token_encoders,
+                      predictor.side_token_encoders)
     data_dir = config.data or _data_dir(Path(config.cache), _first_source_file(config.cache))
     expected = load_submission_frames(data_dir)
     wanted = set(expected)

@@ -119,6 +119,10 @@ class TrainConfig:
                                                   "--image-tokens grid its tokens) of the same sequence's frames that "
                                                   "much earlier, each with a learned time embedding, a learned "
                                                   "'missing' token where the split lacks the frame (e.g. 1,2)")
+    side_tokens: bool = option(False, "with --image-tokens grid or cells, the model also reads the image encoder's "
+                                      "tokens of the side cameras (SIDE_LEFT | SIDE_RIGHT, `preprocess "
+                                      "--side-cameras`), each with learned camera, row and column embeddings of "
+                                      "its own (grid), or into the one cells token (cells)")
     loss: str = option("ade", "the error winner-takes-all trains on: ade (the paper's: the mean distance to the "
                               "logged future) or trust-region (the Rater Feedback Score's: along and across the "
                               "log's heading, each over the score's tolerance, so that a metre sideways costs four "
@@ -219,11 +223,13 @@ def model_config(config: TrainConfig, data: SplitData | None = None) -> ModelCon
     overrides = {name: getattr(config, name) for name in MODEL_SIZE_FIELDS if getattr(config, name) is not None}
     result = ModelConfig(variant=config.variant, image_encoder=config.image_encoder, modes=config.modes,
                          intent=config.intent, image_tokens=config.image_tokens, decoder=config.decoder,
-                         image_history=tuple(config.image_history), mode_scorer=config.mode_scorer,
+                         image_history=tuple(config.image_history), side_tokens=config.side_tokens,
+                         mode_scorer=config.mode_scorer,
                          **{**SIZES[config.size], **overrides})
     if data is not None:
         result.embedding_dims = {name: int(data.embeddings[name].shape[1]) for name in result.encoders}
         result.token_layouts = {name: data.tokens[name].layout for name in result.token_encoders}
+        result.side_token_layouts = {name: data.side_tokens[name].layout for name in result.side_token_encoders}
     return result
 
 
@@ -281,7 +287,7 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
     # this rank's share of each step's batch, its streamed tokens read ahead (features/dataset.py)
     shares = _rank_shares(train_rows, config.seed, steps_per_epoch, config.batch_size, place, start_step, total_steps)
     with BatchStream(data, shares, device, network.encoders, network.token_encoders,
-                     network.history_encoder) as batches:
+                     network.history_encoder, network.side_token_encoders) as batches:
         tick = time.perf_counter()
         startup_seconds = tick - started  # options, data, statistics, network, before the first step
         for step, batch in zip(range(start_step, total_steps), batches):
@@ -291,7 +297,7 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
             with autocast:
                 # float32 metres, logits, and where the run trains a mode scorer its scores [B, K]
                 trajectories, logits, *scores = model(batch.past, batch.intent, batch.embeddings, batch.tokens,
-                                                      batch.history, batch.history_present,
+                                                      batch.history, batch.history_present, batch.side_tokens,
                                                       mode_scores=config.mode_scorer)
             loss, parts = training_loss(config.loss, trajectories, logits, batch.future, batch.past)
             if config.mode_scorer:  # it reads the planner's outputs detached: its loss moves its own weights only
@@ -436,7 +442,8 @@ def _load_data(config: TrainConfig, device: torch.device, place: Processes
     """The training split on `device`, its training and holdout rows, the normalisation statistics of
     the split and the network that fits the data's embeddings."""
     network = model_config(config)
-    data = load_split(config.cache, config.split, network.encoders, network.token_encoders)
+    data = load_split(config.cache, config.split, network.encoders, network.token_encoders,
+                      network.side_token_encoders)
     train_rows, holdout_rows = holdout_split(data, config.holdout, config.seed)  # [N_train], [N_holdout]
     if len(train_rows) < config.batch_size:
         raise UsageError(f"--batch-size {config.batch_size} exceeds the {len(train_rows)} training frames")
@@ -472,12 +479,17 @@ def cache_normalization(cache: str | os.PathLike, split: str, network: ModelConf
     tokens = {name: blank(data.tokens[name].blank) if blank_images else
               moments(f"tokens/{name}", "tokens", tuple(data.tokens[name].blank.shape))
               for name in network.token_encoders}
+    side_tokens = {name: blank(data.side_tokens[name].blank) if blank_images else
+                   moments(f"side_tokens/{name}", "tokens", tuple(data.side_tokens[name].blank.shape))
+                   for name in network.side_token_encoders}
     return Normalization(
         past_mean=past_mean, past_std=past_std, future_mean=future_mean, future_std=future_std,
         embedding_mean={name: stats[0] for name, stats in embeddings.items()},
         embedding_std={name: stats[1] for name, stats in embeddings.items()},
         token_mean={name: stats[0] for name, stats in tokens.items()},
-        token_std={name: stats[1] for name, stats in tokens.items()})
+        token_std={name: stats[1] for name, stats in tokens.items()},
+        side_token_mean={name: stats[0] for name, stats in side_tokens.items()},
+        side_token_std={name: stats[1] for name, stats in side_tokens.items()})
 
 
 def _model_and_optimizer(config: TrainConfig, network: ModelConfig, normalization: Normalization,

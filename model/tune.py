@@ -269,7 +269,7 @@ def tune(config: TuneConfig, show_progress: bool = True) -> dict:
         raise UsageError(f"the val split of {config.cache} carries no rater trajectories: tuning needs the "
                          "release's val split, whose one frame per sequence is rated")
     tuned = tuning_split(targets.sequence_id, rated, targets.cluster, config.fraction, config.seed)
-    data = load_split(config.cache, TUNED_SPLIT, run.encoders, run.token_encoders)
+    data = load_split(config.cache, TUNED_SPLIT, run.encoders, run.token_encoders, run.side_token_encoders)
     # the tuned sequences whole (their rated frames' past frames are theirs), as `predict` feeds the model
     data = run._input(data.select(np.flatnonzero(np.isin(sequences_of(data), tuned))), blank_images=False)
     frames = TunedFrames.of(targets.select(data.frame_names), device)
@@ -326,9 +326,9 @@ def _fit(model, data: SplitData, frames: TunedFrames, config: TuneConfig, batch_
             order = torch.from_numpy(np.random.default_rng((config.seed, epoch)).permutation(len(frames)))
         picked = order[position * batch_size:(position + 1) * batch_size]  # [b] positions among the frames
         batch = data.batch(frames.rows[picked], model.config.encoders, model.config.token_encoders,
-                           model.config.history_encoder).to(device)
+                           model.config.history_encoder, side_tokens=model.config.side_token_encoders).to(device)
         trajectories, logits = model(batch.past, batch.intent, batch.embeddings, batch.tokens, batch.history,
-                                     batch.history_present)
+                                     batch.history_present, batch.side_tokens)
         objective, parts = frames.objective(trajectories, logits, picked.to(device))
         optimizer.zero_grad(set_to_none=True)
         objective.backward()

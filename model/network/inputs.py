@@ -15,13 +15,22 @@ What of the image the model reads is `image_tokens`:
   linear map over all of them that the ridge probe fits (README "Image tokens in the model"). That
   token then goes where the single embedding goes.
 
+With `side_tokens` (`train --side-tokens`) the image encoder's tokens of the side panorama
+(SIDE_LEFT | SIDE_RIGHT, [B, T', C], `preprocess --side-cameras`) join the frame's own, through
+parts of their own (`side_input`): with `grid` a TokenInput of their own (projection, camera, row
+and column embeddings) makes T' more image tokens after the front ones, [B, T + T', d]; with
+`cells` a linear map of their own (no bias) is added to the one cells token, so that the token is
+one linear map over the front and side cells together, as the ridge probe fits them, and the
+context keeps its one image token. They are the current frame's only: past frames stay front-only.
+
 With `image_history` (offsets in seconds, H of them) the image encoder's images of the same
 sequence's frames that much earlier join the current one's: each projected as the current image
 is (one token, or T grid tokens), a past frame the split lacks replaced by a learned 'missing'
 token of its offset, and each offset's tokens plus a learned time embedding. They follow the
 current image's tokens wherever those go (context.py). Without it nothing changes.
 
-Shapes: B frames, d = d_model, P = 16 past steps, T image tokens of C values, H past frames.
+Shapes: B frames, d = d_model, P = 16 past steps, T image tokens of C values, T' side-camera tokens,
+H past frames.
 """
 
 from __future__ import annotations
@@ -110,6 +119,42 @@ def image_input(config: ModelConfig) -> nn.Module:
     if config.image_tokens == "cells":
         return CellsInput(config.token_layouts[name], d)
     return EmbeddingInput(config.embedding_dims[name], d)
+
+
+class SideGrid(nn.Module):
+    """The side cameras' normalised tokens [B, T', C] as T' more image tokens after the frame's own
+    [B, t, d]: a TokenInput of their own."""
+
+    def __init__(self, layout: dict, width: int):
+        super().__init__()
+        self.tokens = TokenInput(layout, width)
+        self.added_tokens = len(layout["camera"])  # T'
+
+    def forward(self, image: torch.Tensor, side: torch.Tensor) -> torch.Tensor:
+        return torch.cat([image, self.tokens(side)], dim=1)  # [B, t + T', d]
+
+
+class SideCells(nn.Module):
+    """The side cameras' normalised tokens [B, T', C] added to the one cells token [B, 1, d] by a
+    linear map of their own, without a bias: with CellsInput's, one linear map over every cell."""
+
+    added_tokens = 0
+
+    def __init__(self, layout: dict, width: int):
+        super().__init__()
+        self.project = nn.Linear(len(layout["camera"]) * layout["dimension"], width, bias=False)
+
+    def forward(self, image: torch.Tensor, side: torch.Tensor) -> torch.Tensor:
+        return image + self.project(side.flatten(-2))[:, None, :]  # [B, 1, d]
+
+
+def side_input(config: ModelConfig) -> nn.Module | None:
+    """The part that joins the side-camera tokens to the frame's image tokens, None without them:
+    called as part(image [B, t, d], side tokens [B, T', C]) -> image tokens [B, t + added_tokens, d]."""
+    if not config.side_tokens:
+        return None
+    part = SideGrid if config.image_tokens == "grid" else SideCells
+    return part(config.side_token_layouts[config.image_encoder], config.d_model)
 
 
 class PastFrames(nn.Module):

@@ -9,8 +9,8 @@ The three variants of the paper share everything but how the image reaches the d
 
 `MTRVP` is the assembly of one part per axis, each chosen by one option of `ModelConfig`:
     normalization.py  the training part's statistics, applied to the inputs and the output
-    inputs.py         the state encoder; the image input (`image_tokens`: embedding, grid, cells)
-                      and the past frames' images (`image_history`)
+    inputs.py         the state encoder; the image input (`image_tokens`: embedding, grid, cells),
+                      the side cameras' tokens (`side_tokens`) and the past frames' images (`image_history`)
     context.py        the scene context (`variant`): image and states side by side, or Vision Fusion
     query.py          the decoder's query (`variant`, `intent`): the intent, or fused with CLIP and DINOv2
     decoder.py        the trajectory decoder (`decoder`): one intent query or K mode queries; the heads
@@ -19,8 +19,9 @@ The three variants of the paper share everything but how the image reaches the d
     legacy.py         the names and order of checkpoints from before this package
 The forward pass is theirs in that order: past states -> state tokens; image (and past frames) ->
 image tokens; both -> scene context; intent (and CLIP, DINOv2) -> query; query over context ->
-K trajectories and their logits, mapped back to metres (and, where asked, the mode scorer's score
-of each). `context_attention` gives the same
+K trajectories and their logits, mapped back to metres (the side-camera tokens, where read, join the
+image tokens before the past frames' do; and, where asked, the mode scorer's score of each).
+`context_attention` gives the same
 prediction with where the decoder's (top-1) query looks: its attention weights over the context,
 which only that path asks MultiheadAttention for.
 
@@ -47,7 +48,7 @@ import torch.nn as nn
 
 from model.network.context import ImageAndStates, VisionFusion
 from model.network.decoder import IntentDecoder, ModeDecoder
-from model.network.inputs import PastFrames, StateEncoder, image_input
+from model.network.inputs import PastFrames, StateEncoder, image_input, side_input
 from model.network.legacy import legacy_order, rename_legacy_keys
 from model.network.normalization import InputNormalization, Normalization
 from model.network.query import IntentEmbedding, IntentQuery, LinearIntent, QueryFusion
@@ -97,6 +98,8 @@ class ModelConfig:
     decoder: str = "intent"  # intent (the paper's) | modes, see decoder.py
     image_history: tuple[float, ...] = ()  # seconds before the frame of each past frame's images, see inputs.py
     mode_scorer: bool = False  # a head scoring each mode's expected RFS, beside the planner, see scorer.py
+    side_tokens: bool = False  # the image encoder's side-camera tokens too (grid or cells), see inputs.py
+    side_token_layouts: dict[str, dict] = dataclasses.field(default_factory=dict)  # encoder -> as token_layouts
     # Dropout in every attention and MLP. The paper does not give one; 0.1 is the transformer
     # default and matters on the demo's ~1.5 k frames, where the model would otherwise memorise.
     dropout: float = 0.1
@@ -110,6 +113,11 @@ class ModelConfig:
     def token_encoders(self) -> tuple[str, ...]:
         """The encoders whose cached image tokens this model reads (none with single embeddings)."""
         return self.encoders if self.image_tokens != "embedding" else ()
+
+    @property
+    def side_token_encoders(self) -> tuple[str, ...]:
+        """The encoders whose cached side-camera tokens this model reads: the image encoder's, or none."""
+        return (self.image_encoder,) if self.side_tokens else ()
 
     @property
     def history_encoder(self) -> str | None:
@@ -127,6 +135,9 @@ class ModelConfig:
         if self.image_tokens == "cells" and self.variant == "fusion":
             raise ValueError("--image-tokens cells makes one image token, over which Vision Fusion's attention "
                              "is a constant: use --image-tokens grid with --variant fusion")
+        if self.side_tokens and self.image_tokens == "embedding":
+            raise ValueError("--side-tokens reads the side cameras' image tokens beside the front ones: give "
+                             "--image-tokens grid or cells (the embedding is of the front panorama only)")
 
     def check_inputs(self) -> None:
         """Refuse, with one ValueError, a config whose cache-given sizes lack an encoder it reads."""
@@ -136,6 +147,9 @@ class ModelConfig:
         missing = [name for name in self.token_encoders if name not in self.token_layouts]
         if missing:
             raise ValueError(f"ModelConfig.token_layouts lacks {missing}")
+        missing = [name for name in self.side_token_encoders if name not in self.side_token_layouts]
+        if missing:
+            raise ValueError(f"ModelConfig.side_token_layouts lacks {missing}")
 
 
 # Named sizes for `--size`. The compact one is small enough for the CPU demo to train all its runs
@@ -161,6 +175,7 @@ class ContextAttention:
     image_tokens: int  # the context's first `image_tokens` positions are image tokens (0 for fusion)
     fusion: torch.Tensor | None  # [B, P, T] fusion: each state token's attention over the image tokens
     frames: int = 1  # the image tokens are the current frame's, then as many of each past frame's
+    side_tokens: int = 0  # the current frame's are followed by this many of its side cameras' (before the past's)
 
     @property
     def image_share(self) -> torch.Tensor | None:
@@ -174,9 +189,9 @@ class ContextAttention:
         for fusion the fusion weights of the state tokens, each weighted by the decoder's attention to
         it (over all image tokens, past frames' too, this sums to 1)."""
         if self.fusion is not None:
-            current = self.fusion.shape[-1] // self.frames
+            current = (self.fusion.shape[-1] - self.side_tokens) // self.frames
             return (self.context[:, :, None] * self.fusion[..., :current]).sum(1)
-        return self.context[:, :self.image_tokens // self.frames]
+        return self.context[:, :(self.image_tokens - self.side_tokens) // self.frames]
 
 
 class MTRVP(nn.Module):
@@ -189,7 +204,8 @@ class MTRVP(nn.Module):
         config.check_inputs()
         self.config = config
         parts = VARIANT_PARTS[config.variant]
-        self.normalization = InputNormalization(normalization, config.encoders, config.token_encoders)
+        self.normalization = InputNormalization(normalization, config.encoders, config.token_encoders,
+                                                config.side_token_encoders)
         self.state = StateEncoder(config)
         self.image = image_input(config)
         self.context = parts.context(config)
@@ -197,7 +213,8 @@ class MTRVP(nn.Module):
         self.decoder = DECODER_PARTS[config.decoder](config)
         # created after everything else, so that the rest initialises as without history
         self.past_frames = PastFrames(config.image_history, config.d_model) if config.image_history else None
-        # created after even that: the planner initialises as without the scorer
+        self.side = side_input(config)  # after that: the rest initialises as without the side cameras
+        # created last: the planner initialises as without the scorer
         self.mode_scorer = ModeScorer(config) if config.mode_scorer else None
         self.register_load_state_dict_pre_hook(rename_legacy_keys)  # checkpoints of model/mtrvp.py load too
 
@@ -220,22 +237,26 @@ class MTRVP(nn.Module):
 
     def forward(self, past: torch.Tensor, intent: torch.Tensor, embeddings: dict[str, torch.Tensor],
                 tokens: dict[str, torch.Tensor] | None = None, history: torch.Tensor | None = None,
-                history_present: torch.Tensor | None = None, mode_scores: bool = False) -> tuple[torch.Tensor, ...]:
+                history_present: torch.Tensor | None = None, side_tokens: dict[str, torch.Tensor] | None = None,
+                mode_scores: bool = False) -> tuple[torch.Tensor, ...]:
         """past [B, 16, 6] metres, intent [B] int64, embeddings encoder -> [B, D] float16, and for a
         grid model tokens encoder -> [B, T, C] float16; with image_history the image encoder's past
-        frames [B, H, D] (grid: [B, H, T, C]) float16 and which of them exist [B, H] bool.
+        frames [B, H, D] (grid: [B, H, T, C]) float16 and which of them exist [B, H] bool; with
+        side_tokens the image encoder's side-camera tokens encoder -> [B, T', C] float16.
 
         Returns (trajectories [B, K, T, 2] metres in the t=0 ego frame, logits [B, K]), and with
         `mode_scores` (a model with a mode scorer only) the scorer's [B, K] third.
         """
         trajectories, logits, scores, _ = self._predict(past, intent, embeddings, tokens, history, history_present,
-                                                        need_weights=False, mode_scores=mode_scores)
+                                                        need_weights=False, side_tokens=side_tokens,
+                                                        mode_scores=mode_scores)
         return (trajectories, logits, scores) if mode_scores else (trajectories, logits)
 
     def context_attention(self, past: torch.Tensor, intent: torch.Tensor, embeddings: dict[str, torch.Tensor],
                           tokens: dict[str, torch.Tensor] | None = None,
                           modes: torch.Tensor | None = None, history: torch.Tensor | None = None,
-                          history_present: torch.Tensor | None = None) -> ContextAttention:
+                          history_present: torch.Tensor | None = None,
+                          side_tokens: dict[str, torch.Tensor] | None = None) -> ContextAttention:
         """Where the decoder looks: `forward`'s prediction and its attention weights, for the query
         of the top-1 mode with `decoder="modes"` (`modes` [B], else the most probable one).
 
@@ -245,14 +266,17 @@ class MTRVP(nn.Module):
             raise RuntimeError("context_attention reads the attention in eval mode (call .eval()): "
                                "dropout would drop some of its weights")
         trajectories, logits, _, (decoder, fusion) = self._predict(past, intent, embeddings, tokens, history,
-                                                                   history_present, need_weights=True)
+                                                                   history_present, need_weights=True,
+                                                                   side_tokens=side_tokens)
         decoder = self.decoder.query_attention(decoder, logits, modes)  # [B, L]
         image_tokens = decoder.shape[1] - PAST_STEPS if self.context.holds_image else 0
-        return ContextAttention(trajectories, logits, decoder, image_tokens, fusion, 1 + len(self.config.image_history))
+        return ContextAttention(trajectories, logits, decoder, image_tokens, fusion, 1 + len(self.config.image_history),
+                                self.side.added_tokens if self.side is not None else 0)
 
     def _predict(self, past: torch.Tensor, intent: torch.Tensor, embeddings: dict[str, torch.Tensor],
                  tokens: dict[str, torch.Tensor] | None, history: torch.Tensor | None,
-                 history_present: torch.Tensor | None, need_weights: bool, mode_scores: bool = False
+                 history_present: torch.Tensor | None, need_weights: bool,
+                 side_tokens: dict[str, torch.Tensor] | None = None, mode_scores: bool = False
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None,
                             tuple[torch.Tensor | None, torch.Tensor | None]]:
         """`forward`'s trajectories, logits and mode scores (None unless asked), and where asked the
@@ -266,6 +290,9 @@ class MTRVP(nn.Module):
 
         states = self.state.embed(norm.past(past))  # [B, P, d]
         image = self.image(images[config.image_encoder])  # [B, 1 or T, d]
+        if self.side is not None:
+            side = norm.side_tokens(config.image_encoder, side_tokens[config.image_encoder])  # [B, T', C]
+            image = self.side(image, side)  # [B, 1 or T + T', d]
         if self.past_frames is not None:
             past_images = self.past_frames(self.image, norm.image(config.image_encoder, history), history_present)
             image = torch.cat([image, past_images], dim=1)  # [B, (1 + H) t, d]

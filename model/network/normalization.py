@@ -31,6 +31,9 @@ class Normalization:
     # encoder -> [T, C] per token and dimension: a token's place in the grid sets its statistics
     token_mean: dict[str, torch.Tensor] = dataclasses.field(default_factory=dict)
     token_std: dict[str, torch.Tensor] = dataclasses.field(default_factory=dict)
+    # encoder -> [T', C] the same, of its side-camera tokens (`train --side-tokens`)
+    side_token_mean: dict[str, torch.Tensor] = dataclasses.field(default_factory=dict)
+    side_token_std: dict[str, torch.Tensor] = dataclasses.field(default_factory=dict)
 
     def state_dict(self) -> dict:
         return {field.name: getattr(self, field.name) for field in dataclasses.fields(self)}
@@ -44,9 +47,10 @@ class InputNormalization(nn.Module):
     """The training part's statistics as (non-persistent) buffers, so they move with the model;
     the checkpoint stores them once, as the `Normalization` they come from."""
 
-    def __init__(self, normalization: Normalization, encoders: tuple[str, ...], token_encoders: tuple[str, ...] = ()):
+    def __init__(self, normalization: Normalization, encoders: tuple[str, ...], token_encoders: tuple[str, ...] = (),
+                 side_token_encoders: tuple[str, ...] = ()):
         super().__init__()
-        self.encoders, self.token_encoders = encoders, token_encoders
+        self.encoders, self.token_encoders, self.side_token_encoders = encoders, token_encoders, side_token_encoders
         for i, name in enumerate(token_encoders):
             self.register_buffer(f"token_mean_{i}", normalization.token_mean[name].clone(), persistent=False)
             self.register_buffer(f"token_std_{i}", normalization.token_std[name].clone(), persistent=False)
@@ -59,6 +63,9 @@ class InputNormalization(nn.Module):
                                  persistent=False)
             self.register_buffer(f"embedding_std_{i}", normalization.embedding_std[name].clone(),
                                  persistent=False)
+        for i, name in enumerate(side_token_encoders):
+            self.register_buffer(f"side_token_mean_{i}", normalization.side_token_mean[name].clone(), persistent=False)
+            self.register_buffer(f"side_token_std_{i}", normalization.side_token_std[name].clone(), persistent=False)
 
     def past(self, past: torch.Tensor) -> torch.Tensor:
         return (past - self.past_mean) / self.past_std  # [B, P, 6]
@@ -72,6 +79,11 @@ class InputNormalization(nn.Module):
         i = self.token_encoders.index(name)
         mean, std = getattr(self, f"token_mean_{i}"), getattr(self, f"token_std_{i}")
         return (values.float() - mean) / std  # [B, T, C] float32
+
+    def side_tokens(self, name: str, values: torch.Tensor) -> torch.Tensor:
+        """An encoder's side-camera tokens [..., T', C], float32."""
+        i = self.side_token_encoders.index(name)
+        return (values.float() - getattr(self, f"side_token_mean_{i}")) / getattr(self, f"side_token_std_{i}")
 
     def image(self, name: str, values: torch.Tensor) -> torch.Tensor:
         """An encoder's cached values as this model reads them: its image tokens [..., T, C] in a model

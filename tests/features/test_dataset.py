@@ -109,6 +109,40 @@ def test_a_batch_stream_gives_the_batches_of_its_steps_with_the_tokens_read_ahea
         torch.testing.assert_close(batch.tokens["vit"], expected.tokens["vit"], rtol=0, atol=0)
 
 
+def test_side_tokens_are_read_beside_the_front_ones_and_frames_without_them_are_left_out(tmp_path, caplog):
+    toy = write_toy_cache(tmp_path / "sides", sequences=6, frames_per_sequence=5, encoders={"vit": 4},
+                          token_grid="3x2", side_tokens=True, frames_without_sides=3)
+    assert len(load_split(toy.path, "training", ["vit"], ["vit"])) == 30  # not asked for: every frame
+    with caplog.at_level(logging.WARNING):
+        data = load_split(toy.path, "training", ["vit"], ["vit"], ["vit"]).with_image_history([0.1])
+    assert "3 of 30 'training' frames have no 'vit' side-camera tokens" in caplog.text
+    assert sorted(data.frame_names) == sorted(toy.side_tokens["vit"])
+    sides = data.side_tokens["vit"]
+    assert not sides.resident and sides.shape == (27, 4, 4)  # 2x2: the 3x2 grid's cells per camera, two cameras
+    assert sides.layout["grid"] == "2x2" and sides.layout["camera"] == [0, 1] * 2
+    index = torch.tensor([5, 0, 5, 26, 17])
+    expected = np.stack([toy.side_tokens["vit"][data.frame_names[i]] for i in index])
+    fronts = np.stack([toy.tokens["vit"][data.frame_names[i]] for i in index])
+    resident = data.to("cpu", token_placement="device")
+    assert resident.side_tokens["vit"].resident
+    for placed in (data, resident):
+        batch = placed.batch(index, ["vit"], ["vit"], "vit", side_tokens=["vit"])
+        np.testing.assert_array_equal(batch.side_tokens["vit"].numpy(), expected)
+        np.testing.assert_array_equal(batch.tokens["vit"].numpy(), fronts)
+    assert data.batch(index, ["vit"], ["vit"]).side_tokens == {}
+    steps = [np.array([3, 1, 4]), np.array([26, 0, 17])]
+    with BatchStream(data, steps, "cpu", ["vit"], ["vit"], "vit", ["vit"]) as stream:
+        for rows, batch in zip(steps, stream, strict=True):
+            wanted = data.batch(torch.from_numpy(rows), ["vit"], ["vit"], "vit", side_tokens=["vit"])
+            torch.testing.assert_close(batch.side_tokens["vit"], wanted.side_tokens["vit"], rtol=0, atol=0)
+    blank = resident.with_blank_images().batch(index, ["vit"], ["vit"], side_tokens=["vit"]).side_tokens["vit"]
+    np.testing.assert_array_equal(blank.numpy(), np.broadcast_to(toy.blank_side_tokens["vit"], (5, 4, 4)))
+    write_toy_cache(tmp_path / "front", sequences=6, frames_per_sequence=5, encoders={"vit": 4}, token_grid="3x2")
+    with pytest.raises(UsageError, match="no 'vit' side-camera image tokens for split 'training'.*preprocess .*"
+                                         "--encoders vit --side-cameras"):
+        load_split(tmp_path / "front", "training", ["vit"], ["vit"], ["vit"])
+
+
 def test_blank_images_keep_one_row_wherever_the_split_is_moved(tmp_path):
     write_toy_cache(tmp_path, sequences=6, frames_per_sequence=5, encoders={"vit": 4}, token_grid="3x2")
     data = load_split(tmp_path, "training", ["vit"], tokens=["vit"]).with_blank_images()

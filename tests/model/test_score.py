@@ -23,6 +23,7 @@ from model.report import plots
 from model.submission import SubmissionInfo, format_parameter_count, read_submission, write_submission
 from model.train import TrainConfig, train, train_seeds
 from tests.support.rfs_reference import reference_rfs
+from tests.support.toy_cache import write_toy_cache
 from wod_e2e.frames import frame_key
 from wod_e2e.shards import load_submission_frames
 
@@ -262,6 +263,29 @@ def test_the_score_command_prints_the_headline(synthetic_cache, run_dir, tmp_pat
     assert "evaluated blank" in printed and "constant_velocity" in printed and "rfs" in printed
     assert "95 % interval" in printed
     assert (tmp_path / score.METRICS_FILE).is_file() and not (tmp_path / score.REPORT_FILE).exists()
+
+
+def test_a_side_token_run_scores_where_the_cache_has_them_and_is_refused_in_one_line_where_not(tmp_path, capsys):
+    sides, front = tmp_path / "sides", tmp_path / "front"
+    for split in ("training", "val"):
+        write_toy_cache(sides, sequences=8, frames_per_sequence=6, encoders={"vit": 8}, split=split, token_grid="6x2",
+                        side_tokens=True)
+    for split in ("val", "test"):
+        write_toy_cache(front, sequences=4, frames_per_sequence=6, encoders={"vit": 8}, split=split, token_grid="6x2")
+    train(TrainConfig(cache=str(sides), out=str(tmp_path / "run"), image_tokens="cells", side_tokens=True,
+                      size="compact", d_model=16, n_layers=1, d_feedforward=32, d_decoder=16, d_intent=8, modes=3,
+                      steps=4, batch_size=16, warmup_steps=1, eval_every=4, device="cpu"))
+    result = score.score(score.ScoreConfig(cache=sides, run=tmp_path / "run", out=tmp_path / "scored", report=False))
+    assert result["n_frames"] == 48
+    capsys.readouterr()  # the training's progress
+    for command in (["score", "--run", str(tmp_path / "run"), "--out", str(tmp_path / "refused")],
+                    ["submit", "--run", str(tmp_path / "run"), "--out", str(tmp_path / "refused.tar.gz"),
+                     "--method-name", "m", "--account", "a"]):
+        assert cli.main([*command, "--cache", str(front), "--device", "cpu"]) == 2
+        (line,) = capsys.readouterr().err.strip().splitlines()
+        assert re.search(r"no 'vit' side-camera image tokens for split '(val|test)'.*: run `cli.py preprocess .*"
+                         r"--stages images --encoders vit --side-cameras` \(it adds only the tokens\)", line), line
+    assert not (tmp_path / "refused").exists() and not (tmp_path / "refused.tar.gz").exists()
 
 
 def test_several_seeds_train_into_one_directory_each_and_score_as_one_row(synthetic_cache, tmp_path):

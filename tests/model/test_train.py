@@ -494,6 +494,45 @@ def test_past_frames_are_recorded_and_read_when_predicting(cache, tmp_path):
         TrainConfig(cache="c", out="o", image_history=(0.25,)).validate()
 
 
+@pytest.mark.parametrize("image_tokens", ["grid", "cells"])
+def test_side_tokens_are_trained_on_recorded_and_read_when_predicting(tmp_path, image_tokens):
+    toy = write_toy_cache(tmp_path / "cache", sequences=20, frames_per_sequence=8, encoders={"vit": 8},
+                          token_grid="6x2", side_tokens=True).path
+    with one_thread():
+        train(config(toy, tmp_path / "sides", image_tokens=image_tokens, side_tokens=True, steps=10, eval_every=10))
+    saved = json.loads((tmp_path / "sides" / "config.json").read_text())
+    assert saved["train"]["side_tokens"] and saved["model"]["side_token_layouts"]["vit"]["grid"] == "4x2"
+    run = load_run(tmp_path / "sides", "last")  # score, predict and submit load what it reads so
+    assert run.side_token_encoders == ("vit",)
+    mean, std = statistics.split_statistics(toy, "training", "side_tokens/vit")["tokens"].moments(MIN_STD)
+    np.testing.assert_array_equal(run.normalization.side_token_mean["vit"].numpy(), mean.reshape(8, 8))
+    np.testing.assert_array_equal(run.normalization.side_token_std["vit"].numpy(), std.reshape(8, 8))
+    data = load_split(toy, "training", run.encoders, run.token_encoders, run.side_token_encoders).to("cpu", "device")
+    seen, _ = run.predict(data)
+    changed = dataclasses.replace(data.side_tokens["vit"], values=-data.side_tokens["vit"].values)
+    assert not np.allclose(run.predict(dataclasses.replace(data, side_tokens={"vit": changed}))[0], seen)
+    with pytest.raises(UsageError, match="reads 'vit' side-camera tokens"):
+        run.predict(load_split(toy, "training", run.encoders, run.token_encoders))
+    other = dataclasses.replace(changed, layout={**changed.layout, "grid": "2x2"})
+    with pytest.raises(UsageError, match="side-camera tokens \\(grid 2x2\\) are not the ones"):
+        run.predict(dataclasses.replace(data, side_tokens={"vit": other}))
+
+
+def test_without_side_tokens_a_run_is_the_same_whether_the_cache_has_them_or_not(tmp_path):
+    # The same frames, embeddings and tokens (the side tokens are drawn after them), with and without side
+    # tokens in the cache: a run without --side-tokens ends with the same weights, bit for bit.
+    runs = {}
+    for sides in (False, True):
+        toy = write_toy_cache(tmp_path / f"cache-{sides}", sequences=12, frames_per_sequence=6, encoders={"vit": 8},
+                              token_grid="6x2", side_tokens=sides).path
+        with one_thread():
+            train(config(toy, tmp_path / f"run-{sides}", image_tokens="grid", steps=10, eval_every=10))
+        runs[sides] = torch.load(checkpoint_path(tmp_path / f"run-{sides}", "last"), weights_only=True)
+    assert runs[True]["model"].keys() == runs[False]["model"].keys()
+    for name, value in runs[False]["model"].items():
+        assert torch.equal(runs[True]["model"][name], value), name
+
+
 def test_the_trust_region_loss_trains_and_is_recorded(cache, tmp_path):
     with one_thread():
         train(config(cache, tmp_path / "trust", steps=10, eval_every=10, loss="trust-region"))

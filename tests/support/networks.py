@@ -30,12 +30,17 @@ def inputs(batch: int = 3):
 # Grid tokens: 6 columns x 2 rows, each camera two columns.
 GRID_LAYOUTS = {name: {"grid": "6x2", "dimension": d + 2, "camera": [0, 0, 1, 1, 2, 2] * 2,
                        "row": [0] * 6 + [1] * 6, "column": list(range(6)) * 2} for name, d in DIMS.items()}
+# The side cameras' tokens beside them: 4 columns x 2 rows over SIDE_LEFT | SIDE_RIGHT.
+SIDE_LAYOUTS = {name: {"grid": "4x2", "dimension": layout["dimension"], "camera": [0, 0, 1, 1] * 2,
+                       "row": [0] * 4 + [1] * 4, "column": list(range(4)) * 2} for name, layout in GRID_LAYOUTS.items()}
 
 
 def grid_model(variant: str, image_tokens: str = "grid", **options) -> MTRVP:
     stats = normalization()
     stats.token_mean = {k: torch.zeros(12, layout["dimension"]) for k, layout in GRID_LAYOUTS.items()}
     stats.token_std = {k: torch.ones(12, layout["dimension"]) for k, layout in GRID_LAYOUTS.items()}
+    stats.side_token_mean = {k: torch.zeros(8, layout["dimension"]) for k, layout in SIDE_LAYOUTS.items()}
+    stats.side_token_std = {k: torch.ones(8, layout["dimension"]) for k, layout in SIDE_LAYOUTS.items()}
     config = ModelConfig(variant=variant, embedding_dims=DIMS, image_tokens=image_tokens, token_layouts=GRID_LAYOUTS,
                          **TINY, **options)
     return MTRVP(config, stats)
@@ -44,6 +49,16 @@ def grid_model(variant: str, image_tokens: str = "grid", **options) -> MTRVP:
 def grid_tokens(batch: int = 3) -> dict[str, torch.Tensor]:
     torch.manual_seed(1)
     return {k: torch.randn(batch, 12, layout["dimension"]).half() for k, layout in GRID_LAYOUTS.items()}
+
+
+def side_model(variant: str, image_tokens: str = "grid", **options) -> MTRVP:
+    """A grid or cells model that reads the image encoder's side-camera tokens too."""
+    return grid_model(variant, image_tokens, side_tokens=True, side_token_layouts=SIDE_LAYOUTS, **options)
+
+
+def side_tokens(batch: int = 3) -> dict[str, torch.Tensor]:
+    torch.manual_seed(3)
+    return {k: torch.randn(batch, 8, layout["dimension"]).half() for k, layout in SIDE_LAYOUTS.items()}
 
 
 def mode_model(variant: str = "mtrvp", modes: int = 4, image_tokens: str = "embedding") -> MTRVP:

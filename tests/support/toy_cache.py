@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from features.kinematics import kinematics_table, write_kinematics
-from features.store import write_embeddings, write_tokens
-from features.token_grid import TokenGrid
+from features.store import SIDE_TOKENS_GROUP, write_embeddings, write_tokens
+from features.token_grid import SIDE_CAMERAS, TokenGrid
 from wod_e2e.frames import Frame
 from wod_e2e.schema import FUTURE_STEPS, PAST_STEPS, STATE_HZ, Intent
 
@@ -33,6 +33,9 @@ class ToyCache:
     blank: dict[str, np.ndarray]  # encoder -> [D] float16
     tokens: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)  # encoder -> name -> [T, D]
     blank_tokens: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # encoder -> [T, D] float16
+    # the side cameras' tokens, of the frames that have them: encoder -> name -> [T', D]; and their blank
+    side_tokens: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)
+    blank_side_tokens: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
 
 def toy_frame(sequence: str, index: int, speed: float, curvature: float, with_future: bool) -> Frame:
@@ -55,9 +58,12 @@ def toy_frame(sequence: str, index: int, speed: float, curvature: float, with_fu
 
 def write_toy_cache(path: str | Path, sequences: int = 12, frames_per_sequence: int = 10,
                     encoders: dict[str, int] | None = None, split: str = "training",
-                    shards: int = 2, seed: int = 0, token_grid: str | None = None) -> ToyCache:
+                    shards: int = 2, seed: int = 0, token_grid: str | None = None, side_tokens: bool = False,
+                    frames_without_sides: int = 0) -> ToyCache:
     """Write kinematics and embeddings (encoder -> dimension, default {'vit': 16}) for one split, and
-    with a token grid each encoder's tokens: its embedding scaled differently per token, plus noise."""
+    with a token grid each encoder's tokens: its embedding scaled differently per token, plus noise;
+    with `side_tokens` its side-camera tokens too (as many cells per camera, noise), but for the
+    first `frames_without_sides` frames (as from a front-only copy)."""
     path = Path(path)
     encoders = {"vit": 16} if encoders is None else encoders
     rng = np.random.default_rng(seed)
@@ -83,6 +89,11 @@ def write_toy_cache(path: str | Path, sequences: int = 12, frames_per_sequence: 
             tokens = (values[:, None] * scale + EMBEDDING_NOISE * rng.normal(size=(len(frames), count, dim)))
             cache.tokens[name] = {f.name: tokens[k].astype(np.float16) for k, f in enumerate(frames)}
             cache.blank_tokens[name] = rng.normal(size=(count, dim)).astype(np.float16)
+        if side_tokens:
+            count = TokenGrid.parse(token_grid).on_cameras(SIDE_CAMERAS).tokens
+            sides = rng.normal(size=(len(frames), count, dim)).astype(np.float16)
+            cache.side_tokens[name] = {f.name: sides[k] for k, f in enumerate(frames) if k >= frames_without_sides}
+            cache.blank_side_tokens[name] = rng.normal(size=(count, dim)).astype(np.float16)
     for shard, rows in enumerate(np.array_split(shuffled, shards)):
         source = f"{split}_toy.tfrecord-{shard:05d}-of-{shards:05d}"
         shard_frames = [frames[k] for k in rows]
@@ -98,4 +109,10 @@ def write_toy_cache(path: str | Path, sequences: int = 12, frames_per_sequence: 
                 write_tokens(path, name, source, [f.name for f in shard_frames],
                              np.stack([cache.tokens[name][f.name] for f in shard_frames]), cache.blank_tokens[name],
                              {"grid": grid.spec, "dimension": dim, **grid.layout()})
+            if side_tokens:
+                side, blank = grid.on_cameras(SIDE_CAMERAS), cache.blank_side_tokens[name]
+                present = np.array([f.name in cache.side_tokens[name] for f in shard_frames])
+                write_tokens(path, name, source, [f.name for f in shard_frames],
+                             np.stack([cache.side_tokens[name].get(f.name, blank) for f in shard_frames]), blank,
+                             {"grid": side.spec, "dimension": dim, **side.layout()}, SIDE_TOKENS_GROUP, present)
     return cache

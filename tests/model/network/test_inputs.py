@@ -1,4 +1,5 @@
-"""The image inputs (grid tokens, cells) and the past frames' images (`image_history`)."""
+"""The image inputs (grid tokens, cells), the side cameras' tokens (`side_tokens`) and the past frames'
+images (`image_history`)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,8 @@ from tests.support.networks import (
     inputs,
     normalization,
     past_frames,
+    side_model,
+    side_tokens,
 )
 
 
@@ -119,3 +122,52 @@ def test_without_history_the_model_is_as_before_and_history_adds_only_its_own_pa
     current = 12 if image_tokens == "grid" else 1
     assert attention.image_tokens == 3 * current and attention.frames == 3
     assert attention.image.shape == (3, current)  # the report draws the current frame's
+
+
+@pytest.mark.parametrize("variant, image_tokens", [("mtrvp", "grid"), ("fusion", "grid"), ("clip_dino", "grid"),
+                                                   ("mtrvp", "cells"), ("clip_dino", "cells")])
+def test_the_side_cameras_tokens_are_read_with_the_option_and_ignored_without_it(variant, image_tokens):
+    model = side_model(variant, image_tokens).eval()
+    past, intent, embeddings = inputs()
+    tokens, sides = grid_tokens(), side_tokens()
+    assert model.config.side_token_encoders == ("vit",)
+    reference, _ = model(past, intent, embeddings, tokens, side_tokens=sides)
+    for token in (0, 7):  # the first and the last side cell both count
+        changed = {**sides, "vit": sides["vit"].clone()}
+        changed["vit"][:, token] = -changed["vit"][:, token]
+        assert not torch.allclose(model(past, intent, embeddings, tokens, side_tokens=changed)[0], reference), token
+    # the same values in the other cells are another view: their own camera, row and column (or cell) weights
+    swapped = {**sides, "vit": sides["vit"].flip(1)}
+    assert not torch.allclose(model(past, intent, embeddings, tokens, side_tokens=swapped)[0], reference)
+    # only the image encoder's side tokens are read
+    others = {**sides, "clip": -sides["clip"], "dino": -sides["dino"]}
+    torch.testing.assert_close(model(past, intent, embeddings, tokens, side_tokens=others)[0], reference)
+    # without the option, whatever side tokens are given change nothing
+    plain = grid_model(variant, image_tokens).eval()
+    front_only, _ = plain(past, intent, embeddings, tokens)
+    assert torch.equal(plain(past, intent, embeddings, tokens, side_tokens=swapped)[0], front_only)
+
+
+@pytest.mark.parametrize("image_tokens", ["grid", "cells"])
+def test_side_tokens_add_only_their_own_parameters_and_the_rest_initialises_as_without_them(image_tokens):
+    torch.manual_seed(0)
+    default = grid_model("mtrvp", image_tokens).eval()
+    torch.manual_seed(0)
+    with_sides = side_model("mtrvp", image_tokens, image_history=(1.0, 2.0)).eval()
+    torch.manual_seed(0)
+    with_history = grid_model("mtrvp", image_tokens, image_history=(1.0, 2.0)).eval()
+    assert ModelConfig().side_tokens is False and default.config.side_token_encoders == ()
+    own = {"grid": ["side.tokens.camera_position.weight", "side.tokens.column_position.weight",
+                    "side.tokens.project.bias", "side.tokens.project.weight", "side.tokens.row_position.weight"],
+           "cells": ["side.project.weight"]}[image_tokens]  # the cells': no bias, CellsInput has one
+    assert sorted(set(with_sides.state_dict()) - set(with_history.state_dict())) == own
+    for name, value in with_history.state_dict().items():
+        assert torch.equal(with_sides.state_dict()[name], value), name  # created last: the rest initialises alike
+    # grid: 8 more image tokens after the frame's own 12, before its past frames'; cells: the one token
+    past, intent, embeddings = inputs()
+    attention = with_sides.context_attention(past, intent, embeddings, grid_tokens(), None, past_frames(image_tokens),
+                                             torch.ones(3, 2, dtype=torch.bool), side_tokens())
+    current = 12 if image_tokens == "grid" else 1
+    assert attention.side_tokens == (8 if image_tokens == "grid" else 0)
+    assert attention.image_tokens == 3 * current + attention.side_tokens
+    assert attention.image.shape == (3, current)  # the report draws the current frame's front tokens

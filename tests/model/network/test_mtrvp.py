@@ -64,6 +64,9 @@ def test_clip_dino_needs_the_query_embeddings():
     (dict(image_tokens="patches"), r"--image-tokens must be one of \['embedding', 'grid', 'cells'\], got 'patches'"),
     # the cells make one image token, among which fusion could not choose
     (dict(variant="fusion", image_tokens="cells"), "use --image-tokens grid with --variant fusion"),
+    # the embedding is the front panorama's: the side cameras' tokens join tokens only
+    (dict(side_tokens=True), "--side-tokens reads the side cameras' image tokens beside the front ones: give "
+                             "--image-tokens grid or cells"),
 ])
 def test_a_config_no_network_is_built_from_is_refused_by_the_config_once_with_its_message(options, message):
     config = ModelConfig(embedding_dims=DIMS, token_layouts=GRID_LAYOUTS, **TINY, **options)
