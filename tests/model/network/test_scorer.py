@@ -9,7 +9,7 @@ import torch
 
 from model.network.loss import mode_scorer_loss
 from model.network.mtrvp import MTRVP, ModelConfig
-from tests.support.networks import DIMS, TINY, inputs, normalization, past_frames
+from tests.support.networks import DIMS, TINY, grid_tokens, inputs, normalization, past_frames, side_model, side_tokens
 
 SCORER = "mode_scorer."  # its parameters' names begin so
 
@@ -49,7 +49,19 @@ def test_the_planner_starts_and_predicts_as_without_the_scorer_which_comes_last(
     assert all(torch.equal(a, b) for a, b in zip(scored(*_inputs(scored)), (trajectories, logits), strict=True))
 
 
-def test_the_scorers_loss_reaches_its_own_weights_only():
+
+@pytest.mark.parametrize("image_tokens", ["grid", "cells"])
+def test_with_the_side_cameras_too_the_scorer_comes_last_and_changes_no_prediction(image_tokens):
+    torch.manual_seed(0)
+    planner = side_model("mtrvp", image_tokens).eval()
+    torch.manual_seed(0)
+    scored = side_model("mtrvp", image_tokens, mode_scorer=True).eval()
+    for name, tensor in planner.state_dict().items():
+        assert torch.equal(scored.state_dict()[name], tensor), name
+    frame = (*inputs(), grid_tokens(), None, None, side_tokens())
+    trajectories, logits = planner(*frame)
+    again, again_logits, scores = scored(*frame, mode_scores=True)
+    assert torch.equal(again, trajectories) and torch.equal(again_logits, logits) and scores.shape == logits.shape
     _, model = _pair()
     past, intent, embeddings = inputs()
     trajectories, logits, scores = model(past, intent, embeddings, mode_scores=True)
