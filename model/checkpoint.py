@@ -90,12 +90,14 @@ def data_fingerprint(cache: str | os.PathLike, split: str, network: ModelConfig)
 
 
 def resume_from(path: Path, model: MTRVP, optimizer: torch.optim.Optimizer, scaler: torch.amp.GradScaler,
-                train_config: dict, place: Processes, device: torch.device) -> tuple[int, dict]:
+                train_config: dict, place: Processes, device: torch.device,
+                option_defaults: dict | None = None) -> tuple[int, dict]:
     """Load a checkpoint into the model, the optimiser and the loss scaler and restore this rank's
     RNG state, where it was trained as `train_config` says now; returns its step and the best
-    holdout record so far."""
+    holdout record so far. `option_defaults` (option -> default) stand in for the options a run
+    saved before they existed: it was trained as their default is."""
     checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    _check_resumable(checkpoint["train_config"], train_config, path)
+    _check_resumable({**(option_defaults or {}), **checkpoint["train_config"]}, train_config, path)
     model.load_state_dict(checkpoint["model"])
     optimizer.load_state_dict(checkpoint["optimizer"])
     # A scaler that was off (float32, bf16) saved nothing; one that is on now (fp16) starts afresh, and

@@ -502,8 +502,10 @@ def _model_and_optimizer(config: TrainConfig, network: ModelConfig, normalizatio
     model = MTRVP(network, normalization).to(device)
     optimizer = build_optimizer(model, config)
     if config.resume:
+        defaults = {field.name: field.default for field in dataclasses.fields(TrainConfig)
+                    if field.default is not dataclasses.MISSING}  # for options newer than the run
         return model, optimizer, *resume_from(checkpoint_path(config.out, "last"), model, optimizer, scaler,
-                                              saved_config, place, device)
+                                              saved_config, place, device, defaults)
     # rank 0's stream is the one a single process uses
     torch.manual_seed(rank_seed(config.seed, place.rank))
     return model, optimizer, 0, {}

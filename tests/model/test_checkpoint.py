@@ -65,6 +65,19 @@ def test_an_existing_run_needs_resume_and_the_same_options(cache, tmp_path):
         train(config(cache, tmp_path / "fresh", resume=True))
 
 
+
+def test_a_run_saved_before_an_option_existed_resumes_as_its_default(cache, tmp_path):
+    run = tmp_path / "run"
+    train(config(cache, run, steps=20))
+    last = checkpoint_path(run, "last")
+    checkpoint = torch.load(last, weights_only=True)
+    for newer in ("mode_scorer", "side_tokens", "loss"):  # as a run of an older version saved it
+        del checkpoint["train_config"][newer]
+    torch.save(checkpoint, last)
+    train(config(cache, run, steps=20, resume=True))  # refused before: "other options (mode_scorer None -> False)"
+    with pytest.raises(UsageError, match=r"other options \(mode_scorer False -> True\)"):
+        train(config(cache, run, steps=20, resume=True, mode_scorer=True))
+
 KILL_9 = """
 import contextlib, json, os, signal, sys
 from torch.optim.optimizer import register_optimizer_step_pre_hook
