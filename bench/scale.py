@@ -103,7 +103,7 @@ def preprocess_at_the_release_shards(work: Path, config: ScaleBench) -> dict:
 
 
 def train_at_the_release_size(work: Path, config: ScaleBench) -> dict:
-    """Part 2: the simulated training split, written once; three fresh training processes."""
+    """Part 2: the simulated training split, written once; two fresh training processes (streamed, resident)."""
     cache = work / "training-cache"
     frames = _frames("training", config.quick)
     started = time.perf_counter()
