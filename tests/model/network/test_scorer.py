@@ -49,7 +49,6 @@ def test_the_planner_starts_and_predicts_as_without_the_scorer_which_comes_last(
     assert all(torch.equal(a, b) for a, b in zip(scored(*_inputs(scored)), (trajectories, logits), strict=True))
 
 
-
 @pytest.mark.parametrize("image_tokens", ["grid", "cells"])
 def test_with_the_side_cameras_too_the_scorer_comes_last_and_changes_no_prediction(image_tokens):
     torch.manual_seed(0)
@@ -62,6 +61,9 @@ def test_with_the_side_cameras_too_the_scorer_comes_last_and_changes_no_predicti
     trajectories, logits = planner(*frame)
     again, again_logits, scores = scored(*frame, mode_scores=True)
     assert torch.equal(again, trajectories) and torch.equal(again_logits, logits) and scores.shape == logits.shape
+
+
+def test_the_scorers_loss_reaches_its_own_weights_only():
     _, model = _pair()
     past, intent, embeddings = inputs()
     trajectories, logits, scores = model(past, intent, embeddings, mode_scores=True)
