@@ -168,9 +168,20 @@ def test_the_mode_decoder_is_recorded_and_the_run_predicts_with_it(cache, tmp_pa
     np.testing.assert_allclose(probabilities.sum(1), 1.0, rtol=1e-5)
 
 
-def test_blank_images_replace_the_embeddings_in_training_and_prediction(cache, tmp_path):
+def test_blank_images_replace_the_embeddings_in_training_and_prediction(cache, tmp_path, monkeypatch):
     train(config(cache, tmp_path / "blank", blank_images=True, steps=20))
     run = load_run(tmp_path / "blank", "last")
+
+    def noised_split(*args, **kwargs):  # the same frames, other embeddings: a blank run must not see them
+        data = load_split(*args, **kwargs)
+        data.embeddings["vit"].normal_()
+        return data
+    monkeypatch.setattr(training, "load_split", noised_split)
+    train(config(cache, tmp_path / "blank-noised", blank_images=True, steps=20))
+    monkeypatch.undo()
+    noised = load_run(tmp_path / "blank-noised", "last")
+    for name, weights in run.model.state_dict().items():
+        assert torch.equal(noised.model.state_dict()[name], weights), name
     data = load_split(cache, "training", run.encoders)
     trajectories, _ = run.predict(data)
     data.embeddings["vit"].normal_()  # what the cameras show must not matter any more
