@@ -31,11 +31,6 @@ from tests.support.networks import TINY as NETWORK
 from tests.support.training import REPO, SUBPROCESS_ENV, config, metrics, toy_training_cache
 
 
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    return toy_training_cache(tmp_path_factory.mktemp("toy"))
-
-
 def run_python(code: str, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", code, *args], cwd=REPO, env=SUBPROCESS_ENV,
                           capture_output=True, text=True, timeout=300)

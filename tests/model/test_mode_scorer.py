@@ -17,15 +17,10 @@ from model.checkpoint import checkpoint_path, load_run
 from model.predict import TrainedRun
 from model.submission import read_submission
 from model.train import train
-from tests.support.training import config, metrics, toy_training_cache
+from tests.support.training import config, metrics
 
 SCORER = "mode_scorer."  # its parameters' names begin so
 PLANNER_LOGS = ("loss", "regression", "classification")
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    return toy_training_cache(tmp_path_factory.mktemp("toy"))
 
 
 @pytest.mark.parametrize("decoder", ["intent", "modes"])

@@ -35,13 +35,8 @@ from model.train import (
     wrap,
 )
 from tests.support.toy_cache import write_toy_cache
-from tests.support.training import REPO, SUBPROCESS_ENV, TINY, config, metrics, toy_training_cache
+from tests.support.training import REPO, SUBPROCESS_ENV, TINY, config, metrics
 from wod_e2e.schema import HORIZON_5S_STEPS
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    return toy_training_cache(tmp_path_factory.mktemp("toy"))
 
 
 def test_model_config_from_size_preset_and_overrides():

@@ -100,12 +100,16 @@ def test_rfs_averages_clusters_without_weighting_by_frames():
     assert result["trust_region_rate"] == pytest.approx(0.75)
 
 
-def test_top1_rfs_uses_the_most_probable_mode_and_all_modes_weights_them():
+def _far_and_rated_modes():
+    """One frame rated 10 on its logged future, and two modes: 50 m to its side, and on it."""
     rater = _straight(10.0)
     far = _straight(10.0, lateral=50.0)
-    frames = [_frame("a-1", 1, 10.0, rater, [rater], [10.0])]
-    targets = _targets(frames, {"a": "Construction"})
-    predictions = np.stack([far, rater])[None]  # [1, 2 modes, 20, 2]
+    targets = _targets([_frame("a-1", 1, 10.0, rater, [rater], [10.0])], {"a": "Construction"})
+    return np.stack([far, rater])[None], targets  # [1, 2 modes, 20, 2]
+
+
+def test_top1_rfs_uses_the_most_probable_mode_and_all_modes_weights_them():
+    predictions, targets = _far_and_rated_modes()
     result = metric_set(predictions, np.array([[0.6, 0.4]]), targets)
     assert result["rfs"] == pytest.approx(4.0)  # the 0.6 mode is far away: floored
     assert result["rfs_all_modes"] == pytest.approx(0.6 * 4.0 + 0.4 * 10.0)
@@ -114,11 +118,7 @@ def test_top1_rfs_uses_the_most_probable_mode_and_all_modes_weights_them():
 
 
 def test_the_top1_figures_follow_the_selected_mode_and_the_others_the_probabilities():
-    rater = _straight(10.0)
-    far = _straight(10.0, lateral=50.0)
-    frames = [_frame("a-1", 1, 10.0, rater, [rater], [10.0])]
-    targets = _targets(frames, {"a": "Construction"})
-    predictions = np.stack([far, rater])[None]  # [1, 2 modes, 20, 2]
+    predictions, targets = _far_and_rated_modes()
     probabilities = np.array([[0.6, 0.4]])
     values = frame_metrics(predictions, probabilities, targets, selected=np.array([1]))  # the less probable
     assert values["rfs"] == pytest.approx([10.0]) and values["trust_region"] == pytest.approx([1.0])
