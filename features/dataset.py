@@ -338,6 +338,7 @@ class SplitData:
             rater_trajectories=self.rater_trajectories.take(pa.array(rows)),
             rater_scores=self.rater_scores.take(pa.array(rows)),
             tokens={name: tokens.select(rows) for name, tokens in self.tokens.items()},
+            side_tokens={name: tokens.select(rows) for name, tokens in self.side_tokens.items()},
             history_offsets=(), history=None)
         return selected.with_image_history(self.history_offsets)
 

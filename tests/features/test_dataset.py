@@ -143,6 +143,19 @@ def test_side_tokens_are_read_beside_the_front_ones_and_frames_without_them_are_
         load_split(tmp_path / "front", "training", ["vit"], ["vit"], ["vit"])
 
 
+def test_selected_frames_keep_their_own_side_tokens(tmp_path):
+    toy = write_toy_cache(tmp_path, sequences=6, frames_per_sequence=5, encoders={"vit": 4},
+                          token_grid="3x2", side_tokens=True)
+    data = load_split(toy.path, "training", ["vit"], ["vit"], ["vit"])
+    rows = np.array([17, 3, 29, 0, 11])
+    for placed in (data, data.to("cpu", token_placement="device")):
+        selected = placed.select(rows)
+        assert len(selected.side_tokens["vit"]) == len(rows)
+        batch = selected.batch(torch.arange(len(rows)), ["vit"], ["vit"], side_tokens=["vit"])
+        expected = np.stack([toy.side_tokens["vit"][name] for name in data.frame_names[rows]])
+        np.testing.assert_array_equal(batch.side_tokens["vit"].numpy(), expected)
+
+
 def test_blank_images_keep_one_row_wherever_the_split_is_moved(tmp_path):
     write_toy_cache(tmp_path, sequences=6, frames_per_sequence=5, encoders={"vit": 4}, token_grid="3x2")
     data = load_split(tmp_path, "training", ["vit"], tokens=["vit"]).with_blank_images()
