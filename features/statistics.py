@@ -27,13 +27,14 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+import zarr
 
 from common.atomic import atomic_file
 from common.errors import UsageError
 from features import manifest
 from features.kinematics import FUTURE_XY_VALUES, table_path
 from features.outputs import output_path, split_inputs
-from features.store import TOKEN_GROUPS, TokenFile, shard_groups, token_files
+from features.store import TOKEN_GROUPS, TokenFile, group_path, token_files
 from wod_e2e import schema
 
 STATISTICS_DIR = "statistics"  # in manifest.MANIFEST_DIR: what a run knows of its data without reading it
@@ -109,7 +110,7 @@ def _computed(cache: str | os.PathLike, stage: str, input_name: str) -> dict[str
     kind, _, encoder = stage.partition("/")
     if kind == "kinematics":
         return kinematics_sums(pq.read_table(table_path(cache, input_name), columns=["past_states", "future_xy"]))
-    group = next(g for g in shard_groups(cache, encoder) if g.attrs.get("source_file") == input_name)
+    group = zarr.open_group(group_path(cache, encoder, input_name), mode="r")
     if kind == "images":
         return {"embeddings": Sums.of(group["embeddings"])}
     stored = group[TOKEN_GROUPS[kind]]
