@@ -464,8 +464,12 @@ def cache_normalization(cache: str | os.PathLike, split: str, network: ModelConf
     """The means and standard deviations the model normalises its inputs by: those of every frame of
     `split`, from the sums the cache records (features/statistics.py), never from reading the values
     at each start. With blank images, each encoder's input is its one blank row: centred on it."""
+    read: dict[str, dict[str, statistics.Sums]] = {}  # stage -> its sums, read once (kinematics has two fields)
+
     def moments(stage: str, field: str, shape: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, std = statistics.split_statistics(cache, split, stage)[field].moments(MIN_STD)
+        if stage not in read:
+            read[stage] = statistics.split_statistics(cache, split, stage)
+        mean, std = read[stage][field].moments(MIN_STD)
         return torch.from_numpy(mean).view(shape), torch.from_numpy(std).view(shape)
 
     def blank(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -332,6 +332,16 @@ def test_normalization_is_the_splits_as_the_cache_records_it_never_another_split
     assert (blank.embedding_std["vit"] == 1).all()
 
 
+def test_normalization_reads_each_stages_sums_once(cache, tmp_path, monkeypatch):
+    data = load_split(cache, "training", ["vit"])
+    network = model_config(config(cache, tmp_path / "run"), data)
+    stages, read = [], statistics.split_statistics
+    monkeypatch.setattr(statistics, "split_statistics",
+                        lambda cache, split, stage: stages.append(stage) or read(cache, split, stage))
+    cache_normalization(cache, "training", network, data)
+    assert sorted(stages) == ["images/vit", "kinematics"]  # kinematics once, for past and future both
+
+
 class RecordingWriter:
     """Stands in for TensorBoard's SummaryWriter: keeps what the run logs to it."""
 
