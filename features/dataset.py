@@ -285,7 +285,7 @@ class SplitData:
         (in pinned memory where `pin`, for an asynchronous copy to a GPU): encoder -> [B, T, C],
         SIDE + encoder -> [B, T', C] its side-camera tokens, and HISTORY -> [B H, T, C], the past
         frames' of `history_encoder` (a missing one: row 0's), whose rows come from `history`, a
-        host copy of `self.history` [N, H] (taken here if not given)."""
+        host copy of `self.history` [N, H] (if not given, the rows of these frames are copied here)."""
         def host(values: np.ndarray) -> torch.Tensor:
             tensor = torch.from_numpy(values)
             return tensor.pin_memory() if pin else tensor
@@ -294,8 +294,9 @@ class SplitData:
         read |= {SIDE + name: host(self.side_tokens[name].read(rows)) for name in side_tokens
                  if not self.side_tokens[name].resident}
         if history_encoder in tokens and not self.tokens[history_encoder].resident:
-            history = self.history.cpu().numpy() if history is None else history
-            past_rows = history[rows].clip(min=0).reshape(-1)  # [B H]
+            past = (history[rows] if history is not None else  # [B, H]: only these frames' rows leave the device
+                    self.history.index_select(0, torch.from_numpy(rows).to(self.history.device)).cpu().numpy())
+            past_rows = past.clip(min=0).reshape(-1)  # [B H]
             read[HISTORY] = host(self.tokens[history_encoder].read(past_rows))
         return read
 
