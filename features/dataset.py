@@ -247,7 +247,7 @@ class SplitData:
         (`read_streamed` of these frames, done ahead of time by a `BatchStream`), else they are read
         from the cache now."""
         names = self.embeddings if encoders is None else encoders
-        if read is None and self.streams(tokens, history_encoder, side_tokens):
+        if read is None and self.streams(tokens, side_tokens):
             read = self.read_streamed(index.cpu().numpy(), tokens, history_encoder, side_tokens=side_tokens)
         history = present = None
         if history_encoder is not None:
@@ -271,11 +271,10 @@ class SplitData:
                      {name: self.side_tokens[name].gather(index) if self.side_tokens[name].resident
                       else moved(read[SIDE + name], index.device) for name in side_tokens})
 
-    def streams(self, tokens: Sequence[str], history_encoder: str | None = None,
-                side_tokens: Sequence[str] = ()) -> bool:
-        """Whether a batch of these tokens (and past frames, and side-camera tokens) reads from the cache."""
-        wanted = {*tokens, *((history_encoder,) if history_encoder in tokens else ())}
-        return (any(not self.tokens[name].resident for name in wanted)
+    def streams(self, tokens: Sequence[str], side_tokens: Sequence[str] = ()) -> bool:
+        """Whether a batch of these tokens (and side-camera tokens) reads from the cache; its past frames'
+        images are tokens only of an encoder among `tokens`, read where that encoder's are."""
+        return (any(not self.tokens[name].resident for name in tokens)
                 or any(not self.side_tokens[name].resident for name in side_tokens))
 
     def read_streamed(self, rows: np.ndarray, tokens: Sequence[str], history_encoder: str | None = None,
@@ -390,7 +389,7 @@ class BatchStream:
         self.side_tokens = tuple(side_tokens)
         self.steps = iter(steps)
         self.pin = self.device.type == "cuda"
-        streams = data.streams(self.tokens, history_encoder, self.side_tokens)
+        streams = data.streams(self.tokens, self.side_tokens)
         self.pool = concurrent.futures.ThreadPoolExecutor(READ_THREADS) if streams else None
         self.history = data.history.cpu().numpy() if streams and data.history is not None else None
         self.pending: collections.deque = collections.deque()
