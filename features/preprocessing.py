@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -136,14 +135,14 @@ def _per_channel(values: tuple[float, ...], device: torch.device) -> torch.Tenso
     return torch.tensor(values).view(1, -1, 1, 1).to(device)
 
 
-def upload(panoramas: Sequence[np.ndarray], device: torch.device) -> torch.Tensor:
-    """uint8 RGB panoramas (B of [S, S, 3], or one [B, S, S, 3] array) -> [B, S, S, 3] on `device`.
+def upload(panoramas: np.ndarray, device: torch.device) -> torch.Tensor:
+    """uint8 RGB panoramas [B, S, S, 3] -> the same on `device`.
 
     On CUDA in one copy from pinned memory that the host does not wait for (the kernels that read
     the batch queue behind it), so that every encoder of a batch shares one transfer.
     """
     if device.type != "cuda":
-        return torch.from_numpy(panoramas if isinstance(panoramas, np.ndarray) else np.stack(panoramas))
-    pinned = torch.empty((len(panoramas), *panoramas[0].shape), dtype=torch.uint8, pin_memory=True)
-    np.stack(panoramas, out=pinned.numpy())
+        return torch.from_numpy(panoramas)
+    pinned = torch.empty(panoramas.shape, dtype=torch.uint8, pin_memory=True)
+    pinned.numpy()[...] = panoramas
     return pinned.to(device, non_blocking=True)
