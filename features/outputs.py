@@ -17,7 +17,7 @@ from pathlib import Path
 
 from features import manifest
 from features.kinematics import KINEMATICS_DIR, table_path
-from features.store import TOKEN_GROUPS, group_path, shard_groups
+from features.store import TOKEN_GROUPS, group_path, shard_groups, tokens_path
 from wod_e2e.shards import split_of
 
 
@@ -25,8 +25,9 @@ def output_path(cache: str | os.PathLike, stage: str, input_name: str) -> Path:
     kind, _, encoder = stage.partition("/")
     if kind == "kinematics":
         return table_path(cache, input_name)
-    group = group_path(cache, encoder, input_name)
-    return group / TOKEN_GROUPS[kind] if kind in TOKEN_GROUPS else group
+    if kind in TOKEN_GROUPS:
+        return tokens_path(cache, encoder, input_name, TOKEN_GROUPS[kind])
+    return group_path(cache, encoder, input_name)
 
 
 def split_inputs(cache: str | os.PathLike, split: str, stage: str) -> list[str]:
