@@ -328,7 +328,8 @@ def load_encoder(name: str, spec: str | None = None, device: str = "cpu",
     torch_device = torch.device(device)
     if torch_device.type == "cuda" and not torch.cuda.is_available():
         raise UsageError(f"device {device!r} asked for, but CUDA is not available here")
-    dtype = precision_dtype(precision or native_precision(torch_device), torch_device)  # refused before loading
+    precision = precision or native_precision(torch_device)
+    dtype = precision_dtype(precision, torch_device)  # refused before loading
     weights = load_weights(name, spec, torch_device, backbones_dir)
     preprocessing = Preprocessing.from_processor(weights.processor, weights.source)
     metadata = {
@@ -337,7 +338,7 @@ def load_encoder(name: str, spec: str | None = None, device: str = "cpu",
         "parameters": sum(p.numel() for p in weights.model.parameters()),  # for the submission's model size
         "pretrained": weights.pretrained,
         "preprocessing": preprocessing.describe(),
-        "dtype": str(dtype or torch.float32).removeprefix("torch."),
+        "dtype": precision,
     }
     if name == "vit":
         metadata["pooler_pretrained"] = metadata["pretrained"] and not weights.pooler_seeded
