@@ -54,6 +54,7 @@ from features.store import (
     encoder_metadata,
     read_blank_embedding,
     read_embeddings,
+    shard_groups,
     token_files,
     token_groups,
 )
@@ -479,10 +480,11 @@ def load_split(cache: str | os.PathLike, split: str, encoders: Sequence[str] = (
 
     # Join: for each kinematics row, its row in every encoder's embeddings (null where missing).
     keep = np.ones(len(names), dtype=bool)
-    rows, metadata = {}, {}
+    rows, metadata, shards = {}, {}, {}
     for encoder in dict.fromkeys(encoders):
-        metadata[encoder] = encoder_metadata(cache, encoder, split)
-        encoder_names, embeddings = read_embeddings(cache, encoder, split)
+        shards[encoder] = shard_groups(cache, encoder, split)  # listed once, read by all below
+        metadata[encoder] = encoder_metadata(cache, encoder, split, shards[encoder])
+        encoder_names, embeddings = read_embeddings(cache, encoder, split, shards[encoder])
         encoder_names = pa.array(encoder_names, pa.string())
         _check_unique(encoder_names, f"{cache}/features/{encoder}", "frame_names")
         positions = pc.index_in(names, value_set=encoder_names)
@@ -496,7 +498,7 @@ def load_split(cache: str | os.PathLike, split: str, encoders: Sequence[str] = (
     for encoder in dict.fromkeys(side_tokens):
         if encoder not in rows:
             raise UsageError(f"side-camera tokens of '{encoder}' asked for without its embeddings")
-        side_groups[encoder] = token_groups(cache, encoder, split, SIDE_TOKENS_GROUP)
+        side_groups[encoder] = token_groups(cache, encoder, split, SIDE_TOKENS_GROUP, shards[encoder])
         with_sides = np.concatenate([group["present"][:] for group in side_groups[encoder]])[rows[encoder][0]]
         if not with_sides[keep].all():
             logger.warning("%d of %d '%s' frames have no '%s' side-camera tokens (preprocessed without their side "
@@ -519,7 +521,8 @@ def load_split(cache: str | os.PathLike, split: str, encoders: Sequence[str] = (
     for encoder in dict.fromkeys(tokens):
         if encoder not in rows:
             raise UsageError(f"tokens of '{encoder}' asked for without its embeddings")
-        image_tokens[encoder] = _image_tokens(token_groups(cache, encoder, split), rows[encoder][0][kept])
+        image_tokens[encoder] = _image_tokens(token_groups(cache, encoder, split, shards=shards[encoder]),
+                                              rows[encoder][0][kept])
     side_image_tokens = {encoder: _image_tokens(groups, rows[encoder][0][kept])
                          for encoder, groups in side_groups.items()}
 
@@ -544,7 +547,7 @@ def load_split(cache: str | os.PathLike, split: str, encoders: Sequence[str] = (
         initial_speed=torch.from_numpy(table["initial_speed"].to_numpy().astype(np.float32)),
         scenario_cluster=np.asarray(table["scenario_cluster"].to_pylist(), dtype=object),
         embeddings=embeddings,
-        blank_embeddings={e: torch.from_numpy(read_blank_embedding(cache, e, split)) for e in rows},
+        blank_embeddings={e: torch.from_numpy(read_blank_embedding(cache, e, split, shards[e])) for e in rows},
         encoder_metadata=metadata,
         rater_trajectories=table["rater_trajectories"],
         rater_scores=table["rater_scores"],

@@ -138,11 +138,12 @@ def write_tokens(cache: str | os.PathLike, encoder: str, source_file: str, frame
     return final
 
 
-def token_groups(cache: str | os.PathLike, encoder: str, split: str, group: str = TOKENS_GROUP) -> list[zarr.Group]:
+def token_groups(cache: str | os.PathLike, encoder: str, split: str, group: str = TOKENS_GROUP,
+                 shards: list[zarr.Group] | None = None) -> list[zarr.Group]:
     """The split's tokens groups (`group`: the front panorama's or the side cameras'), one per shard
-    group of `shard_groups` and in its order; refuses a split whose shards lack them or hold
-    different grids."""
-    groups = shard_groups(cache, encoder, split)
+    group of `shard_groups` (`shards`, where the caller has listed them) and in its order; refuses a
+    split whose shards lack them or hold different grids."""
+    groups = shard_groups(cache, encoder, split) if shards is None else shards
     lacking = [shard for shard in groups if group not in shard]
     if not groups or lacking:
         what = "side-camera image tokens" if group == SIDE_TOKENS_GROUP else "image tokens"
@@ -249,9 +250,11 @@ def _missing(cache, encoder: str, split: str) -> UsageError:
         f"{manifest.preprocess_hint(cache, f'--splits {split} --stages images --encoders {encoder}')}")
 
 
-def encoder_metadata(cache: str | os.PathLike, encoder: str, split: str) -> dict:
-    """The metadata shared by all of a split's groups; refuses groups made by different checkpoints."""
-    groups = shard_groups(cache, encoder, split)
+def encoder_metadata(cache: str | os.PathLike, encoder: str, split: str,
+                     shards: list[zarr.Group] | None = None) -> dict:
+    """The metadata shared by all of a split's groups (`shards`, where the caller has listed them with
+    `shard_groups`); refuses groups made by different checkpoints."""
+    groups = shard_groups(cache, encoder, split) if shards is None else shards
     if not groups:
         raise _missing(cache, encoder, split)
     identities = {group.attrs.get("identity") for group in groups}
@@ -261,16 +264,21 @@ def encoder_metadata(cache: str | os.PathLike, encoder: str, split: str) -> dict
     return {k: v for k, v in groups[0].attrs.items() if k not in ("split", "source_file", "rows")}
 
 
-def read_embeddings(cache: str | os.PathLike, encoder: str, split: str) -> tuple[np.ndarray, np.ndarray]:
-    """(frame_names [N] object array of str, embeddings [N, D] float16) of every cached frame of a split."""
-    encoder_metadata(cache, encoder, split)  # fails clearly when absent or mixed
-    groups = shard_groups(cache, encoder, split)
+def read_embeddings(cache: str | os.PathLike, encoder: str, split: str,
+                    shards: list[zarr.Group] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(frame_names [N] object array of str, embeddings [N, D] float16) of every cached frame of a split
+    (of its groups `shards`, where the caller has listed them with `shard_groups`)."""
+    groups = shard_groups(cache, encoder, split) if shards is None else shards
+    encoder_metadata(cache, encoder, split, groups)  # fails clearly when absent or mixed
     names = np.concatenate([group["frame_names"][:].astype(object) for group in groups])
     embeddings = np.concatenate([group["embeddings"][:] for group in groups])
     return names, embeddings
 
 
-def read_blank_embedding(cache: str | os.PathLike, encoder: str, split: str) -> np.ndarray:
-    """[D] float16: the encoder's embedding of an all-black panorama (the blank-image ablation)."""
-    encoder_metadata(cache, encoder, split)
-    return shard_groups(cache, encoder, split)[0]["blank_embedding"][:]
+def read_blank_embedding(cache: str | os.PathLike, encoder: str, split: str,
+                         shards: list[zarr.Group] | None = None) -> np.ndarray:
+    """[D] float16: the encoder's embedding of an all-black panorama (the blank-image ablation); of the
+    split's groups `shards`, where the caller has listed them with `shard_groups`."""
+    groups = shard_groups(cache, encoder, split) if shards is None else shards
+    encoder_metadata(cache, encoder, split, groups)
+    return groups[0]["blank_embedding"][:]

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from common.errors import BadInput, UsageError
-from features import store
+from features import dataset, store
 from features.dataset import BatchStream, holdout_split, load_split
 from features.kinematics import kinematics_table, write_kinematics
 from features.store import write_embeddings
@@ -154,6 +154,19 @@ def test_selected_frames_keep_their_own_side_tokens(tmp_path):
         batch = selected.batch(torch.arange(len(rows)), ["vit"], ["vit"], side_tokens=["vit"])
         expected = np.stack([toy.side_tokens["vit"][name] for name in data.frame_names[rows]])
         np.testing.assert_array_equal(batch.side_tokens["vit"].numpy(), expected)
+
+
+def test_load_split_lists_each_encoders_shard_groups_once(tmp_path, monkeypatch):
+    write_toy_cache(tmp_path, sequences=4, frames_per_sequence=3, encoders={"vit": 4, "clip": 4},
+                    token_grid="3x2", side_tokens=True)
+    listed, real = [], store.shard_groups
+    def counted(cache, encoder, split=None):
+        listed.append(encoder)
+        return real(cache, encoder, split)
+    monkeypatch.setattr(store, "shard_groups", counted)
+    monkeypatch.setattr(dataset, "shard_groups", counted)
+    load_split(tmp_path, "training", ["vit", "clip"], ["vit", "clip"], ["vit"])
+    assert sorted(listed) == ["clip", "vit"]
 
 
 def test_blank_images_keep_one_row_wherever_the_split_is_moved(tmp_path):
