@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
+import importlib
 import os
 import sys
 from types import ModuleType
@@ -31,59 +33,9 @@ class _Parser(argparse.ArgumentParser):
 # names each command's module by a function that imports it, called only when that command is parsed:
 # `mtrvp --help` and a mistyped call answer at once instead of importing torch first.
 
-def _synth():
-    from pipeline import synthesize
-    return synthesize
-
-
-def _inspect():
-    from pipeline import inspect
-    return inspect
-
-
-def _slim():
-    from pipeline import slim
-    return slim
-
-
-def _preprocess():
-    from pipeline import preprocess
-    return preprocess
-
-
-def _train():
-    from model import train
-    return train
-
-
-def _tune():
-    from model import tune
-    return tune
-
-
-def _score():
-    from model import score
-    return score
-
-
-def _compare():
-    from model import compare
-    return compare
-
-
-def _submit():
-    from model import submission
-    return submission
-
-
-def _demo():
-    from model import demo
-    return demo
-
-
-def _bench():
-    import bench.__main__
-    return bench.__main__
+def _module(name: str) -> Callable[[], ModuleType]:
+    """A function that imports the module `name` (and returns it) when called."""
+    return functools.partial(importlib.import_module, name)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,48 +48,51 @@ class Command:
 COMMANDS = {
     "synth": Command("write a synthetic WOD-E2E dataset in the real format",
                      "Write the three splits of a synthetic WOD-E2E, shards named and framed like the real "
-                     "ones, plus the side JSON files.", _synth),
+                     "ones, plus the side JSON files.", _module("pipeline.synthesize")),
     "inspect": Command("summarise shards before a long job",
                        "Read, CRC-check and parse every record; report frames, sequences, splits, cameras, "
-                       "intents, rated frames and problems.", _inspect),
+                       "intents, rated frames and problems.", _module("pipeline.inspect")),
     "slim": Command("copy a WOD-E2E directory keeping only some cameras (default: the three front ones)",
                     "Write every shard and side file of DATA into OUT under the same names, with only the "
                     "chosen cameras' images; each copy is checked against its input before it counts as done. "
-                    "Incremental and safe to kill: a rerun copies only what is missing or stale.", _slim),
+                    "Incremental and safe to kill: a rerun copies only what is missing or stale.",
+                    _module("pipeline.slim")),
     "preprocess": Command("shards -> cached kinematics (Parquet) and embeddings (Zarr)",
                           "Stage 2 writes CACHE/kinematics (Parquet), stage 1 CACHE/features (Zarr) with the "
                           "frozen encoders. Only missing or stale outputs are computed; safe to kill and rerun. "
-                          "Under torchrun each rank takes its share of the shards and its own GPU.", _preprocess),
+                          "Under torchrun each rank takes its share of the shards and its own GPU.",
+                          _module("pipeline.preprocess")),
     "train": Command("train an MTR-VP variant from the cache",
                      "Train from cached kinematics and embeddings (never a JPEG). For DDP run it under "
-                     "torchrun: torchrun --nproc_per_node=G cli.py train ...", _train),
+                     "torchrun: torchrun --nproc_per_node=G cli.py train ...", _module("model.train")),
     "tune": Command("fine-tune a run towards the raters on part of val, the rest held out",
                     "Fine-tune RUN on the rated frames of --fraction of the val sequences (split by sequence, "
                     "within each scenario cluster, by --seed), towards the rater trajectories weighted by their "
                     "scores; TUNED records the tuned sequences, and `score` and `compare` of it use only the "
-                    "others. Its figures are not comparable with an untuned run's on all of val.", _tune),
+                    "others. Its figures are not comparable with an untuned run's on all of val.",
+                    _module("model.tune")),
     "score": Command("score a run (or a submission file) on a split",
                      "Predict the split; score the model, the model with blank images and the kinematic "
                      "baselines with the official RFS and ADE; write metrics.json, predictions.npz and "
-                     "report.html.", _score),
+                     "report.html.", _module("model.score")),
     "compare": Command("two scored runs: each headline figure's difference and its interval",
                        "Compare two runs scored on the same split (or one run's predictions with and without "
                        "images) with the bootstrap over sequences: a difference only when its interval excludes "
-                       "zero, \"no measurable difference\" otherwise.", _compare),
+                       "zero, \"no measurable difference\" otherwise.", _module("model.compare")),
     "submit": Command("write a challenge submission for the test split",
                       "The top-1 trajectory of each listed test frame (--select: the most probable mode, the "
                       "minimum-Bayes-risk one, ...; --ensemble: chosen among several runs' modes) as "
-                      "E2EDChallengeSubmission shards in one tar.gz.", _submit),
+                      "E2EDChallengeSubmission shards in one tar.gz.", _module("model.submission")),
     "demo": Command("the whole paper on synthetic WOD-E2E, end to end",
                     "Generate the synthetic dataset, preprocess it with tiny ViT/CLIP/DINOv2 and the "
                     "thumbnail feature, train MTR-VP, Vision Fusion, CLIP & DINOv2 and the ablations, score "
                     "them on val, write the test submission and DIR/report.html. A rerun reuses everything "
-                    "finished.", _demo),
+                    "finished.", _module("model.demo")),
     "bench": Command("run every benchmark and print one table",
                      "I/O, panorama, stage 2, stage 1 per encoder, peak memory, training data path and metric "
                      "speed, each beside its reference and target; --gpu: the GPU check (stage 1 fed from "
                      "realistic frames, autocast against float32, training with and without torchrun, score "
-                     "and submit on the GPU against the CPU).", _bench),
+                     "and submit on the GPU against the CPU).", _module("bench.__main__")),
 }
 
 
