@@ -58,17 +58,22 @@ class Ensemble:
     @property
     def encoders(self) -> tuple[str, ...]:
         """The cached embeddings the members read, each once: the SplitData `predict` needs."""
-        return tuple(dict.fromkeys(name for member in self.members for name in member.encoders))
+        return self._each_once("encoders")
 
     @property
     def token_encoders(self) -> tuple[str, ...]:
         """The encoders whose image tokens any member reads."""
-        return tuple(dict.fromkeys(name for member in self.members for name in member.token_encoders))
+        return self._each_once("token_encoders")
 
     @property
     def side_token_encoders(self) -> tuple[str, ...]:
         """The encoders whose side-camera tokens any member reads (`train --side-tokens`)."""
-        return tuple(dict.fromkeys(name for member in self.members for name in member.side_token_encoders))
+        return self._each_once("side_token_encoders")
+
+    def _each_once(self, encoders: str) -> tuple[str, ...]:
+        """The names of the members' `encoders` (an attribute of TrainedRun: encoders, token_encoders...),
+        member after member, each once."""
+        return tuple(dict.fromkeys(name for member in self.members for name in getattr(member, encoders)))
 
     @property
     def blank_images(self) -> bool:
