@@ -112,15 +112,15 @@ class Ensemble:
         (None unless every member has a mode scorer). `data` holds the embeddings and tokens of every
         member (`encoders`)."""
         temperatures = self.temperatures or (1.0,) * len(self.members)
-        predictions = [member.predict(data, blank_images, batch_size, rows, temperature, mode_scores=True)
+        scored = mode_scores and self.has_mode_scorer  # the members' scorers run only where they are all used
+        predictions = [member.predict(data, blank_images, batch_size, rows, temperature, mode_scores=scored)
                        for member, temperature in zip(self.members, temperatures)]
-        trajectories = np.concatenate([trajectory for trajectory, _, _ in predictions], axis=1)
-        probabilities = np.concatenate([probability for _, probability, _ in predictions], axis=1)
+        trajectories = np.concatenate([prediction[0] for prediction in predictions], axis=1)
+        probabilities = np.concatenate([prediction[1] for prediction in predictions], axis=1)
         probabilities = probabilities / len(self.members)  # each member weighs the same; a frame's sum to 1
         if not mode_scores:
             return trajectories, probabilities
-        scores = (np.concatenate([score for _, _, score in predictions], axis=1) if self.has_mode_scorer
-                  else None)
+        scores = np.concatenate([prediction[2] for prediction in predictions], axis=1) if scored else None
         return trajectories, probabilities, scores
 
     def describe(self) -> list[dict]:
