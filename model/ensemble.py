@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from pathlib import Path
-from typing import Sequence
+from typing import Hashable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -36,7 +36,7 @@ import torch
 from common.errors import UsageError
 from features.dataset import SplitData, holdout_split, load_split
 from model.checkpoint import CHECKPOINT_NAMES, DATA_FINGERPRINT, data_fingerprint, load_run, seed_runs
-from model.evaluation.select import fit_temperature
+from model.evaluation.select import CALIBRATED_SELECTIONS, check_selection, fit_temperature
 from model.network.loss import training_loss
 from model.predict import PREDICT_BATCH_SIZE, TrainedRun
 
@@ -169,11 +169,26 @@ def load_ensemble(run_dirs: Sequence[str | os.PathLike], checkpoint: str | os.Pa
     return Ensemble(tuple(load_run(path, checkpoint, device) for path in run_dirs), run_dirs)
 
 
-def calibrate(ensemble: Ensemble, cache: str | os.PathLike) -> Ensemble:
+def load_predictors(groups: Mapping[Hashable, Sequence[str | os.PathLike]], checkpoint: str | os.PathLike,
+                    device: str | torch.device, selection: str, cache: str | os.PathLike) -> dict[Hashable, Ensemble]:
+    """What predicts in `score` and `submit`: each group of run directories (`ensemble_members`) as one
+    Ensemble (`load_ensemble`), under the same keys; a `selection` that needs a mode scorer a member
+    lacks refused before anything predicts (`check_selection`), and each calibrated on `cache` where
+    the selection asks (`calibrate`), the groups sharing each training split's loading."""
+    predictors = {key: load_ensemble(run_dirs, checkpoint, device) for key, run_dirs in groups.items()}
+    for predictor in predictors.values():
+        check_selection(selection, predictor.members)
+    if selection in CALIBRATED_SELECTIONS:
+        splits: dict[tuple, SplitData] = {}
+        predictors = {key: calibrate(predictor, cache, splits) for key, predictor in predictors.items()}
+    return predictors
+
+
+def calibrate(ensemble: Ensemble, cache: str | os.PathLike, splits: dict[tuple, SplitData] | None = None) -> Ensemble:
     """The ensemble with each member's temperature fitted on its own holdout frames of `cache`, the
     cache it was trained on (`holdout_temperature`); members of one training split and encoders
-    share its loading."""
-    splits: dict[tuple, SplitData] = {}
+    share its loading, kept in `splits` where given (to share it with other ensembles of `cache`)."""
+    splits = {} if splits is None else splits
     temperatures = []
     for path, member in zip(ensemble.run_dirs, ensemble.members):
         split = member.train_config["split"]

@@ -26,12 +26,12 @@ from common.errors import BadInput, UsageError
 from common.options import option
 from features.dataset import load_split
 from model.checkpoint import SEED_DIR, seed_runs
-from model.ensemble import Ensemble, calibrate, ensemble_members, load_ensemble, run_paths
+from model.ensemble import Ensemble, ensemble_members, load_predictors, run_paths
 from model.evaluation.baselines import BASELINES
 from model.evaluation.bootstrap import Interval, describe
 from model.evaluation.metric_set import ScoringTargets, bootstrap_for, compare, frame_metrics, metric_set, summarize
 from model.evaluation.metrics import rated_frames
-from model.evaluation.select import CALIBRATED_SELECTIONS, SELECTIONS, check_selection, select_modes
+from model.evaluation.select import CALIBRATED_SELECTIONS, SELECTIONS, select_modes
 from model.report import html, plots
 from model.submission import SELECTIONS_HELP, check_predictions, read_submission
 from model.tune import TUNED_SPLIT, held_out, held_out_note, shared_tuning
@@ -122,15 +122,11 @@ def _predictors(config: ScoreConfig, device: str) -> dict[int | str | None, Ense
     """What predicts, each its own row of figures: {seed: its run} of a --seeds run, {None: the run}
     of one run, or {ENSEMBLE: all of them} with --ensemble; each calibrated where the selection asks."""
     if config.ensemble:
-        members = ensemble_members(config.run, ensemble=True)
-        predictors = {ENSEMBLE: load_ensemble(members, config.checkpoint, device)}
+        groups = {ENSEMBLE: ensemble_members(config.run, ensemble=True)}
     else:
         (run,) = ensemble_members(config.run, ensemble=False)
-        predictors = {seed: load_ensemble([path], config.checkpoint, device)
-                      for seed, path in (seed_runs(run) or {None: run}).items()}
-    if config.select in CALIBRATED_SELECTIONS:
-        predictors = {key: calibrate(predictor, config.cache) for key, predictor in predictors.items()}
-    return predictors
+        groups = {seed: [path] for seed, path in (seed_runs(run) or {None: run}).items()}
+    return load_predictors(groups, config.checkpoint, device, config.select, config.cache)
 
 
 def _default_out(config: ScoreConfig) -> Path:
@@ -150,8 +146,6 @@ def score(config: ScoreConfig) -> dict:
         raise UsageError("give --run RUN (a training run) or --submission FILE.tar.gz")
     out = Path(config.out) if config.out is not None else _default_out(config)
     predictors = _predictors(config, config.device or default_device())
-    for predictor in predictors.values():  # before anything is predicted
-        check_selection(config.select, predictor.members)
     first = next(iter(predictors.values()))
     data = load_split(config.cache, config.split, first.encoders, first.token_encoders,
                       first.side_token_encoders)

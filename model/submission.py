@@ -32,9 +32,9 @@ from common.options import option
 from features import manifest
 from features.dataset import load_split
 from features.kinematics import read_kinematics
-from model.ensemble import calibrate, ensemble_members, load_ensemble, run_paths
+from model.ensemble import ensemble_members, load_predictors, run_paths
 from model.evaluation.metrics import top1
-from model.evaluation.select import CALIBRATED_SELECTIONS, SELECTIONS, check_selection, select_modes
+from model.evaluation.select import SELECTIONS, select_modes
 from wod_e2e import schema
 from wod_e2e.frames import frame_key, frame_name
 from wod_e2e.shards import load_submission_frames
@@ -198,11 +198,8 @@ def submit(config: SubmitConfig) -> dict:
     if Path(config.out).is_dir():  # before the predictions, not after
         raise UsageError(f"--out {config.out} is a directory; give the file to write, e.g. "
                          f"{Path(config.out) / config.method_name}.tar.gz")
-    predictor = load_ensemble(ensemble_members(config.run, config.ensemble), config.checkpoint,
-                              config.device or default_device())
-    check_selection(config.select, predictor.members)
-    if config.select in CALIBRATED_SELECTIONS:
-        predictor = calibrate(predictor, config.cache)
+    (predictor,) = load_predictors({None: ensemble_members(config.run, config.ensemble)}, config.checkpoint,
+                                   config.device or default_device(), config.select, config.cache).values()
     data = load_split(config.cache, TEST_SPLIT, predictor.encoders, predictor.token_encoders,
                       predictor.side_token_encoders)
     data_dir = config.data or _data_dir(Path(config.cache), _first_source_file(config.cache))

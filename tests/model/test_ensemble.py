@@ -11,8 +11,8 @@ import cli
 from common.errors import UsageError
 from features.dataset import holdout_split, load_split
 from model import score, submission
-from model.checkpoint import checkpoint_path, load_run
-from model.ensemble import ensemble_members, load_ensemble
+from model.checkpoint import checkpoint_path, load_run, seed_runs
+from model.ensemble import ensemble_members, load_ensemble, load_predictors
 from model.evaluation.select import TEMPERATURE_RANGE, select_modes
 from model.submission import format_parameter_count, read_submission
 from model.train import TrainConfig, train, train_seeds
@@ -148,6 +148,16 @@ def test_a_single_run_is_calibrated_with_its_one_temperature(synthetic_cache, ru
     argmax = score.score(score.ScoreConfig(cache=synthetic_cache, run=runs["clip"], out=tmp_path / "argmax",
                                            report=False))
     assert result["ade_5s_top1"] == argmax["ade_5s_top1"]  # one run's argmax does not move with its temperature
+
+
+def test_the_seeds_of_a_run_calibrated_each_on_its_own_load_their_training_split_once(synthetic_cache, runs,
+                                                                                    monkeypatch):
+    loaded = []
+    monkeypatch.setattr("model.ensemble.load_split", lambda *key: loaded.append(key) or load_split(*key))
+    seeds = {seed: [path] for seed, path in seed_runs(runs["seeds"]).items()}  # as `score` predicts a --seeds run
+    predictors = load_predictors(seeds, "best", "cpu", "calibrated", synthetic_cache)
+    assert list(predictors) == list(seeds) and all(len(p.temperatures) == 1 for p in predictors.values())
+    assert len(loaded) == 1  # one training split, one set of encoders: loaded once for both seeds
 
 
 def test_submit_of_an_ensemble_writes_one_trajectory_per_listed_frame_chosen_among_all_modes(
