@@ -286,6 +286,7 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
     train_seconds, evaluation_seconds, last_evaluation = 0.0, 0.0, 0.0
     # this rank's share of each step's batch, its streamed tokens read ahead (features/dataset.py)
     shares = _rank_shares(train_rows, config.seed, steps_per_epoch, config.batch_size, place, start_step, total_steps)
+    clip_groups = raw_model.clipping_groups()  # the planner's, the scorer's: each clipped to its own norm
     with BatchStream(data, shares, device, network.encoders, network.token_encoders,
                      network.history_encoder, network.side_token_encoders) as batches:
         tick = time.perf_counter()
@@ -307,7 +308,7 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
             scaler.scale(loss).backward()
             if config.grad_clip > 0:
                 scaler.unscale_(optimizer)
-                for parameters in raw_model.clipping_groups():  # each clipped to its own norm
+                for parameters in clip_groups:
                     torch.nn.utils.clip_grad_norm_(parameters, config.grad_clip)
             scaler.step(optimizer)
             scaler.update()
