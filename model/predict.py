@@ -147,18 +147,18 @@ class TrainedRun:
         with `mode_scores` a third, the mode scorer's [M, K] (None where the run has none,
         `has_mode_scorer`)."""
         rows = None if rows is None else torch.as_tensor(rows)
-        return predict_rows(self.model, self._input(data, blank_images), rows, batch_size=batch_size,
+        return predict_rows(self.model, self.model_input(data, blank_images), rows, batch_size=batch_size,
                             temperature=temperature, mode_scores=mode_scores)
 
     def predict_logits(self, data: SplitData, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(trajectories [M, K, 20, 2], logits [M, K]) float32 of the frames at `rows` [M], as `predict`
         but before the softmax."""
-        return predict_logits(self.model, self._input(data, blank_images=False), torch.as_tensor(rows))
+        return predict_logits(self.model, self.model_input(data, blank_images=False), torch.as_tensor(rows))
 
     def attention(self, data: SplitData, rows, modes=None, blank_images: bool = False) -> ContextAttention:
         """Where the decoder looks in the frames at `rows` (`attention_rows`), whose top-1 modes are
         `modes` [M] (model.evaluation.select) where given, else the most probable."""
-        return attention_rows(self.model, self._input(data, blank_images), torch.as_tensor(rows),
+        return attention_rows(self.model, self.model_input(data, blank_images), torch.as_tensor(rows),
                               None if modes is None else torch.as_tensor(modes))
 
     def _check_tokens(self, layouts: dict[str, dict], loaded: dict[str, ImageTokens], what: str, short: str,
@@ -173,8 +173,9 @@ class TrainedRun:
                 raise UsageError(f"the cache's '{name}' {short} (grid {loaded[name].layout.get('grid')}) are not "
                                  f"the ones {self.checkpoint} was trained on (grid {layout.get('grid')})")
 
-    def _input(self, data: SplitData, blank_images: bool) -> SplitData:
-        """`data` checked against what the model was trained on; blank where asked or trained so."""
+    def model_input(self, data: SplitData, blank_images: bool) -> SplitData:
+        """`data` as the model is fed it (here and by model/tune.py): checked against what the model was
+        trained on; blank where asked or trained so."""
         for name in self.encoders:
             if name not in data.embeddings:
                 raise UsageError(f"{self.checkpoint} needs '{name}' embeddings: load the split with "

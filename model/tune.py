@@ -271,7 +271,7 @@ def tune(config: TuneConfig, show_progress: bool = True) -> dict:
     tuned = tuning_split(targets.sequence_id, rated, targets.cluster, config.fraction, config.seed)
     data = load_split(config.cache, TUNED_SPLIT, run.encoders, run.token_encoders, run.side_token_encoders)
     # the tuned sequences whole (their rated frames' past frames are theirs), as `predict` feeds the model
-    data = run._input(data.select(np.flatnonzero(np.isin(sequences_of(data), tuned))), blank_images=False)
+    data = run.model_input(data.select(np.flatnonzero(np.isin(sequences_of(data), tuned))), blank_images=False)
     frames = TunedFrames.of(targets.select(data.frame_names), device)
 
     batch_size = min(config.batch_size, len(frames))
