@@ -66,13 +66,12 @@ from model.checkpoint import TUNING, checkpoint_path, checkpoint_state, data_fin
 from model.evaluation.metric_set import NO_CLUSTER, ScoringTargets, frame_metrics
 from model.evaluation.metrics import pad_raters, rated_frames
 from model.network.loss import trust_region_distances
-from model.predict import TrainedRun, predict_rows
+from model.predict import TrainedRun, predict_logits
 from wod_e2e.frames import frame_key
 
 TUNED_SPLIT = "val"  # the one split with raters
 DEFAULT_EPOCHS = 20  # passes over the tuned rated frames, unless --epochs or --steps says otherwise
 OBJECTIVE = "score-weighted trust-region winner-takes-all against the raters (model/tune.py)"
-PROBABILITY_FLOOR = 1e-30  # the log of a probability that underflowed to 0, as a logit
 
 
 @dataclasses.dataclass
@@ -245,11 +244,11 @@ class TunedFrames:
     @torch.no_grad()
     def evaluate(self, model, data: SplitData) -> dict[str, float]:
         """The objective on all these frames in eval mode, and their top-1 RFS (in-sample: tuned on)."""
-        trajectories, probabilities = predict_rows(model, data, self.rows)  # [M, K, T, 2], [M, K]
-        logits = torch.from_numpy(probabilities).clamp(min=PROBABILITY_FLOOR).log()
+        trajectories, logits = predict_logits(model, data, self.rows)  # [M, K, T, 2], [M, K]
+        logits = torch.from_numpy(logits)
         objective, _ = self.objective(torch.from_numpy(trajectories).to(self.raters.device),
                                       logits.to(self.raters.device))
-        rfs = frame_metrics(trajectories, probabilities, self.targets)["rfs"]
+        rfs = frame_metrics(trajectories, logits.softmax(dim=-1).numpy(), self.targets)["rfs"]
         return {"tuned_objective": float(objective), "tuned_rfs_frame_mean": float(rfs.mean())}
 
 
