@@ -285,7 +285,7 @@ def train(config: TrainConfig, show_progress: bool = True) -> dict | None:
     logged_steps, postfix = 0, {}
     train_seconds, evaluation_seconds, last_evaluation = 0.0, 0.0, 0.0
     # this rank's share of each step's batch, its streamed tokens read ahead (features/dataset.py)
-    shares = _rank_shares(train_rows, config.seed, steps_per_epoch, config.batch_size, place, start_step, total_steps)
+    shares = rank_shares(train_rows, config.seed, steps_per_epoch, config.batch_size, place, start_step, total_steps)
     clip_groups = raw_model.clipping_groups()  # the planner's, the scorer's: each clipped to its own norm
     with BatchStream(data, shares, device, network.encoders, network.token_encoders,
                      network.history_encoder, network.side_token_encoders) as batches:
@@ -591,8 +591,8 @@ def _logged_step(line: str) -> float:
         return math.inf
 
 
-def _rank_shares(train_rows: torch.Tensor, seed: int, steps_per_epoch: int, batch_size: int, place: Processes,
-                 start_step: int, total_steps: int) -> Iterator[np.ndarray]:
+def rank_shares(train_rows: torch.Tensor, seed: int, steps_per_epoch: int, batch_size: int, place: Processes,
+                start_step: int, total_steps: int) -> Iterator[np.ndarray]:
     """This rank's rows of each step from `start_step` on, on the host: the step's slice of its
     epoch's permutation of the training rows, a function of (seed, epoch) so that every rank and
     every resumption computes it alike, and the rank's share of that slice."""

@@ -67,6 +67,7 @@ from model.evaluation.metric_set import NO_CLUSTER, ScoringTargets, frame_metric
 from model.evaluation.metrics import pad_raters, rated_frames
 from model.network.loss import trust_region_distances
 from model.predict import TrainedRun, predict_logits
+from model.train import rank_shares
 from wod_e2e.frames import frame_key
 
 TUNED_SPLIT = "val"  # the one split with raters
@@ -319,11 +320,11 @@ def _fit(model, data: SplitData, frames: TunedFrames, config: TuneConfig, batch_
     model.train()
     sums, logged, log = torch.zeros(3, device=device), 0, []
     progress = progress_bar(total=total_steps, desc="tune", disable=not show_progress, dynamic_ncols=True)
-    for step in range(total_steps):
-        epoch, position = divmod(step, steps_per_epoch)
-        if position == 0:
-            order = torch.from_numpy(np.random.default_rng((config.seed, epoch)).permutation(len(frames)))
-        picked = order[position * batch_size:(position + 1) * batch_size]  # [b] positions among the frames
+    # each step's positions among the frames, as `train` draws its rows (one process: the whole batch)
+    shares = rank_shares(torch.arange(len(frames)), config.seed, steps_per_epoch, batch_size, Processes(), 0,
+                         total_steps)
+    for step, share in zip(range(total_steps), shares):
+        picked = torch.from_numpy(share)  # [b] positions among the frames
         batch = data.batch(frames.rows[picked], model.config.encoders, model.config.token_encoders,
                            model.config.history_encoder, side_tokens=model.config.side_token_encoders).to(device)
         trajectories, logits = model(batch.past, batch.intent, batch.embeddings, batch.tokens, batch.history,
