@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from pathlib import Path
-from typing import Sequence
+from typing import Hashable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -36,7 +36,7 @@ import torch
 from common.errors import UsageError
 from features.dataset import SplitData, holdout_split, load_split
 from model.checkpoint import CHECKPOINT_NAMES, DATA_FINGERPRINT, data_fingerprint, load_run, seed_runs
-from model.evaluation.select import fit_temperature
+from model.evaluation.select import CALIBRATED_SELECTIONS, check_selection, fit_temperature
 from model.network.loss import training_loss
 from model.predict import PREDICT_BATCH_SIZE, TrainedRun
 
@@ -58,17 +58,22 @@ class Ensemble:
     @property
     def encoders(self) -> tuple[str, ...]:
         """The cached embeddings the members read, each once: the SplitData `predict` needs."""
-        return tuple(dict.fromkeys(name for member in self.members for name in member.encoders))
+        return self._each_once("encoders")
 
     @property
     def token_encoders(self) -> tuple[str, ...]:
         """The encoders whose image tokens any member reads."""
-        return tuple(dict.fromkeys(name for member in self.members for name in member.token_encoders))
+        return self._each_once("token_encoders")
 
     @property
     def side_token_encoders(self) -> tuple[str, ...]:
         """The encoders whose side-camera tokens any member reads (`train --side-tokens`)."""
-        return tuple(dict.fromkeys(name for member in self.members for name in member.side_token_encoders))
+        return self._each_once("side_token_encoders")
+
+    def _each_once(self, encoders: str) -> tuple[str, ...]:
+        """The names of the members' `encoders` (an attribute of TrainedRun: encoders, token_encoders...),
+        member after member, each once."""
+        return tuple(dict.fromkeys(name for member in self.members for name in getattr(member, encoders)))
 
     @property
     def blank_images(self) -> bool:
@@ -107,15 +112,15 @@ class Ensemble:
         (None unless every member has a mode scorer). `data` holds the embeddings and tokens of every
         member (`encoders`)."""
         temperatures = self.temperatures or (1.0,) * len(self.members)
-        predictions = [member.predict(data, blank_images, batch_size, rows, temperature, mode_scores=True)
+        scored = mode_scores and self.has_mode_scorer  # the members' scorers run only where they are all used
+        predictions = [member.predict(data, blank_images, batch_size, rows, temperature, mode_scores=scored)
                        for member, temperature in zip(self.members, temperatures)]
-        trajectories = np.concatenate([trajectory for trajectory, _, _ in predictions], axis=1)
-        probabilities = np.concatenate([probability for _, probability, _ in predictions], axis=1)
+        trajectories = np.concatenate([prediction[0] for prediction in predictions], axis=1)
+        probabilities = np.concatenate([prediction[1] for prediction in predictions], axis=1)
         probabilities = probabilities / len(self.members)  # each member weighs the same; a frame's sum to 1
         if not mode_scores:
             return trajectories, probabilities
-        scores = (np.concatenate([score for _, _, score in predictions], axis=1) if self.has_mode_scorer
-                  else None)
+        scores = np.concatenate([prediction[2] for prediction in predictions], axis=1) if scored else None
         return trajectories, probabilities, scores
 
     def describe(self) -> list[dict]:
@@ -164,11 +169,26 @@ def load_ensemble(run_dirs: Sequence[str | os.PathLike], checkpoint: str | os.Pa
     return Ensemble(tuple(load_run(path, checkpoint, device) for path in run_dirs), run_dirs)
 
 
-def calibrate(ensemble: Ensemble, cache: str | os.PathLike) -> Ensemble:
+def load_predictors(groups: Mapping[Hashable, Sequence[str | os.PathLike]], checkpoint: str | os.PathLike,
+                    device: str | torch.device, selection: str, cache: str | os.PathLike) -> dict[Hashable, Ensemble]:
+    """What predicts in `score` and `submit`: each group of run directories (`ensemble_members`) as one
+    Ensemble (`load_ensemble`), under the same keys; a `selection` that needs a mode scorer a member
+    lacks refused before anything predicts (`check_selection`), and each calibrated on `cache` where
+    the selection asks (`calibrate`), the groups sharing each training split's loading."""
+    predictors = {key: load_ensemble(run_dirs, checkpoint, device) for key, run_dirs in groups.items()}
+    for predictor in predictors.values():
+        check_selection(selection, predictor.members)
+    if selection in CALIBRATED_SELECTIONS:
+        splits: dict[tuple, SplitData] = {}
+        predictors = {key: calibrate(predictor, cache, splits) for key, predictor in predictors.items()}
+    return predictors
+
+
+def calibrate(ensemble: Ensemble, cache: str | os.PathLike, splits: dict[tuple, SplitData] | None = None) -> Ensemble:
     """The ensemble with each member's temperature fitted on its own holdout frames of `cache`, the
     cache it was trained on (`holdout_temperature`); members of one training split and encoders
-    share its loading."""
-    splits: dict[tuple, SplitData] = {}
+    share its loading, kept in `splits` where given (to share it with other ensembles of `cache`)."""
+    splits = {} if splits is None else splits
     temperatures = []
     for path, member in zip(ensemble.run_dirs, ensemble.members):
         split = member.train_config["split"]

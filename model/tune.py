@@ -66,13 +66,13 @@ from model.checkpoint import TUNING, checkpoint_path, checkpoint_state, data_fin
 from model.evaluation.metric_set import NO_CLUSTER, ScoringTargets, frame_metrics
 from model.evaluation.metrics import pad_raters, rated_frames
 from model.network.loss import trust_region_distances
-from model.predict import TrainedRun, predict_rows
+from model.predict import TrainedRun, predict_logits
+from model.train import rank_shares
 from wod_e2e.frames import frame_key
 
 TUNED_SPLIT = "val"  # the one split with raters
 DEFAULT_EPOCHS = 20  # passes over the tuned rated frames, unless --epochs or --steps says otherwise
 OBJECTIVE = "score-weighted trust-region winner-takes-all against the raters (model/tune.py)"
-PROBABILITY_FLOOR = 1e-30  # the log of a probability that underflowed to 0, as a logit
 
 
 @dataclasses.dataclass
@@ -245,11 +245,11 @@ class TunedFrames:
     @torch.no_grad()
     def evaluate(self, model, data: SplitData) -> dict[str, float]:
         """The objective on all these frames in eval mode, and their top-1 RFS (in-sample: tuned on)."""
-        trajectories, probabilities = predict_rows(model, data, self.rows)  # [M, K, T, 2], [M, K]
-        logits = torch.from_numpy(probabilities).clamp(min=PROBABILITY_FLOOR).log()
+        trajectories, logits = predict_logits(model, data, self.rows)  # [M, K, T, 2], [M, K]
+        logits = torch.from_numpy(logits)
         objective, _ = self.objective(torch.from_numpy(trajectories).to(self.raters.device),
                                       logits.to(self.raters.device))
-        rfs = frame_metrics(trajectories, probabilities, self.targets)["rfs"]
+        rfs = frame_metrics(trajectories, logits.softmax(dim=-1).numpy(), self.targets)["rfs"]
         return {"tuned_objective": float(objective), "tuned_rfs_frame_mean": float(rfs.mean())}
 
 
@@ -271,7 +271,7 @@ def tune(config: TuneConfig, show_progress: bool = True) -> dict:
     tuned = tuning_split(targets.sequence_id, rated, targets.cluster, config.fraction, config.seed)
     data = load_split(config.cache, TUNED_SPLIT, run.encoders, run.token_encoders, run.side_token_encoders)
     # the tuned sequences whole (their rated frames' past frames are theirs), as `predict` feeds the model
-    data = run._input(data.select(np.flatnonzero(np.isin(sequences_of(data), tuned))), blank_images=False)
+    data = run.model_input(data.select(np.flatnonzero(np.isin(sequences_of(data), tuned))), blank_images=False)
     frames = TunedFrames.of(targets.select(data.frame_names), device)
 
     batch_size = min(config.batch_size, len(frames))
@@ -320,11 +320,11 @@ def _fit(model, data: SplitData, frames: TunedFrames, config: TuneConfig, batch_
     model.train()
     sums, logged, log = torch.zeros(3, device=device), 0, []
     progress = progress_bar(total=total_steps, desc="tune", disable=not show_progress, dynamic_ncols=True)
-    for step in range(total_steps):
-        epoch, position = divmod(step, steps_per_epoch)
-        if position == 0:
-            order = torch.from_numpy(np.random.default_rng((config.seed, epoch)).permutation(len(frames)))
-        picked = order[position * batch_size:(position + 1) * batch_size]  # [b] positions among the frames
+    # each step's positions among the frames, as `train` draws its rows (one process: the whole batch)
+    shares = rank_shares(torch.arange(len(frames)), config.seed, steps_per_epoch, batch_size, Processes(), 0,
+                         total_steps)
+    for step, share in zip(range(total_steps), shares):
+        picked = torch.from_numpy(share)  # [b] positions among the frames
         batch = data.batch(frames.rows[picked], model.config.encoders, model.config.token_encoders,
                            model.config.history_encoder, side_tokens=model.config.side_token_encoders).to(device)
         trajectories, logits = model(batch.past, batch.intent, batch.embeddings, batch.tokens, batch.history,
