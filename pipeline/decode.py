@@ -21,6 +21,7 @@ import dataclasses
 import logging
 import math
 import os
+import shutil
 from multiprocessing import shared_memory
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -213,9 +214,8 @@ class PanoramaSlots:
         (writing past its end kills the process)."""
         if not os.path.isdir(SHARED_MEMORY):
             return False
-        room = os.statvfs(SHARED_MEMORY)
         blocks = count * per_record * RECORDS_PER_CHUNK * PANORAMA_BYTES
-        return blocks <= SHARED_MEMORY_SPARE * room.f_bavail * room.f_frsize
+        return blocks <= SHARED_MEMORY_SPARE * shutil.disk_usage(SHARED_MEMORY).free
 
     def view(self, name: str, count: int) -> np.ndarray:
         """[count, S, S, 3] uint8: what a worker wrote into block `name`, valid until it is given out again."""
