@@ -222,10 +222,12 @@ class PanoramaSlots:
         return np.ndarray((count, PANORAMA_SIZE, PANORAMA_SIZE, 3), np.uint8, buffer=self.blocks[name].buf)
 
     def close(self) -> None:
-        for block in self.blocks.values():
-            block.close()
-            block.unlink()
-        self.blocks = {}
+        """Close and remove every block, each of them even where another's close or unlink raises."""
+        blocks, self.blocks, self.free = self.blocks, {}, []
+        with contextlib.ExitStack() as each:
+            for block in blocks.values():
+                each.callback(block.unlink)
+                each.callback(block.close)  # runs before its unlink: the stack unwinds last in, first out
 
     def __enter__(self) -> PanoramaSlots:
         return self
