@@ -78,7 +78,7 @@ class ChunkResult:
     thumbnails: np.ndarray | None  # [n, grid * grid * 3] float32
     skipped_kinematics: list[dict]
     skipped_images: list[dict]
-    in_slot: int = 0  # panoramas written into the chunk's slot instead (n)
+    in_slot: bool = False  # the n panoramas (and the m side ones where the chunk asks for them) are in its slot
     # With `Chunk.sides`: which of the n frames have their side panorama [n] bool, those m panoramas
     # [m, S, S, 3] uint8 (or after the n in the slot) and their thumbnails [m, grid * grid * 3], and
     # the frames without, skipped by the side outputs only.
@@ -86,7 +86,6 @@ class ChunkResult:
     side_panoramas: np.ndarray | None = None
     side_thumbnails: np.ndarray | None = None
     skipped_sides: list[dict] = dataclasses.field(default_factory=list)
-    sides_in_slot: int = 0
 
 
 def skip_entry(error: BadInput) -> dict:
@@ -143,10 +142,11 @@ def read_chunk(chunk: Chunk) -> ChunkResult:
             # the reader can reuse that memory for the next record instead of faulting in fresh pages.
             frames.append(dataclasses.replace(frame, images={}) if images else frame)
             frame_offsets.append(offset)
-    in_slot = len(panoramas) if panoramas and chunk.panoramas and chunk.slot is not None else 0
-    sides_in_slot = len(side_panoramas) if in_slot and chunk.side_panoramas else 0
+    in_slot = bool(panoramas) and chunk.panoramas and chunk.slot is not None
+    sides_in_slot = in_slot and chunk.side_panoramas
     if in_slot:
-        np.stack(panoramas + side_panoramas[:sides_in_slot], out=_attached(chunk.slot, in_slot + sides_in_slot))
+        in_block = panoramas + (side_panoramas if sides_in_slot else [])
+        np.stack(in_block, out=_attached(chunk.slot, len(in_block)))
     return ChunkResult(
         kinematics=(kinematics_table(frames, frame_offsets, chunk.split, Path(chunk.path).name, chunk.clusters)
                     if chunk.kinematics else None),
@@ -162,8 +162,7 @@ def read_chunk(chunk: Chunk) -> ChunkResult:
                         else None),
         side_thumbnails=(thumbnail_embeddings(side_panoramas, chunk.side_thumbnail_grid)
                          if side_panoramas and chunk.side_thumbnail_grid is not None else None),
-        skipped_sides=skipped_sides,
-        sides_in_slot=sides_in_slot)
+        skipped_sides=skipped_sides)
 
 
 def _side_panorama(frame, skip: bool, skipped: list[dict], **location) -> np.ndarray | None:
@@ -291,9 +290,11 @@ class WorkerPool:
                     if following is not None:
                         pending.append(submit(following))
                     if result.in_slot:
-                        held = slots.view(chunk.slot, result.in_slot + result.sides_in_slot)  # fronts, then sides
-                        result = dataclasses.replace(result, panoramas=held[:result.in_slot], side_panoramas=(
-                            held[result.in_slot:] if result.sides_in_slot else result.side_panoramas))
+                        fronts = len(result.frame_names)
+                        sides = int(result.with_sides.sum()) if chunk.side_panoramas else 0
+                        held = slots.view(chunk.slot, fronts + sides)  # fronts, then sides
+                        result = dataclasses.replace(result, panoramas=held[:fronts], side_panoramas=(
+                            held[fronts:] if sides else result.side_panoramas))
                     yield chunk, result
                     if chunk.slot is not None:
                         slots.free.append(chunk.slot)  # used: a chunk to come may have it
