@@ -14,21 +14,27 @@ The workers also
   The parent's own Ctrl-C is held back until `submit` has finished (the pool starts workers
   there): raised halfway through starting one, it would leave a worker the pool does not know, and
   the pool's shutdown would wait for it forever.
+
+`submitted_ahead` feeds any executor from a lazy stream with a bounded number of submissions in
+flight, handing the results out in order.
 """
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import contextlib
 import ctypes
+import itertools
 import multiprocessing.context
 import os
 import signal
 import sys
 import threading
-from typing import Callable, Iterator
+from typing import Callable, Iterable, Iterator, TypeVar
 
 _PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
+T = TypeVar("T")
 
 
 class _WorkerProcess(multiprocessing.context.SpawnProcess):
@@ -86,6 +92,27 @@ def process_pool(workers: int, initializer: Callable | None = None,
         yield pool
     finally:
         pool.shutdown(cancel_futures=True)
+
+
+def submitted_ahead(items: Iterable[T], submit: Callable[[T], concurrent.futures.Future],
+                    window: int) -> Iterator[tuple[T, object]]:
+    """(item, submit(item).result()) for each of `items`, in order, with `window` of them submitted
+    ahead: `items` is read lazily, the next one taken and submitted as each result is handed out
+    (after it is ready, before it is yielded). On leaving early, an error included, the submissions
+    not handed out are cancelled and those already running waited for."""
+    remaining = iter(items)
+    pending = collections.deque((item, submit(item)) for item in itertools.islice(remaining, window))
+    try:
+        while pending:
+            item, future = pending.popleft()
+            result = future.result()
+            for following in itertools.islice(remaining, 1):
+                pending.append((following, submit(following)))
+            yield item, result
+    finally:
+        for _, future in pending:
+            future.cancel()
+        concurrent.futures.wait([future for _, future in pending])
 
 
 _claimed_device: str | None = None  # in a worker of `device_pool`: the device it holds

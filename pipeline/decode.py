@@ -14,8 +14,6 @@ default 64 MB), the panoramas are pickled as before, and a warning says so.
 
 from __future__ import annotations
 
-import collections
-import concurrent.futures
 import contextlib
 import dataclasses
 import logging
@@ -31,7 +29,7 @@ import numpy as np
 import pyarrow as pa
 
 from common.errors import BadInput
-from common.workers import process_pool
+from common.workers import process_pool, submitted_ahead
 from features.kinematics import kinematics_table
 from features.panorama import PANORAMA_SIZE, front_panorama, side_panorama
 from features.thumbnail import thumbnail_embeddings
@@ -266,7 +264,6 @@ class WorkerPool:
             yield from ((chunk, read_chunk(chunk)) for chunk in chunks)
             return
         window = max(self.workers * CHUNKS_IN_FLIGHT_PER_WORKER, math.ceil(frames_in_flight / RECORDS_PER_CHUNK))
-        remaining = iter(chunks)
         with contextlib.ExitStack() as stack:
             slots, needed = None, window + 1  # those in flight, and the one being handed out
             if PanoramaSlots.fit(needed, panoramas_per_record):
@@ -276,19 +273,15 @@ class WorkerPool:
                                "which costs the main process more (give a container --shm-size)",
                                SHARED_MEMORY, needed * panoramas_per_record * RECORDS_PER_CHUNK * PANORAMA_BYTES >> 20)
 
-            def submit(chunk: Chunk) -> tuple[Chunk, concurrent.futures.Future]:
+            def with_slot(chunk: Chunk) -> Chunk:
                 if slots is not None and chunk.panoramas:
                     chunk = dataclasses.replace(chunk, slot=slots.free.pop())
-                return chunk, self.pool.submit(read_chunk, chunk)
+                return chunk
 
-            pending = collections.deque(submit(chunk) for _, chunk in zip(range(window), remaining))
-            try:
-                while pending:
-                    chunk, future = pending.popleft()
-                    result = future.result()
-                    following = next(remaining, None)
-                    if following is not None:
-                        pending.append(submit(following))
+            results = submitted_ahead((with_slot(chunk) for chunk in chunks),
+                                      lambda chunk: self.pool.submit(read_chunk, chunk), window)
+            with contextlib.closing(results):  # on leaving: no worker writes a slot being removed
+                for chunk, result in results:
                     if result.in_slot:
                         fronts = len(result.frame_names)
                         sides = int(result.with_sides.sum()) if chunk.side_panoramas else 0
@@ -298,7 +291,3 @@ class WorkerPool:
                     yield chunk, result
                     if chunk.slot is not None:
                         slots.free.append(chunk.slot)  # used: a chunk to come may have it
-            finally:
-                for _, future in pending:
-                    future.cancel()
-                concurrent.futures.wait([future for _, future in pending])  # no worker writes a slot being removed

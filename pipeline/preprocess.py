@@ -47,6 +47,7 @@ from common.errors import BadInput, UsageError
 from common.options import option
 from common.processes import cores_per_rank, processes, return_freed_memory
 from common.progress import progress_bar
+from common.workers import submitted_ahead
 from features import manifest, statistics
 from features.encoder_names import CHECKPOINT_SPEC, DEFAULT_CHECKPOINTS, ENCODERS, THUMBNAIL_GRID
 from features.kinematics import kinematics_table, table_path, write_kinematics
@@ -324,11 +325,8 @@ def _chunks(runs: list[_ShardRun], indexing: concurrent.futures.Executor, config
     so that it is committed in its turn like the others. The shards are indexed INDEXING_THREADS
     ahead of the stream (each index is dropped once its chunks are made): never all of them."""
     skip = config.on_error == "skip"
-    ahead = collections.deque(indexing.submit(_index, run.shard.path) for run in runs[:INDEXING_THREADS])
-    for position, run in enumerate(runs):
-        records, run.index_errors = ahead.popleft().result()
-        if position + INDEXING_THREADS < len(runs):
-            ahead.append(indexing.submit(_index, runs[position + INDEXING_THREADS].shard.path))
+    indexed = submitted_ahead(runs, lambda run: indexing.submit(_index, run.shard.path), INDEXING_THREADS)
+    for run, (records, run.index_errors) in indexed:
         if run.index_errors and not skip:
             records = []  # the shard fails when committed, after the shards before it are
         run.records = len(records)
