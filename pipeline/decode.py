@@ -5,8 +5,8 @@ Kept apart from the stage runner so that a worker process imports only what it u
 transformers): with the spawn start method each worker imports this module afresh.
 
 A chunk's panoramas (16 of 442 KB) do not cross the pipe: the worker writes them into a block of
-shared memory that the main process made for that chunk (`PanoramaSlots`), and the main process
-copies them from there once, into the encoders' batch. Pickled, they were copied five times on the
+shared memory that the main process gave that chunk (`PanoramaSlots`, one set for the pool's life),
+and the main process copies them from there once, into the encoders' batch. Pickled, they were copied five times on the
 way, in the one process that feeds every encoder; the side panoramas follow the front ones in the
 same block, which is then twice the size. Where /dev/shm has no room for the blocks (a container's
 default 64 MB), the panoramas are pickled as before, and a warning says so.
@@ -178,7 +178,7 @@ def _side_panorama(frame, skip: bool, skipped: list[dict], **location) -> np.nda
         return None
 
 
-_slots_here: dict[str, shared_memory.SharedMemory] = {}  # in a worker: the main process's blocks it opened
+_slots_here: dict[str, shared_memory.SharedMemory] = {}  # in a worker: the pool's blocks it opened (kept for its life)
 
 
 def _attached(name: str, count: int) -> np.ndarray:
@@ -195,6 +195,7 @@ class PanoramaSlots:
     with). A context manager."""
 
     def __init__(self, count: int, per_record: int = 1):
+        self.per_record = per_record  # panoramas a record that a block has room for
         self.blocks = {}
         try:
             for _ in range(count):
@@ -239,55 +240,76 @@ def _single_threaded() -> None:
 
 
 class WorkerPool:
-    """`read_chunk` over a stream of chunks in order, with a bounded number in flight; inline when
-    workers == 0. A context manager: leaving it stops the workers."""
+    """`read_chunk` over streams of chunks in order, with a bounded number in flight; inline when
+    workers == 0. Its shared-memory blocks are made once, at the first chunk that carries panoramas,
+    and serve every stream it maps after: a worker keeps each block it opened for its life, so blocks
+    made afresh for each stream would pile up there, mapped though removed. None are made when no
+    chunk carries panoramas. A context manager: leaving it removes the blocks and stops the workers."""
 
     def __init__(self, workers: int):
         self.workers = workers
-        self._processes = contextlib.ExitStack()
-        self.pool = self._processes.enter_context(process_pool(workers, _single_threaded)) if workers else None
+        self._held = contextlib.ExitStack()
+        self.pool = self._held.enter_context(process_pool(workers, _single_threaded)) if workers else None
+        self.slots: PanoramaSlots | None = None  # the blocks, once made
+        self._slots_sized = False  # whether they were made, or found no room
 
     def __enter__(self) -> WorkerPool:
         return self
 
     def __exit__(self, *exc_info) -> None:
-        self._processes.close()
+        self._held.close()
+
+    def _slots_for(self, count: int, per_record: int) -> PanoramaSlots | None:
+        """The pool's blocks, made at the first call: `count` of them with room for `per_record`
+        panoramas a record; None, said once, where /dev/shm has no room for them."""
+        if not self._slots_sized:
+            self._slots_sized = True
+            if PanoramaSlots.fit(count, per_record):
+                self.slots = self._held.enter_context(PanoramaSlots(count, per_record))
+            else:
+                logger.warning("%s has no room for %d MB of panoramas in flight: they cross the pipe instead, "
+                               "which costs the main process more (give a container --shm-size)",
+                               SHARED_MEMORY, count * per_record * RECORDS_PER_CHUNK * PANORAMA_BYTES >> 20)
+        return self.slots
 
     def map(self, chunks: Iterable[Chunk], frames_in_flight: int = 0,
             panoramas_per_record: int = 1) -> Iterator[tuple[Chunk, ChunkResult]]:
         """(chunk, result) in the order of `chunks`, which is read lazily: the next chunk is taken
         as each result is handed out, so a stream of several shards keeps the workers busy across
         the shards' ends. In flight: two chunks per worker, and at least `frames_in_flight` records.
-        A result's panoramas are a view of shared memory, valid until the next result is asked for;
-        each block holds `panoramas_per_record` a record (2 where chunks ask for side panoramas)."""
+        A result's panoramas are a view of shared memory, valid until the next result is asked for.
+        The pool's blocks are made for the first stream that carries panoramas, with room for
+        `panoramas_per_record` a record (2 where chunks ask for side panoramas); a chunk that finds
+        none free with room for its panoramas sends them through the pipe."""
         if self.pool is None:
             yield from ((chunk, read_chunk(chunk)) for chunk in chunks)
             return
         window = max(self.workers * CHUNKS_IN_FLIGHT_PER_WORKER, math.ceil(frames_in_flight / RECORDS_PER_CHUNK))
-        with contextlib.ExitStack() as stack:
-            slots, needed = None, window + 1  # those in flight, and the one being handed out
-            if PanoramaSlots.fit(needed, panoramas_per_record):
-                slots = stack.enter_context(PanoramaSlots(needed, panoramas_per_record))
-            else:
-                logger.warning("%s has no room for %d MB of panoramas in flight: they cross the pipe instead, "
-                               "which costs the main process more (give a container --shm-size)",
-                               SHARED_MEMORY, needed * panoramas_per_record * RECORDS_PER_CHUNK * PANORAMA_BYTES >> 20)
+        taken = set()  # this stream's blocks: those of the chunks in flight and of the one handed out
 
-            def with_slot(chunk: Chunk) -> Chunk:
-                if slots is not None and chunk.panoramas:
-                    chunk = dataclasses.replace(chunk, slot=slots.free.pop())
-                return chunk
+        def with_slot(chunk: Chunk) -> Chunk:
+            # as many blocks as chunks in flight, and one for the chunk being handed out
+            slots = self._slots_for(window + 1, panoramas_per_record) if chunk.panoramas else None
+            if slots is not None and slots.free and 1 + chunk.side_panoramas <= slots.per_record:
+                chunk = dataclasses.replace(chunk, slot=slots.free.pop())
+                taken.add(chunk.slot)
+            return chunk
 
-            results = submitted_ahead((with_slot(chunk) for chunk in chunks),
-                                      lambda chunk: self.pool.submit(read_chunk, chunk), window)
-            with contextlib.closing(results):  # on leaving: no worker writes a slot being removed
-                for chunk, result in results:
-                    if result.in_slot:
-                        fronts = len(result.frame_names)
-                        sides = int(result.with_sides.sum()) if chunk.side_panoramas else 0
-                        held = slots.view(chunk.slot, fronts + sides)  # fronts, then sides
-                        result = dataclasses.replace(result, panoramas=held[:fronts], side_panoramas=(
-                            held[fronts:] if sides else result.side_panoramas))
-                    yield chunk, result
-                    if chunk.slot is not None:
-                        slots.free.append(chunk.slot)  # used: a chunk to come may have it
+        results = submitted_ahead((with_slot(chunk) for chunk in chunks),
+                                  lambda chunk: self.pool.submit(read_chunk, chunk), window)
+        try:
+            for chunk, result in results:
+                if result.in_slot:
+                    fronts = len(result.frame_names)
+                    sides = int(result.with_sides.sum()) if chunk.side_panoramas else 0
+                    held = self.slots.view(chunk.slot, fronts + sides)  # fronts, then sides
+                    result = dataclasses.replace(result, panoramas=held[:fronts], side_panoramas=(
+                        held[fronts:] if sides else result.side_panoramas))
+                yield chunk, result
+                if chunk.slot is not None:
+                    taken.discard(chunk.slot)
+                    self.slots.free.append(chunk.slot)  # used: a chunk to come may have it
+        finally:
+            results.close()  # the chunks not handed out cancelled, those running waited for: no worker writes a block
+            if taken:
+                self.slots.free.extend(taken)  # free for the pool's next stream

@@ -333,6 +333,30 @@ def test_the_pool_keeps_its_window_full_across_a_shard_end(synthetic_data):
     assert [seen for _, seen in handed_out] == [4, 5, 6, 6, 6, 6]
 
 
+def test_the_pool_makes_its_shared_memory_once_for_every_stream_and_none_where_no_panorama_travels(synthetic_data):
+    # A worker keeps every block it opened: blocks made afresh for each stream would pile up there.
+    shard = find_shards(synthetic_data, ("val",))[0].path
+    records = list(index_records(shard))[:3]
+
+    def chunks(panoramas):
+        return [Chunk(path=str(shard), split="val", start_index=k, offsets=[offset], kinematics=True,
+                      panoramas=panoramas, thumbnail_grid=None, clusters={}, skip=False) for k, offset, _ in records]
+
+    expected = np.stack([front_panorama(parse_frame(payload).images) for _, payload in read_records(shard, count=3)])
+    with WorkerPool(1) as pool:
+        assert all(result.kinematics.num_rows == 1 for _, result in pool.map(chunks(False)))
+        assert pool.slots is None  # kinematics alone: no block made
+        given = []
+        for _ in range(2):
+            for k, (chunk, result) in enumerate(pool.map(chunks(True))):
+                assert result.in_slot
+                np.testing.assert_array_equal(result.panoramas, expected[k:k + 1])
+                given.append(chunk.slot)
+        blocks = set(pool.slots.blocks)
+        assert set(given) <= blocks and len(blocks) == 2 * decode.CHUNKS_IN_FLIGHT_PER_WORKER + 1
+    assert not set(os.listdir("/dev/shm")) & {name.lstrip("/") for name in blocks}  # removed with the pool
+
+
 def _corrupt_record(path: Path, record: int) -> int:
     _, offset, length = list(index_records(path))[record]
     data = bytearray(path.read_bytes())
