@@ -256,6 +256,12 @@ class _ShardRun:
         """The encoders whose embeddings or tokens of the front panorama this shard writes."""
         return set(self.image_outputs) | set(self.token_outputs)
 
+    @property
+    def side_panoramas(self) -> bool:
+        """Whether the workers hand over the side panoramas: an encoder of this process wants them
+        (the thumbnail's side cells are made in the workers)."""
+        return self.batches is not None and bool(self.batches.side_grids)
+
     def release(self) -> None:
         """Drop what the shard's outputs were made of (host and device), once they are committed."""
         self.tables, self.names, self.thumbnails = [], [], []
@@ -338,7 +344,7 @@ def _chunks(runs: list[_ShardRun], indexing: concurrent.futures.Executor, config
                         kinematics=run.kinematics_output is not None, panoramas=run.batches is not None,
                         thumbnail_grid=thumbnail_grid if IN_WORKERS in images else None,
                         clusters=clusters if shard.split == "val" else {}, skip=skip,
-                        side_panoramas=run.batches is not None and bool(run.batches.side_grids),
+                        side_panoramas=run.side_panoramas,
                         side_thumbnail_grid=thumbnail_grid if IN_WORKERS in sides else None)
                   for part in _contiguous_runs(records)]
         run.chunks_left = len(chunks)
@@ -365,7 +371,7 @@ def _process_shards(plans: list[tuple[Shard, list[_Output]]], config: Preprocess
         stream = _chunks(runs, indexing, config, thumbnail.grid if thumbnail else None, clusters, bar)
         committed = time.perf_counter()
         with _Writer() as writer:
-            sides = any(run.side_outputs for run in runs)  # the shared-memory blocks take side panoramas too
+            sides = any(run.side_panoramas for run in runs)  # the shared-memory blocks take them too
             for chunk, result in workers.map(stream, frames_in_flight=FRAMES_IN_FLIGHT_BATCHES * config.batch_size,
                                              panoramas_per_record=1 + sides):
                 run = by_path[chunk.path]

@@ -357,6 +357,17 @@ def test_the_pool_makes_its_shared_memory_once_for_every_stream_and_none_where_n
     assert not set(os.listdir("/dev/shm")) & {name.lstrip("/") for name in blocks}  # removed with the pool
 
 
+def test_no_shared_memory_is_asked_for_where_no_panorama_travels(synthetic_data, tmp_path, monkeypatch, caplog):
+    # Kinematics and the thumbnail, side cells included, are made in the workers: no panorama is
+    # handed over, so no block is made and no warning about /dev/shm's room is given.
+    asked = []
+    monkeypatch.setattr(decode.PanoramaSlots, "fit", staticmethod(lambda count, per_record: asked.append(per_record)))
+    with caplog.at_level(logging.WARNING, logger="pipeline.decode"):
+        summary = _run(synthetic_data, tmp_path / "cache", splits=("val",), workers=1, side_cameras=True)
+    assert set(summary["stages"]) == {"kinematics", "images/thumbnail", "tokens/thumbnail", "side_tokens/thumbnail"}
+    assert asked == [] and "cross the pipe" not in caplog.text
+
+
 def _corrupt_record(path: Path, record: int) -> int:
     _, offset, length = list(index_records(path))[record]
     data = bytearray(path.read_bytes())
