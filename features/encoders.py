@@ -195,6 +195,7 @@ class EncoderBatches:
     With side grids, a batch also holds its frames' side panoramas (those that have them): an
     encoder given a side grid runs once over its front and side panoramas together, or over the
     side ones alone where its front outputs are not wanted (`front`), and keeps their pooled tokens.
+    Where no encoder runs over the front panoramas, they are only counted into batches, not copied.
     """
 
     def __init__(self, encoders: dict[str, PretrainedEncoder], batch_size: int, device: torch.device,
@@ -204,6 +205,8 @@ class EncoderBatches:
         self.grids = grids or {}  # encoder -> the grid of its tokens, for those whose tokens are wanted
         self.side_grids = side_grids or {}  # encoder -> the grid of its side tokens, for those whose are wanted
         self.front = set(encoders) if front is None else front  # the encoders whose front outputs are wanted
+        # Whether any encoder runs over the front panoramas: not where each wants its side tokens alone.
+        self.front_runs = any(name in self.front or name not in self.side_grids for name in encoders)
         self.filling: torch.Tensor | None = None  # [batch_size, S, S, 3] uint8 on the host
         self.filled = 0  # panoramas in it
         self.filling_sides: torch.Tensor | None = None  # [batch_size, S, S, 3] uint8: their side panoramas
@@ -213,22 +216,24 @@ class EncoderBatches:
         self.side_tokens: dict[str, list[torch.Tensor]] = {name: [] for name in self.side_grids}  # [m, T', C]
 
     def add(self, panoramas: np.ndarray, sides: np.ndarray | None = None, with_sides: np.ndarray | None = None) -> None:
-        """[n, S, S, 3] uint8 RGB, copied; with side grids, `sides` [m, S, S, 3] the side panoramas of
-        those frames where `with_sides` [n] bool is True (m of them), in the same order."""
+        """[n, S, S, 3] uint8 RGB, copied (only counted where no encoder runs over them); with side
+        grids, `sides` [m, S, S, 3] the side panoramas of those frames where `with_sides` [n] bool is
+        True (m of them), in the same order."""
         check_panoramas(panoramas)
         ends = None if sides is None else np.cumsum(with_sides)  # [n] side panoramas up to each frame
         taken = 0
         while taken < len(panoramas):
-            if self.filling is None:
+            if not self.filled:
                 # On a GPU a new pinned buffer each batch: torch's pinned allocator gives back one whose
                 # copy to the device has finished, so no batch is overwritten while it travels.
-                self.filling = torch.empty((self.batch_size, *panoramas.shape[1:]), dtype=torch.uint8,
-                                           pin_memory=self.device.type == "cuda")
+                shape, pinned = (self.batch_size, *panoramas.shape[1:]), self.device.type == "cuda"
+                if self.front_runs:
+                    self.filling = torch.empty(shape, dtype=torch.uint8, pin_memory=pinned)
                 if self.side_grids:
-                    self.filling_sides = torch.empty(self.filling.shape, dtype=torch.uint8,
-                                                     pin_memory=self.device.type == "cuda")
+                    self.filling_sides = torch.empty(shape, dtype=torch.uint8, pin_memory=pinned)
             part = panoramas[taken:taken + self.batch_size - self.filled]
-            self.filling.numpy()[self.filled:self.filled + len(part)] = part
+            if self.filling is not None:
+                self.filling.numpy()[self.filled:self.filled + len(part)] = part
             if ends is not None:
                 own = sides[ends[taken - 1] if taken else 0:ends[taken + len(part) - 1]]  # those frames' sides
                 self.filling_sides.numpy()[self.sides_filled:self.sides_filled + len(own)] = own
@@ -241,14 +246,14 @@ class EncoderBatches:
     def flush(self) -> None:
         """Send the batch being filled, whole or not, to the encoders."""
         if self.filled:
-            batch = self.filling[:self.filled]
+            batch = None if self.filling is None else self.filling[:self.filled]
             sides = None if self.filling_sides is None else self.filling_sides[:self.sides_filled]
             self.filling, self.filled = None, 0
             self.filling_sides, self.sides_filled = None, 0
-            self._run(self._to_device(batch), None if sides is None else self._to_device(sides))
+            self._run(self._to_device(batch), self._to_device(sides))
 
-    def _to_device(self, batch: torch.Tensor) -> torch.Tensor:
-        return batch.to(self.device, non_blocking=True) if self.device.type == "cuda" else batch
+    def _to_device(self, batch: torch.Tensor | None) -> torch.Tensor | None:
+        return batch.to(self.device, non_blocking=True) if batch is not None and self.device.type == "cuda" else batch
 
     def results(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], dict[str, np.ndarray]]:
         """(encoder -> [N, D] float32 embeddings, encoder -> [N, T, C] float16 tokens for those given
@@ -274,9 +279,9 @@ class EncoderBatches:
                               np.zeros((0, len(layout["camera"]), layout["dimension"]), np.float16))
         return gathered
 
-    def _run(self, batch: torch.Tensor, sides: torch.Tensor | None) -> None:
-        """[B, S, S, 3] uint8 on the device, and their frames' side panoramas [m, S, S, 3] where side
-        tokens are wanted, through every encoder, queued there."""
+    def _run(self, batch: torch.Tensor | None, sides: torch.Tensor | None) -> None:
+        """[B, S, S, 3] uint8 on the device (None where no encoder runs over them), and their frames'
+        side panoramas [m, S, S, 3] where side tokens are wanted, through every encoder, queued there."""
         for name, encoder in self.encoders.items():
             if name not in self.side_grids:
                 embeddings, tokens = encoder.embed(batch, self.grids.get(name))
@@ -287,7 +292,7 @@ class EncoderBatches:
             if tokens is not None:
                 self.tokens[name].append(tokens.half())  # [B, T, C] float16
 
-    def _run_with_sides(self, name: str, encoder: PretrainedEncoder, batch: torch.Tensor, sides: torch.Tensor
+    def _run_with_sides(self, name: str, encoder: PretrainedEncoder, batch: torch.Tensor | None, sides: torch.Tensor
                         ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """One forward pass over the front panoramas [B] (where `front` wants them) and the side ones
         [m]: keeps the side tokens [m, T', C]; returns the front's (embeddings, tokens), None where
