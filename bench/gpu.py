@@ -26,6 +26,7 @@ compact network) runs the same code anywhere in a minute or two, and a test runs
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
 import os
@@ -48,6 +49,7 @@ from common.device import autocast_dtype, check_device_spec, default_device
 from common.errors import UsageError
 from common.options import option, parse_config
 from common.processes import cores_per_rank
+from common.progress import progress_bar
 from features.dataset import holdout_split, load_split
 from features.encoders import EncoderBatches, PretrainedEncoder, load_encoder
 from features.manifest import entries
@@ -59,12 +61,19 @@ from model.network.mtrvp import MTRVP
 from model.score import PREDICTIONS_FILE, ScoreConfig, load_predictions, score
 from model.submission import SubmitConfig, read_submission, submit
 from model.train import TrainConfig, build_optimizer, cache_normalization, model_config, train
-from pipeline.decode import RECORDS_PER_CHUNK, Chunk, WorkerPool
-from pipeline.preprocess import FRAMES_IN_FLIGHT_BATCHES, PreprocessConfig, preprocess
+from pipeline.decode import WorkerPool
+from pipeline.preprocess import (
+    FRAMES_IN_FLIGHT_BATCHES,
+    INDEXING_THREADS,
+    PreprocessConfig,
+    _chunks,
+    _ShardRun,
+    preprocess,
+)
 from pipeline.synth.release import SynthConfig, generate
 from wod_e2e.frames import parse_frame
 from wod_e2e.shards import find_shards
-from wod_e2e.tfrecord import index_records, read_records
+from wod_e2e.tfrecord import read_records
 
 NO_CUDA = "no CUDA device"
 DEVICE_ENCODERS = ("vit", "clip", "dino")
@@ -243,25 +252,27 @@ class NoEncoder:
 
 def transfer_alone(data: Path, workers: int | None, batch_size: int, device: torch.device) -> dict:
     """frames/s of the decode workers and the main process taking their panoramas (shared memory)
-    into batches on the device, as preprocess does, with `NoEncoder` for the encoders; the last
-    shard's rate, as the other runs'."""
+    into batches on the device, as preprocess does (the same stream of every shard's chunks), with
+    `NoEncoder` for the encoders; the last shard's rate, as the other runs' (`_last_shard_rate`: its
+    frames over the stream's time since the shard before it was done)."""
     workers = cores_per_rank() if workers is None else workers
-    shards = find_shards(data)
-    with WorkerPool(workers) as pool:
-        for shard in shards:
-            records = list(index_records(shard.path))
-            chunks = [Chunk(path=str(shard.path), split=shard.split, start_index=first, kinematics=False,
-                            offsets=[offset for _, offset, _ in records[first:first + RECORDS_PER_CHUNK]],
-                            panoramas=True, thumbnail_grid=None, clusters={}, skip=False)
-                      for first in range(0, len(records), RECORDS_PER_CHUNK)]  # as an undamaged shard's
-            batches = EncoderBatches({"none": NoEncoder()}, batch_size, device)
-            started = time.perf_counter()
-            for _, result in pool.map(chunks, frames_in_flight=FRAMES_IN_FLIGHT_BATCHES * batch_size):
-                batches.add(result.panoramas)
-            batches.flush()
-            batches.results()  # waits for the device
-            rate = len(records) / (time.perf_counter() - started)
-    return {"frames_per_s": rate, "workers": workers}
+    runs = [_ShardRun(shard=shard, identity=shard.identity(), outputs=[],
+                      batches=EncoderBatches({"none": NoEncoder()}, batch_size, device)) for shard in find_shards(data)]
+    by_path = {str(run.shard.path): run for run in runs}
+    with (WorkerPool(workers) as pool, concurrent.futures.ThreadPoolExecutor(INDEXING_THREADS) as indexing,
+          progress_bar(total=0, disable=True) as bar):
+        done = time.perf_counter()
+        for chunk, result in pool.map(_chunks(runs, indexing, False, None, {}, bar),
+                                      frames_in_flight=FRAMES_IN_FLIGHT_BATCHES * batch_size):
+            run = by_path[chunk.path]
+            run.add(result)
+            run.chunks_left -= 1
+            if run.chunks_left == 0:
+                run.batches.flush()
+                run.batches.results()  # waits for the device
+                now = time.perf_counter()
+                seconds, done = now - done, now
+    return {"frames_per_s": runs[-1].records / seconds, "workers": workers}
 
 
 def precision(checkpoints: dict[str, str], panoramas: np.ndarray, device: torch.device) -> dict:

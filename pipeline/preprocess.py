@@ -325,12 +325,12 @@ def _contiguous_runs(records: list[tuple[int, int, int]]) -> list[list[tuple[int
     return runs
 
 
-def _chunks(runs: list[_ShardRun], indexing: concurrent.futures.Executor, config: PreprocessConfig,
+def _chunks(runs: list[_ShardRun], indexing: concurrent.futures.Executor, skip: bool,
             thumbnail_grid: int | None, clusters: dict, bar: tqdm) -> Iterator[Chunk]:
     """Every shard's chunks, in order, as one stream; a shard without records gets one empty chunk,
     so that it is committed in its turn like the others. The shards are indexed INDEXING_THREADS
-    ahead of the stream (each index is dropped once its chunks are made): never all of them."""
-    skip = config.on_error == "skip"
+    ahead of the stream (each index is dropped once its chunks are made): never all of them.
+    `skip`: bad input is recorded and skipped (--on-error skip)."""
     indexed = submitted_ahead(runs, lambda run: indexing.submit(_index, run.shard.path), INDEXING_THREADS)
     for run, (records, run.index_errors) in indexed:
         if run.index_errors and not skip:
@@ -368,7 +368,8 @@ def _process_shards(plans: list[tuple[Shard, list[_Output]]], config: Preprocess
     frames = 0
     indexing = concurrent.futures.ThreadPoolExecutor(min(INDEXING_THREADS, len(runs)))
     try:
-        stream = _chunks(runs, indexing, config, thumbnail.grid if thumbnail else None, clusters, bar)
+        stream = _chunks(runs, indexing, config.on_error == "skip", thumbnail.grid if thumbnail else None, clusters,
+                         bar)
         committed = time.perf_counter()
         with _Writer() as writer:
             sides = any(run.side_panoramas for run in runs)  # the shared-memory blocks take them too
