@@ -42,9 +42,8 @@ import numpy as np
 import torch
 
 from bench.preprocess import realistic_shards
-from bench.timing import in_child
+from bench.timing import in_child, report
 from bench.train import SIMULATED_DIMS, write_simulated_cache
-from common.atomic import atomic_file, write_json
 from common.device import autocast_dtype, check_device_spec, default_device
 from common.errors import UsageError
 from common.options import option, parse_config
@@ -450,19 +449,14 @@ def run(config: GpuBench) -> dict:
                            "platform": platform.platform(), "cpus": len(os.sched_getaffinity(0)),
                            "torch": torch.__version__, "quick": config.quick}}
     print(f"GPU check on {results['machine']['device']} ({'quick' if config.quick else 'full'})", flush=True)
-    rows = [("figure", "value")]
+    rows, printed = [("figure", "value")], 1
 
     def done(part: str, figures: dict) -> None:
+        nonlocal printed
         results[part] = figures
         results["machine"]["seconds"] = time.perf_counter() - started
-        new = SECTION_ROWS[part](figures, results["machine"])
-        rows.extend(new)
-        for row in new:
-            print("  ".join(row), flush=True)
-        write_json(config.json, results)
-        if config.markdown is not None:
-            with atomic_file(config.markdown) as tmp:
-                tmp.write_text(markdown(rows, results["machine"]))
+        rows.extend(SECTION_ROWS[part](figures, results["machine"]))
+        printed = report(rows, printed, results, config.json, config.markdown, heading(results["machine"]))
 
     with tempfile.TemporaryDirectory() as work:
         work = Path(work)
@@ -480,12 +474,10 @@ def run(config: GpuBench) -> dict:
     return results
 
 
-def markdown(rows: list[tuple[str, str]], machine: dict) -> str:
-    """The table as Markdown, headed by the machine it ran on."""
-    head = (f"GPU check on {machine['device']} ({machine['cpus']} CPUs, torch {machine['torch']}, "
+def heading(machine: dict) -> str:
+    """What heads the Markdown table: the machine it ran on."""
+    return (f"GPU check on {machine['device']} ({machine['cpus']} CPUs, torch {machine['torch']}, "
             f"{'quick' if machine['quick'] else 'full'}, {machine['seconds']:.0f} s so far)\n\n")
-    lines = [f"| {a} | {b} |" for a, b in rows[:1]] + ["|---|---|"] + [f"| {a} | {b} |" for a, b in rows[1:]]
-    return head + "\n".join(lines) + "\n"
 
 
 def _share(value: float | None, unavailable: str | None = None) -> str:

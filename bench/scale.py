@@ -34,9 +34,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.timing import in_child
+from bench.timing import in_child, markdown_table, report
 from bench.train import SIMULATED_DIMS, write_simulated_cache
-from common.atomic import atomic_file, write_json
+from common.atomic import write_json
 from common.options import option, parse_config
 from features.token_grid import DEFAULT_TOKEN_GRID, TokenGrid
 from pipeline.synth.release import SynthConfig, generate
@@ -189,8 +189,8 @@ def table(results: dict) -> list[tuple[str, str, str]]:
 
 
 def markdown(rows: list[tuple[str, str, str]]) -> str:
-    lines = [f"| {' | '.join(rows[0])} |", "|---|---|---|"] + [f"| {' | '.join(row)} |" for row in rows[1:]]
-    return "\n".join(lines) + "\n"
+    """The table as Markdown."""
+    return markdown_table(rows)
 
 
 def run(config: ScaleBench) -> dict:
@@ -204,14 +204,7 @@ def run(config: ScaleBench) -> dict:
         for name, part in ((name, parts[name]) for name in PARTS if name in config.parts):
             (work_dir / name).mkdir(parents=True, exist_ok=True)
             results[name] = part(work_dir / name, config)
-            rows = table(results)
-            for row in rows[printed:]:
-                print("  ".join(row), flush=True)
-            printed = len(rows)
-            write_json(config.json, results)
-            if config.markdown is not None:
-                with atomic_file(config.markdown) as tmp:
-                    tmp.write_text(markdown(rows))
+            printed = report(table(results), printed, results, config.json, config.markdown)
     finally:
         if config.work is None:
             shutil.rmtree(work_dir, ignore_errors=True)

@@ -6,6 +6,10 @@ core costs no CPU time.
 
 A memory peak is measured in a fresh process, which reports its own: `in_child` runs a job of
 bench/child.py (also under torchrun, for a DDP run).
+
+A benchmark of several parts reports each as soon as it is done (`report`): its new rows printed,
+the JSON copy and the Markdown table (`markdown_table`) rewritten, so a run cut off midway keeps
+what it measured.
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ import tempfile
 import time
 from pathlib import Path
 from typing import Callable, Iterator
+
+from common.atomic import atomic_file, write_json
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -78,3 +84,22 @@ def in_child(job: str, *args: str, launcher: tuple[str, ...] = ()) -> dict:
         if finished.returncode:
             raise RuntimeError(f"bench.child {job} failed:\n{finished.stderr[-3000:]}")
         return json.loads(result.read_text())
+
+
+def markdown_table(rows: list[tuple[str, ...]], head: str = "") -> str:
+    """The rows, the first the header, as a Markdown table after `head`."""
+    lines = [f"| {' | '.join(row)} |" for row in rows]
+    return head + "\n".join(lines[:1] + ["|" + "---|" * len(rows[0])] + lines[1:]) + "\n"
+
+
+def report(rows: list[tuple[str, ...]], printed: int, results: dict, json_path: Path, markdown: Path | None = None,
+           head: str = "") -> int:
+    """Print the table's rows after the first `printed`, and rewrite `results` as JSON and, where
+    asked for, the table as Markdown after `head`; returns the rows printed so far."""
+    for row in rows[printed:]:
+        print("  ".join(row), flush=True)
+    write_json(json_path, results)
+    if markdown is not None:
+        with atomic_file(markdown) as tmp:
+            tmp.write_text(markdown_table(rows, head))
+    return len(rows)
