@@ -100,9 +100,10 @@ def submitted_ahead(items: Iterable[T], submit: Callable[[T], concurrent.futures
     ahead: `items` is read lazily, the next one taken and submitted as each result is handed out
     (after it is ready, before it is yielded). On leaving early, an error included, the submissions
     not handed out are cancelled and those already running waited for."""
-    remaining = iter(items)
-    pending = collections.deque((item, submit(item)) for item in itertools.islice(remaining, window))
+    remaining, pending = iter(items), collections.deque()
     try:
+        for item in itertools.islice(remaining, window):
+            pending.append((item, submit(item)))
         while pending:
             item, future = pending.popleft()
             result = future.result()
