@@ -353,7 +353,7 @@ def test_the_pool_makes_its_shared_memory_once_for_every_stream_and_none_where_n
                 np.testing.assert_array_equal(result.panoramas, expected[k:k + 1])
                 given.append(chunk.slot)
         blocks = set(pool.slots.blocks)
-        assert set(given) <= blocks and len(blocks) == 2 * decode.CHUNKS_IN_FLIGHT_PER_WORKER + 1
+        assert set(given) <= blocks and len(blocks) == decode.CHUNKS_IN_FLIGHT_PER_WORKER + 1  # one worker
     assert not set(os.listdir("/dev/shm")) & {name.lstrip("/") for name in blocks}  # removed with the pool
 
 
