@@ -5,8 +5,8 @@ Kept apart from the stage runner so that a worker process imports only what it u
 transformers): with the spawn start method each worker imports this module afresh.
 
 A chunk's panoramas (16 of 442 KB) do not cross the pipe: the worker writes them into a block of
-shared memory that the main process made for that chunk (`PanoramaSlots`), and the main process
-copies them from there once, into the encoders' batch. Pickled, they were copied five times on the
+shared memory that the main process gave that chunk (`PanoramaSlots`, one set for the pool's life),
+and the main process copies them from there once, into the encoders' batch. Pickled, they were copied five times on the
 way, in the one process that feeds every encoder; the side panoramas follow the front ones in the
 same block, which is then twice the size. Where /dev/shm has no room for the blocks (a container's
 default 64 MB), the panoramas are pickled as before, and a warning says so.
@@ -14,13 +14,12 @@ default 64 MB), the panoramas are pickled as before, and a warning says so.
 
 from __future__ import annotations
 
-import collections
-import concurrent.futures
 import contextlib
 import dataclasses
 import logging
 import math
 import os
+import shutil
 from multiprocessing import shared_memory
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -30,7 +29,7 @@ import numpy as np
 import pyarrow as pa
 
 from common.errors import BadInput
-from common.workers import process_pool
+from common.workers import process_pool, submitted_ahead
 from features.kinematics import kinematics_table
 from features.panorama import PANORAMA_SIZE, front_panorama, side_panorama
 from features.thumbnail import thumbnail_embeddings
@@ -77,7 +76,7 @@ class ChunkResult:
     thumbnails: np.ndarray | None  # [n, grid * grid * 3] float32
     skipped_kinematics: list[dict]
     skipped_images: list[dict]
-    in_slot: int = 0  # panoramas written into the chunk's slot instead (n)
+    in_slot: bool = False  # the n panoramas (and the m side ones where the chunk asks for them) are in its slot
     # With `Chunk.sides`: which of the n frames have their side panorama [n] bool, those m panoramas
     # [m, S, S, 3] uint8 (or after the n in the slot) and their thumbnails [m, grid * grid * 3], and
     # the frames without, skipped by the side outputs only.
@@ -85,7 +84,6 @@ class ChunkResult:
     side_panoramas: np.ndarray | None = None
     side_thumbnails: np.ndarray | None = None
     skipped_sides: list[dict] = dataclasses.field(default_factory=list)
-    sides_in_slot: int = 0
 
 
 def skip_entry(error: BadInput) -> dict:
@@ -142,10 +140,11 @@ def read_chunk(chunk: Chunk) -> ChunkResult:
             # the reader can reuse that memory for the next record instead of faulting in fresh pages.
             frames.append(dataclasses.replace(frame, images={}) if images else frame)
             frame_offsets.append(offset)
-    in_slot = len(panoramas) if panoramas and chunk.panoramas and chunk.slot is not None else 0
-    sides_in_slot = len(side_panoramas) if in_slot and chunk.side_panoramas else 0
+    in_slot = bool(panoramas) and chunk.panoramas and chunk.slot is not None
+    sides_in_slot = in_slot and chunk.side_panoramas
     if in_slot:
-        np.stack(panoramas + side_panoramas[:sides_in_slot], out=_attached(chunk.slot, in_slot + sides_in_slot))
+        in_block = panoramas + (side_panoramas if sides_in_slot else [])
+        np.stack(in_block, out=_attached(chunk.slot, len(in_block)))
     return ChunkResult(
         kinematics=(kinematics_table(frames, frame_offsets, chunk.split, Path(chunk.path).name, chunk.clusters)
                     if chunk.kinematics else None),
@@ -161,8 +160,7 @@ def read_chunk(chunk: Chunk) -> ChunkResult:
                         else None),
         side_thumbnails=(thumbnail_embeddings(side_panoramas, chunk.side_thumbnail_grid)
                          if side_panoramas and chunk.side_thumbnail_grid is not None else None),
-        skipped_sides=skipped_sides,
-        sides_in_slot=sides_in_slot)
+        skipped_sides=skipped_sides)
 
 
 def _side_panorama(frame, skip: bool, skipped: list[dict], **location) -> np.ndarray | None:
@@ -180,7 +178,7 @@ def _side_panorama(frame, skip: bool, skipped: list[dict], **location) -> np.nda
         return None
 
 
-_slots_here: dict[str, shared_memory.SharedMemory] = {}  # in a worker: the main process's blocks it opened
+_slots_here: dict[str, shared_memory.SharedMemory] = {}  # in a worker: the pool's blocks it opened (kept for its life)
 
 
 def _attached(name: str, count: int) -> np.ndarray:
@@ -197,6 +195,7 @@ class PanoramaSlots:
     with). A context manager."""
 
     def __init__(self, count: int, per_record: int = 1):
+        self.per_record = per_record  # panoramas a record that a block has room for
         self.blocks = {}
         try:
             for _ in range(count):
@@ -213,19 +212,20 @@ class PanoramaSlots:
         (writing past its end kills the process)."""
         if not os.path.isdir(SHARED_MEMORY):
             return False
-        room = os.statvfs(SHARED_MEMORY)
         blocks = count * per_record * RECORDS_PER_CHUNK * PANORAMA_BYTES
-        return blocks <= SHARED_MEMORY_SPARE * room.f_bavail * room.f_frsize
+        return blocks <= SHARED_MEMORY_SPARE * shutil.disk_usage(SHARED_MEMORY).free
 
     def view(self, name: str, count: int) -> np.ndarray:
         """[count, S, S, 3] uint8: what a worker wrote into block `name`, valid until it is given out again."""
         return np.ndarray((count, PANORAMA_SIZE, PANORAMA_SIZE, 3), np.uint8, buffer=self.blocks[name].buf)
 
     def close(self) -> None:
-        for block in self.blocks.values():
-            block.close()
-            block.unlink()
-        self.blocks = {}
+        """Close and remove every block, each of them even where another's close or unlink raises."""
+        blocks, self.blocks, self.free = self.blocks, {}, []
+        with contextlib.ExitStack() as each:
+            for block in blocks.values():
+                each.callback(block.unlink)
+                each.callback(block.close)  # runs before its unlink: the stack unwinds last in, first out
 
     def __enter__(self) -> PanoramaSlots:
         return self
@@ -240,62 +240,76 @@ def _single_threaded() -> None:
 
 
 class WorkerPool:
-    """`read_chunk` over a stream of chunks in order, with a bounded number in flight; inline when
-    workers == 0. A context manager: leaving it stops the workers."""
+    """`read_chunk` over streams of chunks in order, with a bounded number in flight; inline when
+    workers == 0. Its shared-memory blocks are made once, at the first chunk that carries panoramas,
+    and serve every stream it maps after: a worker keeps each block it opened for its life, so blocks
+    made afresh for each stream would pile up there, mapped though removed. None are made when no
+    chunk carries panoramas. A context manager: leaving it removes the blocks and stops the workers."""
 
     def __init__(self, workers: int):
         self.workers = workers
-        self._processes = contextlib.ExitStack()
-        self.pool = self._processes.enter_context(process_pool(workers, _single_threaded)) if workers else None
+        self._held = contextlib.ExitStack()
+        self.pool = self._held.enter_context(process_pool(workers, _single_threaded)) if workers else None
+        self.slots: PanoramaSlots | None = None  # the blocks, once made
+        self._slots_sized = False  # whether they were made, or found no room
 
     def __enter__(self) -> WorkerPool:
         return self
 
     def __exit__(self, *exc_info) -> None:
-        self._processes.close()
+        self._held.close()
+
+    def _slots_for(self, count: int, per_record: int) -> PanoramaSlots | None:
+        """The pool's blocks, made at the first call: `count` of them with room for `per_record`
+        panoramas a record; None, said once, where /dev/shm has no room for them."""
+        if not self._slots_sized:
+            self._slots_sized = True
+            if PanoramaSlots.fit(count, per_record):
+                self.slots = self._held.enter_context(PanoramaSlots(count, per_record))
+            else:
+                logger.warning("%s has no room for %d MB of panoramas in flight: they cross the pipe instead, "
+                               "which costs the main process more (give a container --shm-size)",
+                               SHARED_MEMORY, count * per_record * RECORDS_PER_CHUNK * PANORAMA_BYTES >> 20)
+        return self.slots
 
     def map(self, chunks: Iterable[Chunk], frames_in_flight: int = 0,
             panoramas_per_record: int = 1) -> Iterator[tuple[Chunk, ChunkResult]]:
         """(chunk, result) in the order of `chunks`, which is read lazily: the next chunk is taken
         as each result is handed out, so a stream of several shards keeps the workers busy across
         the shards' ends. In flight: two chunks per worker, and at least `frames_in_flight` records.
-        A result's panoramas are a view of shared memory, valid until the next result is asked for;
-        each block holds `panoramas_per_record` a record (2 where chunks ask for side panoramas)."""
+        A result's panoramas are a view of shared memory, valid until the next result is asked for.
+        The pool's blocks are made for the first stream that carries panoramas, with room for
+        `panoramas_per_record` a record (2 where chunks ask for side panoramas); a chunk that finds
+        none free with room for its panoramas sends them through the pipe."""
         if self.pool is None:
             yield from ((chunk, read_chunk(chunk)) for chunk in chunks)
             return
         window = max(self.workers * CHUNKS_IN_FLIGHT_PER_WORKER, math.ceil(frames_in_flight / RECORDS_PER_CHUNK))
-        remaining = iter(chunks)
-        with contextlib.ExitStack() as stack:
-            slots, needed = None, window + 1  # those in flight, and the one being handed out
-            if PanoramaSlots.fit(needed, panoramas_per_record):
-                slots = stack.enter_context(PanoramaSlots(needed, panoramas_per_record))
-            else:
-                logger.warning("%s has no room for %d MB of panoramas in flight: they cross the pipe instead, "
-                               "which costs the main process more (give a container --shm-size)",
-                               SHARED_MEMORY, needed * panoramas_per_record * RECORDS_PER_CHUNK * PANORAMA_BYTES >> 20)
+        taken = set()  # this stream's blocks: those of the chunks in flight and of the one handed out
 
-            def submit(chunk: Chunk) -> tuple[Chunk, concurrent.futures.Future]:
-                if slots is not None and chunk.panoramas:
-                    chunk = dataclasses.replace(chunk, slot=slots.free.pop())
-                return chunk, self.pool.submit(read_chunk, chunk)
+        def with_slot(chunk: Chunk) -> Chunk:
+            # as many blocks as chunks in flight, and one for the chunk being handed out
+            slots = self._slots_for(window + 1, panoramas_per_record) if chunk.panoramas else None
+            if slots is not None and slots.free and 1 + chunk.side_panoramas <= slots.per_record:
+                chunk = dataclasses.replace(chunk, slot=slots.free.pop())
+                taken.add(chunk.slot)
+            return chunk
 
-            pending = collections.deque(submit(chunk) for _, chunk in zip(range(window), remaining))
-            try:
-                while pending:
-                    chunk, future = pending.popleft()
-                    result = future.result()
-                    following = next(remaining, None)
-                    if following is not None:
-                        pending.append(submit(following))
-                    if result.in_slot:
-                        held = slots.view(chunk.slot, result.in_slot + result.sides_in_slot)  # fronts, then sides
-                        result = dataclasses.replace(result, panoramas=held[:result.in_slot], side_panoramas=(
-                            held[result.in_slot:] if result.sides_in_slot else result.side_panoramas))
-                    yield chunk, result
-                    if chunk.slot is not None:
-                        slots.free.append(chunk.slot)  # used: a chunk to come may have it
-            finally:
-                for _, future in pending:
-                    future.cancel()
-                concurrent.futures.wait([future for _, future in pending])  # no worker writes a slot being removed
+        results = submitted_ahead((with_slot(chunk) for chunk in chunks),
+                                  lambda chunk: self.pool.submit(read_chunk, chunk), window)
+        try:
+            for chunk, result in results:
+                if result.in_slot:
+                    fronts = len(result.frame_names)
+                    sides = int(result.with_sides.sum()) if chunk.side_panoramas else 0
+                    held = self.slots.view(chunk.slot, fronts + sides)  # fronts, then sides
+                    result = dataclasses.replace(result, panoramas=held[:fronts], side_panoramas=(
+                        held[fronts:] if sides else result.side_panoramas))
+                yield chunk, result
+                if chunk.slot is not None:
+                    taken.discard(chunk.slot)
+                    self.slots.free.append(chunk.slot)  # used: a chunk to come may have it
+        finally:
+            results.close()  # the chunks not handed out cancelled, those running waited for: no worker writes a block
+            if taken:
+                self.slots.free.extend(taken)  # free for the pool's next stream

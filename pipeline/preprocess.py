@@ -47,6 +47,7 @@ from common.errors import BadInput, UsageError
 from common.options import option
 from common.processes import cores_per_rank, processes, return_freed_memory
 from common.progress import progress_bar
+from common.workers import submitted_ahead
 from features import manifest, statistics
 from features.encoder_names import CHECKPOINT_SPEC, DEFAULT_CHECKPOINTS, ENCODERS, THUMBNAIL_GRID
 from features.kinematics import kinematics_table, table_path, write_kinematics
@@ -255,6 +256,12 @@ class _ShardRun:
         """The encoders whose embeddings or tokens of the front panorama this shard writes."""
         return set(self.image_outputs) | set(self.token_outputs)
 
+    @property
+    def side_panoramas(self) -> bool:
+        """Whether the workers hand over the side panoramas: an encoder of this process wants them
+        (the thumbnail's side cells are made in the workers)."""
+        return self.batches is not None and bool(self.batches.side_grids)
+
     def release(self) -> None:
         """Drop what the shard's outputs were made of (host and device), once they are committed."""
         self.tables, self.names, self.thumbnails = [], [], []
@@ -318,17 +325,14 @@ def _contiguous_runs(records: list[tuple[int, int, int]]) -> list[list[tuple[int
     return runs
 
 
-def _chunks(runs: list[_ShardRun], indexing: concurrent.futures.Executor, config: PreprocessConfig,
+def _chunks(runs: list[_ShardRun], indexing: concurrent.futures.Executor, skip: bool,
             thumbnail_grid: int | None, clusters: dict, bar: tqdm) -> Iterator[Chunk]:
     """Every shard's chunks, in order, as one stream; a shard without records gets one empty chunk,
     so that it is committed in its turn like the others. The shards are indexed INDEXING_THREADS
-    ahead of the stream (each index is dropped once its chunks are made): never all of them."""
-    skip = config.on_error == "skip"
-    ahead = collections.deque(indexing.submit(_index, run.shard.path) for run in runs[:INDEXING_THREADS])
-    for position, run in enumerate(runs):
-        records, run.index_errors = ahead.popleft().result()
-        if position + INDEXING_THREADS < len(runs):
-            ahead.append(indexing.submit(_index, runs[position + INDEXING_THREADS].shard.path))
+    ahead of the stream (each index is dropped once its chunks are made): never all of them.
+    `skip`: bad input is recorded and skipped (--on-error skip)."""
+    indexed = submitted_ahead(runs, lambda run: indexing.submit(_index, run.shard.path), INDEXING_THREADS)
+    for run, (records, run.index_errors) in indexed:
         if run.index_errors and not skip:
             records = []  # the shard fails when committed, after the shards before it are
         run.records = len(records)
@@ -340,7 +344,7 @@ def _chunks(runs: list[_ShardRun], indexing: concurrent.futures.Executor, config
                         kinematics=run.kinematics_output is not None, panoramas=run.batches is not None,
                         thumbnail_grid=thumbnail_grid if IN_WORKERS in images else None,
                         clusters=clusters if shard.split == "val" else {}, skip=skip,
-                        side_panoramas=run.batches is not None and bool(run.batches.side_grids),
+                        side_panoramas=run.side_panoramas,
                         side_thumbnail_grid=thumbnail_grid if IN_WORKERS in sides else None)
                   for part in _contiguous_runs(records)]
         run.chunks_left = len(chunks)
@@ -364,10 +368,11 @@ def _process_shards(plans: list[tuple[Shard, list[_Output]]], config: Preprocess
     frames = 0
     indexing = concurrent.futures.ThreadPoolExecutor(min(INDEXING_THREADS, len(runs)))
     try:
-        stream = _chunks(runs, indexing, config, thumbnail.grid if thumbnail else None, clusters, bar)
+        stream = _chunks(runs, indexing, config.on_error == "skip", thumbnail.grid if thumbnail else None, clusters,
+                         bar)
         committed = time.perf_counter()
         with _Writer() as writer:
-            sides = any(run.side_outputs for run in runs)  # the shared-memory blocks take side panoramas too
+            sides = any(run.side_panoramas for run in runs)  # the shared-memory blocks take them too
             for chunk, result in workers.map(stream, frames_in_flight=FRAMES_IN_FLIGHT_BATCHES * config.batch_size,
                                              panoramas_per_record=1 + sides):
                 run = by_path[chunk.path]
