@@ -65,9 +65,9 @@ from pipeline.preprocess import (
     FRAMES_IN_FLIGHT_BATCHES,
     INDEXING_THREADS,
     PreprocessConfig,
-    _chunks,
-    _ShardRun,
+    ShardRun,
     preprocess,
+    shard_chunks,
 )
 from pipeline.synth.release import SynthConfig, generate
 from wod_e2e.frames import parse_frame
@@ -255,13 +255,13 @@ def transfer_alone(data: Path, workers: int | None, batch_size: int, device: tor
     `NoEncoder` for the encoders; the last shard's rate, as the other runs' (`_last_shard_rate`: its
     frames over the stream's time since the shard before it was done)."""
     workers = cores_per_rank() if workers is None else workers
-    runs = [_ShardRun(shard=shard, identity=shard.identity(), outputs=[],
+    runs = [ShardRun(shard=shard, identity=shard.identity(), outputs=[],
                       batches=EncoderBatches({"none": NoEncoder()}, batch_size, device)) for shard in find_shards(data)]
     by_path = {str(run.shard.path): run for run in runs}
     with (WorkerPool(workers) as pool, concurrent.futures.ThreadPoolExecutor(INDEXING_THREADS) as indexing,
           progress_bar(total=0, disable=True) as bar):
         done = time.perf_counter()
-        for chunk, result in pool.map(_chunks(runs, indexing, False, None, {}, bar),
+        for chunk, result in pool.map(shard_chunks(runs, indexing, False, None, {}, bar),
                                       frames_in_flight=FRAMES_IN_FLIGHT_BATCHES * batch_size):
             run = by_path[chunk.path]
             run.add(result)

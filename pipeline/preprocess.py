@@ -215,7 +215,7 @@ def _plan(shard: Shard, config: PreprocessConfig, encoders: dict,
 
 
 @dataclasses.dataclass
-class _ShardRun:
+class ShardRun:
     """One shard's outputs in the making: its chunks go to the workers in one stream with the other
     shards', its results gather here, and it is committed when the last of them is back."""
 
@@ -325,7 +325,7 @@ def _contiguous_runs(records: list[tuple[int, int, int]]) -> list[list[tuple[int
     return runs
 
 
-def _chunks(runs: list[_ShardRun], indexing: concurrent.futures.Executor, skip: bool,
+def shard_chunks(runs: list[ShardRun], indexing: concurrent.futures.Executor, skip: bool,
             thumbnail_grid: int | None, clusters: dict, bar: tqdm) -> Iterator[Chunk]:
     """Every shard's chunks, in order, as one stream; a shard without records gets one empty chunk,
     so that it is committed in its turn like the others. The shards are indexed INDEXING_THREADS
@@ -360,7 +360,7 @@ def _process_shards(plans: list[tuple[Shard, list[_Output]]], config: Preprocess
     stream, so the workers never wait at a shard's end and at least two encoder batches of
     records are in flight."""
     thumbnail = encoders.get(IN_WORKERS)
-    runs = [_ShardRun(shard=shard, identity=shard.identity(), outputs=outputs,
+    runs = [ShardRun(shard=shard, identity=shard.identity(), outputs=outputs,
                       batches=_encoder_batches(outputs, encoders, config.batch_size, device, config.grid,
                                                config.side_grid))
             for shard, outputs in plans]
@@ -368,8 +368,8 @@ def _process_shards(plans: list[tuple[Shard, list[_Output]]], config: Preprocess
     frames = 0
     indexing = concurrent.futures.ThreadPoolExecutor(min(INDEXING_THREADS, len(runs)))
     try:
-        stream = _chunks(runs, indexing, config.on_error == "skip", thumbnail.grid if thumbnail else None, clusters,
-                         bar)
+        stream = shard_chunks(runs, indexing, config.on_error == "skip", thumbnail.grid if thumbnail else None,
+                              clusters, bar)
         committed = time.perf_counter()
         with _Writer() as writer:
             sides = any(run.side_panoramas for run in runs)  # the shared-memory blocks take them too
@@ -401,7 +401,7 @@ class _Writer:
         self.thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="commit")
         self.pending: concurrent.futures.Future | None = None
 
-    def commit(self, run: _ShardRun, *args) -> None:
+    def commit(self, run: ShardRun, *args) -> None:
         """`_commit(run, *args)`, then the shard's results released, after the shard before it."""
         self.wait()
         self.pending = self.thread.submit(_commit_and_release, run, *args)
@@ -421,13 +421,13 @@ class _Writer:
             self.thread.shutdown()
 
 
-def _commit_and_release(run: _ShardRun, *args) -> None:
+def _commit_and_release(run: ShardRun, *args) -> None:
     _commit(run, *args)
     run.release()
     return_freed_memory()
 
 
-def _commit(run: _ShardRun, config: PreprocessConfig, encoders: dict, blanks: dict,
+def _commit(run: ShardRun, config: PreprocessConfig, encoders: dict, blanks: dict,
             tallies: dict[str, StageTally], seconds: float) -> None:
     """Write the shard's outputs and their manifest entries (`seconds`: the stream's time since the
     previous shard's commit)."""
@@ -475,7 +475,7 @@ def _commit(run: _ShardRun, config: PreprocessConfig, encoders: dict, blanks: di
         _commit_side_tokens(run, config, side_tokens, blanks, tallies, seconds)
 
 
-def _commit_side_tokens(run: _ShardRun, config: PreprocessConfig, side_tokens: dict[str, np.ndarray],
+def _commit_side_tokens(run: ShardRun, config: PreprocessConfig, side_tokens: dict[str, np.ndarray],
                         blanks: dict, tallies: dict[str, StageTally], seconds: float) -> None:
     """Write the shard's side tokens, a row per frame of its embeddings group: the M frames that had
     their side cameras [M, T', C] in their rows, the blank panorama's in the others (`present`)."""

@@ -144,7 +144,7 @@ def is_output(source, target):  # CACHE/kinematics/... or CACHE/features/..., no
     parts = set(Path(target).parts)
     return ".tmp-" in str(source) and bool({"kinematics", "features"} & parts) and "manifest" not in parts
 is_entry = lambda source, target: Path(target).parent.parent.name == "manifest"
-{"result": lambda: count(preprocess._ShardRun, "add", always),
+{"result": lambda: count(preprocess.ShardRun, "add", always),
  "array": lambda: count(zarr.Group, "create_array", always),
  "rename": lambda: count(os, "replace", is_output),
  "entry": lambda: count(os, "replace", is_entry, after=True)}[point]()

@@ -381,7 +381,7 @@ def test_nothing_of_a_committed_shard_is_still_referenced(synthetic_data, tmp_pa
     # Every shard's results (kinematics tables, thumbnails, panoramas, the encoders' outputs) are
     # watched by weak references; when a shard is committed, those of every shard before it must be gone.
     watched: dict[str, list[weakref.ref]] = {}
-    add, results, commit = preprocess_module._ShardRun.add, EncoderBatches.results, preprocess_module._commit
+    add, results, commit = preprocess_module.ShardRun.add, EncoderBatches.results, preprocess_module._commit
     committed, alive_at_commit = [], []
 
     def watched_add(run, result):
@@ -405,7 +405,7 @@ def test_nothing_of_a_committed_shard_is_still_referenced(synthetic_data, tmp_pa
         commit(run, *args, **kwargs)
         committed.append(run.shard.name)
 
-    monkeypatch.setattr(preprocess_module._ShardRun, "add", watched_add)
+    monkeypatch.setattr(preprocess_module.ShardRun, "add", watched_add)
     monkeypatch.setattr(EncoderBatches, "results", watched_results)
     monkeypatch.setattr(preprocess_module, "_commit", watched_commit)
     _run(synthetic_data, tmp_path / "cache", encoders=("thumbnail", "vit"), vit="tiny", side_cameras=side_cameras)
