@@ -465,27 +465,27 @@ def cache_normalization(cache: str | os.PathLike, split: str, network: ModelConf
     """The means and standard deviations the model normalises its inputs by: those of every frame of
     `split`, from the sums the cache records (features/statistics.py), never from reading the values
     at each start. With blank images, each encoder's input is its one blank row: centred on it."""
-    read: dict[str, dict[str, statistics.Sums]] = {}  # stage -> its sums, read once (kinematics has two fields)
-
-    def moments(stage: str, field: str, shape: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
-        if stage not in read:
-            read[stage] = statistics.split_statistics(cache, split, stage)
-        mean, std = read[stage][field].moments(MIN_STD)
+    def moments(sums: statistics.Sums, shape: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, std = sums.moments(MIN_STD)
         return torch.from_numpy(mean).view(shape), torch.from_numpy(std).view(shape)
+
+    def recorded(stage: str, field: str) -> statistics.Sums:
+        return statistics.split_statistics(cache, split, stage)[field]
 
     def blank(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return values.float().cpu(), torch.ones(values.shape)
 
-    past_mean, past_std = moments("kinematics", "past", (len(PAST_COLUMNS),))
-    future_mean, future_std = moments("kinematics", "future", (FUTURE_STEPS, 2))
+    kinematics = statistics.split_statistics(cache, split, "kinematics")  # the past's and the future's sums
+    past_mean, past_std = moments(kinematics["past"], (len(PAST_COLUMNS),))
+    future_mean, future_std = moments(kinematics["future"], (FUTURE_STEPS, 2))
     embeddings = {name: blank(data.blank_embeddings[name]) if blank_images else
-                  moments(f"images/{name}", "embeddings", (network.embedding_dims[name],))
+                  moments(recorded(f"images/{name}", "embeddings"), (network.embedding_dims[name],))
                   for name in network.encoders}
     tokens = {name: blank(data.tokens[name].blank) if blank_images else
-              moments(f"tokens/{name}", "tokens", tuple(data.tokens[name].blank.shape))
+              moments(recorded(f"tokens/{name}", "tokens"), tuple(data.tokens[name].blank.shape))
               for name in network.token_encoders}
     side_tokens = {name: blank(data.side_tokens[name].blank) if blank_images else
-                   moments(f"side_tokens/{name}", "tokens", tuple(data.side_tokens[name].blank.shape))
+                   moments(recorded(f"side_tokens/{name}", "tokens"), tuple(data.side_tokens[name].blank.shape))
                    for name in network.side_token_encoders}
     return Normalization(
         past_mean=past_mean, past_std=past_std, future_mean=future_mean, future_std=future_std,
