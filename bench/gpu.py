@@ -256,7 +256,7 @@ def transfer_alone(data: Path, workers: int | None, batch_size: int, device: tor
     frames over the stream's time since the shard before it was done)."""
     workers = cores_per_rank() if workers is None else workers
     runs = [ShardRun(shard=shard, identity=shard.identity(), outputs=[],
-                      batches=EncoderBatches({"none": NoEncoder()}, batch_size, device)) for shard in find_shards(data)]
+                     batches=EncoderBatches({"none": NoEncoder()}, batch_size, device)) for shard in find_shards(data)]
     by_path = {str(run.shard.path): run for run in runs}
     with (WorkerPool(workers) as pool, concurrent.futures.ThreadPoolExecutor(INDEXING_THREADS) as indexing,
           progress_bar(total=0, disable=True) as bar):

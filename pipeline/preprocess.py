@@ -326,7 +326,7 @@ def _contiguous_runs(records: list[tuple[int, int, int]]) -> list[list[tuple[int
 
 
 def shard_chunks(runs: list[ShardRun], indexing: concurrent.futures.Executor, skip: bool,
-            thumbnail_grid: int | None, clusters: dict, bar: tqdm) -> Iterator[Chunk]:
+                 thumbnail_grid: int | None, clusters: dict, bar: tqdm) -> Iterator[Chunk]:
     """Every shard's chunks, in order, as one stream; a shard without records gets one empty chunk,
     so that it is committed in its turn like the others. The shards are indexed INDEXING_THREADS
     ahead of the stream (each index is dropped once its chunks are made): never all of them.
@@ -361,8 +361,8 @@ def _process_shards(plans: list[tuple[Shard, list[_Output]]], config: Preprocess
     records are in flight."""
     thumbnail = encoders.get(IN_WORKERS)
     runs = [ShardRun(shard=shard, identity=shard.identity(), outputs=outputs,
-                      batches=_encoder_batches(outputs, encoders, config.batch_size, device, config.grid,
-                                               config.side_grid))
+                     batches=_encoder_batches(outputs, encoders, config.batch_size, device, config.grid,
+                                              config.side_grid))
             for shard, outputs in plans]
     by_path = {str(run.shard.path): run for run in runs}
     frames = 0
