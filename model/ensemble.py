@@ -163,10 +163,17 @@ def load_ensemble(run_dirs: Sequence[str | os.PathLike], checkpoint: str | os.Pa
     """The runs at `run_dirs` (`ensemble_members`), each its `checkpoint` (best or last; a file is one
     run's), as one Ensemble on `device`."""
     run_dirs = tuple(Path(path) for path in run_dirs)
-    if len(run_dirs) > 1 and checkpoint not in CHECKPOINT_NAMES:
-        raise UsageError(f"--checkpoint {checkpoint} is one run's file: the members of an ensemble each take "
-                         f"their {' or '.join(CHECKPOINT_NAMES)}")
+    _check_one_file_for_one_run(checkpoint, run_dirs)
     return Ensemble(tuple(load_run(path, checkpoint, device) for path in run_dirs), run_dirs)
+
+
+def _check_one_file_for_one_run(checkpoint: str | os.PathLike, run_dirs: Sequence[Path]) -> None:
+    """A checkpoint file is one run's: refused where several runs predict (the members of an
+    ensemble, or each seed of a --seeds run), which would otherwise all load that one file."""
+    if len(run_dirs) > 1 and checkpoint not in CHECKPOINT_NAMES:
+        raise UsageError(f"--checkpoint {checkpoint} is one run's file, and {len(run_dirs)} runs predict here "
+                         f"(the members of an ensemble, or the seeds of a --seeds run): each takes its "
+                         f"{' or '.join(CHECKPOINT_NAMES)}, or give the one run the file belongs to")
 
 
 def load_predictors(groups: Mapping[Hashable, Sequence[str | os.PathLike]], checkpoint: str | os.PathLike,
@@ -175,6 +182,7 @@ def load_predictors(groups: Mapping[Hashable, Sequence[str | os.PathLike]], chec
     Ensemble (`load_ensemble`), under the same keys; a `selection` that needs a mode scorer a member
     lacks refused before anything predicts (`check_selection`), and each calibrated on `cache` where
     the selection asks (`calibrate`), the groups sharing each training split's loading."""
+    _check_one_file_for_one_run(checkpoint, [Path(path) for run_dirs in groups.values() for path in run_dirs])
     predictors = {key: load_ensemble(run_dirs, checkpoint, device) for key, run_dirs in groups.items()}
     for predictor in predictors.values():
         check_selection(selection, predictor.members)

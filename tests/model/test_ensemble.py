@@ -72,8 +72,17 @@ def test_what_an_ensemble_is_made_of_is_said_in_one_line(runs):
         ensemble_members([runs["clip"]], ensemble=True)
     with pytest.raises(UsageError, match="seed-0 is in the ensemble twice"):
         ensemble_members([runs["seeds"], runs["seeds"] / "seed-0"], ensemble=True)
-    with pytest.raises(UsageError, match="is one run's file: the members of an ensemble each take their best or last"):
+    with pytest.raises(UsageError, match="is one run's file, and 2 runs predict here .* each takes its best or last"):
         load_ensemble([runs["clip"], runs["seeds"] / "seed-0"], checkpoint_path(runs["clip"], "last"))
+
+
+def test_a_checkpoint_file_is_refused_for_a_seeds_run_whose_seeds_would_all_load_it(synthetic_cache, runs):
+    one_file = checkpoint_path(runs["seeds"] / "seed-0", "last")
+    with pytest.raises(UsageError, match=r"is one run's file, and 2 runs predict here"):
+        score.score(score.ScoreConfig(cache=synthetic_cache, run=runs["seeds"], checkpoint=str(one_file)))
+    result = score.score(score.ScoreConfig(cache=synthetic_cache, run=runs["seeds"] / "seed-0",
+                                           checkpoint=str(one_file), report_frames=0))
+    assert result["checkpoint"] == str(one_file)
 
 
 def test_score_of_a_seeds_run_as_an_ensemble_chooses_among_all_its_modes(synthetic_cache, runs):
