@@ -24,6 +24,7 @@ import tempfile
 from pathlib import Path
 
 from bench.timing import in_child, interleaved, one_core, paired_ratio
+from common.errors import UsageError
 from common.options import option, parse_config
 from features.encoder_names import TINY_CHECKPOINTS
 from features.manifest import entries
@@ -48,6 +49,11 @@ class PreprocessBench:
                                       "and preprocess's fixed cost a shard (about 7 ms) weighs on a short one")
     distinct: int = option(6, "distinct synthetic frames the shards cycle through")
     repeats: int = option(5, "interleaved rounds of 1 and 2")
+
+    def __post_init__(self):
+        for name in ("records", "timing_records", "distinct", "repeats"):
+            if getattr(self, name) < 1:
+                raise UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
 
 
 def realistic_shards(directory: Path, records: int, distinct: int, shards: int = 2,

@@ -15,6 +15,8 @@ import dataclasses
 import typing
 from pathlib import Path
 
+from common.errors import UsageError
+
 
 def option(default=dataclasses.MISSING, help: str = "", *, choices: tuple | None = None,
            positional: bool = False, must_exist: bool = False, metavar: str | None = None):
@@ -68,11 +70,16 @@ def config_from_args(cls, args: argparse.Namespace):
 
 def parse_config(cls, argv: list[str] | None, prog: str, description: str):
     """The config dataclass `cls` from the command line `argv` (default: sys.argv[1:]) of a module run
-    as `python -m` (`prog`), whose `--help` prints `description` (its docstring) as it is written."""
+    as `python -m` (`prog`), whose `--help` prints `description` (its docstring) as it is written; a
+    UsageError from the config's `__post_init__` exits as argparse's errors do."""
     parser = argparse.ArgumentParser(prog=prog, description=description,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     add_options(parser, cls)
-    return config_from_args(cls, parser.parse_args(argv))
+    args = parser.parse_args(argv)
+    try:
+        return config_from_args(cls, args)
+    except UsageError as error:  # a config refusing its options: one line and status 2, as argparse's own
+        parser.error(str(error))
 
 
 class _Items(argparse.Action):

@@ -57,3 +57,12 @@ def test_a_benchmark_runs_as_a_program():
     result = subprocess.run([sys.executable, "-m", "bench.metrics", "--help"], cwd=ROOT, capture_output=True,
                             text=True)
     assert result.returncode == 0 and result.stdout.startswith("usage: python -m bench.metrics ")
+
+
+def test_a_count_below_one_is_refused_on_the_command_line_before_any_work(capsys):
+    from bench import preprocess
+    with pytest.raises(SystemExit) as exit_:
+        preprocess.main(["--records", "0"])
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err.splitlines()[-1] == ("python -m bench.preprocess: error: --records must be at "
+                                                        "least 1, got 0")
