@@ -15,6 +15,8 @@ submission file), they are scored by this one function, so the numbers are compa
     sequences_by_rated_frames       {count: sequences}: how many sequences have 0, 1, 2 ... rated frames
     rated_frames_per_sequence       present when some have other than one: what that does to RFS
     trust_region_rate               share of rated frames whose top-1 is inside a trust region
+    outside_{across,along}_rate     share of rated frames whose top-1 is outside every one, beyond the
+                                    nearest rater's region across its path / along it (both may hold)
     by_intent                       {intent: {"n", ade keys}} against the log
     intervals                       {key: [low, high]}: the 95 % interval of each figure above
     bootstrap                       how the intervals were drawn (model.evaluation.bootstrap)
@@ -52,6 +54,8 @@ FIGURE_LABELS = {
     "ade_3s_rater": "ADE@3s top-1 vs best rater (m)", "ade_5s_rater": "ADE@5s top-1 vs best rater (m)",
     "rfs": "RFS, cluster mean (0‑10)", "rfs_frame_mean": "RFS, frame mean (0‑10)",
     "rfs_all_modes": "RFS, all modes weighted (0‑10)", "trust_region_rate": "top-1 in a trust region (share)",
+    "outside_across_rate": "top-1 outside, across the path (share)",
+    "outside_along_rate": "top-1 outside, along the path (share)",
 }
 # The kinematics columns the targets are made of (not the past states: predictions are already made).
 TARGET_COLUMNS = ["frame_name", "sequence_id", "future_xy", "initial_speed", "intent", "scenario_cluster",
@@ -125,7 +129,9 @@ def frame_metrics(trajectories: np.ndarray, probabilities: np.ndarray, targets: 
                   selected: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Each frame's value of every averaged metric, {key: [N] float64}, NaN where a frame has none
     (ADE without a logged future, RFS on an unrated frame): the ADE keys, "rfs" (top-1),
-    "rfs_all_modes" and "trust_region" (1.0 when the top-1 is inside one, else 0.0).
+    "rfs_all_modes", "trust_region" (1.0 when the top-1 is inside one, else 0.0) and
+    "outside_across" / "outside_along" (1.0 when it is outside them all, beyond the nearest one across
+    / along its path; `metrics.RaterFeedback`).
 
     The top-1 is mode `selected[n]` of frame n where `selected` [N] is given
     (model.evaluation.select), else the most probable; top-k and all-modes figures use the
@@ -157,6 +163,8 @@ def frame_metrics(trajectories: np.ndarray, probabilities: np.ndarray, targets: 
         values["rfs_all_modes"] = spread(rated, metrics.rater_feedback_score(
             trajectories[rated], probabilities[rated], raters, scores, speed))
         values["trust_region"] = spread(rated, feedback.is_fully_within_trust_region[:, 0])
+        values["outside_across"] = spread(rated, feedback.outside_across[:, 0])
+        values["outside_along"] = spread(rated, feedback.outside_along[:, 0])
     return values
 
 
@@ -202,6 +210,8 @@ def summarize(values: dict[str, np.ndarray], targets: ScoringTargets, bootstrap:
         put("rfs_frame_mean", bootstrap.interval(values["rfs"]))
         put("rfs_all_modes", bootstrap.interval(values["rfs_all_modes"], targets.cluster))
         put("trust_region_rate", bootstrap.interval(values["trust_region"]))
+        for direction in ("across", "along"):
+            put(f"outside_{direction}_rate", bootstrap.interval(values[f"outside_{direction}"]))
         result["rfs_by_cluster"] = {
             cluster: {"rfs": interval.value, "n": count, "low": interval.low, "high": interval.high}
             for cluster, (interval, count) in bootstrap.per_cluster(values["rfs"], targets.cluster).items()}

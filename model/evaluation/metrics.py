@@ -65,6 +65,10 @@ class RaterFeedback:
     centers: [B, P, H, 2] the rater's waypoint at 3 s and 5 s, where its region is centred.
     lng_angles: [B, P, H] radians, counter-clockwise from +x, of the longitudinal direction there.
     lng_thresholds, lat_thresholds: [B, H] half-length along and half-width across that direction.
+    outside_across, outside_along: [B, I] bool, for a mode inside no rater's region: beyond the
+        half-width across (or the half-length along) the nearest rater's path at 3 s or 5 s, the
+        nearest by normalised distance; at least one of the two holds for every such mode, both may.
+        They say why a mode is outside; the score does not use them.
     """
 
     score: np.ndarray
@@ -76,6 +80,8 @@ class RaterFeedback:
     lng_angles: np.ndarray
     lng_thresholds: np.ndarray
     lat_thresholds: np.ndarray
+    outside_across: np.ndarray
+    outside_along: np.ndarray
 
 
 def rated_frames(rater_scores: Sequence[Sequence[float]]) -> np.ndarray:
@@ -198,10 +204,15 @@ def padded_rater_feedback(trajectories: np.ndarray, probabilities: np.ndarray, r
                           / (SPEED_SCALE_HIGH_MPS - SPEED_SCALE_LOW_MPS), SPEED_SCALE_MIN, 1.0)  # [B]
     lat_thresholds = speed_scale[:, None] * LAT_THRESHOLDS_M  # [B, H]
     lng_thresholds = speed_scale[:, None] * (LNG_TO_LAT_THRESHOLD * LAT_THRESHOLDS_M)  # [B, H]
-    normalised = np.maximum(lng_distance / lng_thresholds[:, None, None],
-                            lat_distance / lat_thresholds[:, None, None])  # [B, P, I, H]
+    lng_normalised = lng_distance / lng_thresholds[:, None, None]  # [B, P, I, H]
+    lat_normalised = lat_distance / lat_thresholds[:, None, None]  # [B, P, I, H]
+    normalised = np.maximum(lng_normalised, lat_normalised)  # [B, P, I, H]
 
     inside = (normalised <= 1.0).all(axis=3).any(axis=1)  # [B, I]
+    nearest = normalised.max(axis=3).argmin(axis=1)[:, None, :, None]  # [B, 1, I, 1]: the rater nearest each mode
+
+    def beyond_at_nearest(component: np.ndarray) -> np.ndarray:  # [B, P, I, H] -> [B, I]
+        return (np.take_along_axis(component, nearest, axis=1)[:, 0] > 1.0).any(axis=-1) & ~inside
     pair_scores = scores[:, :, None, None] * SCORE_DECAY ** np.maximum(normalised - 1.0, 0.0)
     mode_scores = pair_scores.max(axis=1).mean(axis=-1)  # [B, I]: best rater, mean over horizons
     mode_scores = np.where(inside, mode_scores,
@@ -215,7 +226,9 @@ def padded_rater_feedback(trajectories: np.ndarray, probabilities: np.ndarray, r
         centers=centers,
         lng_angles=np.arctan2(lng[..., 1], lng[..., 0]),
         lng_thresholds=lng_thresholds,
-        lat_thresholds=lat_thresholds)
+        lat_thresholds=lat_thresholds,
+        outside_across=beyond_at_nearest(lat_normalised),
+        outside_along=beyond_at_nearest(lng_normalised))
 
 
 def rater_feedback_score(trajectories: np.ndarray, probabilities: np.ndarray,

@@ -162,7 +162,12 @@ def test_every_figure_has_an_interval_over_sequences_and_seeds_stack_into_one_ro
     low, high = result["intervals"]["ade_5s_top1"]
     assert result["ade_5s_top1"] == pytest.approx(1.5) and 0.0 <= low < 1.5 < high <= 3.0
     assert set(result["intervals"]) >= {"ade_3s_top1", "ade_5s_top10", "ade_5s_rater", "rfs", "rfs_frame_mean",
-                                        "rfs_all_modes", "trust_region_rate"}
+                                        "rfs_all_modes", "trust_region_rate", "outside_across_rate",
+                                        "outside_along_rate"}
+    # Lateral errors 0, 1, 2, 3 m at speed 10 (half-widths 0.95 / 1.71 m): the last three sequences are
+    # outside, across the path only.
+    assert result["outside_across_rate"] == pytest.approx(0.75) and result["outside_along_rate"] == 0.0
+    assert result["trust_region_rate"] == pytest.approx(0.25)
     assert result["bootstrap"]["n_sequences"] == 4 and result["bootstrap"]["stratified_by_cluster"]
     # Two seeds, the second a metre worse on every frame: the row is their mean.
     shifted = {key: np.stack([v, v + 1.0]) for key, v in values.items()}

@@ -176,6 +176,27 @@ def test_trust_region_geometry():
     np.testing.assert_allclose(result.lng_thresholds, [[3.0, 5.4]])
 
 
+def test_a_mode_outside_is_said_to_be_across_or_along_the_nearest_raters_path():
+    # Speed 11: full thresholds, lat 1.0 / 1.8 m and lng 4.0 / 7.2 m. Two raters 10 m apart sideways.
+    rater, beside = straight_rater(8.0), straight_rater(8.0) + np.array([0.0, 10.0])
+    inside, across, along, both = (rater.copy() for _ in range(4))
+    inside[19, 1] += 1.7
+    across[11, 1] += 1.5  # 1.5x the half-width at 3 s; the rater beside is 8.5 m across
+    along[19, 0] += 8.0  # 1.1x the half-length at 5 s
+    both[11] += [5.0, 1.2]
+    modes = np.stack([inside, across, along, both])[None]  # [1, 4, 20, 2]
+    result = rater_feedback(modes, np.full((1, 4), 0.25), [[rater, beside]], [[9.0, 7.0]], np.array([11.0]))
+    np.testing.assert_array_equal(result.is_fully_within_trust_region, [[True, False, False, False]])
+    np.testing.assert_array_equal(result.outside_across, [[False, True, False, True]])
+    np.testing.assert_array_equal(result.outside_along, [[False, False, True, True]])
+    # Beyond the rater beside along its path only, it is "along": 10 m across the first one does not count.
+    ahead_of_beside = beside.copy()
+    ahead_of_beside[19, 0] += 8.0
+    result = rater_feedback(ahead_of_beside[None, None], np.ones((1, 1)), [[rater, beside]], [[9.0, 7.0]],
+                            np.array([11.0]))
+    assert result.outside_along[0, 0] and not result.outside_across[0, 0]
+
+
 def test_unscoreable_input_is_refused():
     rater = straight_rater(8.0)
     with pytest.raises(ValueError, match="2 of 3 frames have no rater"):
