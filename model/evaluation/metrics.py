@@ -209,10 +209,12 @@ def padded_rater_feedback(trajectories: np.ndarray, probabilities: np.ndarray, r
     normalised = np.maximum(lng_normalised, lat_normalised)  # [B, P, I, H]
 
     inside = (normalised <= 1.0).all(axis=3).any(axis=1)  # [B, I]
+    # Why a mode is outside, for diagnosis only: beyond the nearest rater's region across or along.
     nearest = normalised.max(axis=3).argmin(axis=1)[:, None, :, None]  # [B, 1, I, 1]: the rater nearest each mode
+    outside_across, outside_along = (
+        (np.take_along_axis(component, nearest, axis=1)[:, 0] > 1.0).any(axis=-1) & ~inside  # [B, I]
+        for component in (lat_normalised, lng_normalised))
 
-    def beyond_at_nearest(component: np.ndarray) -> np.ndarray:  # [B, P, I, H] -> [B, I]
-        return (np.take_along_axis(component, nearest, axis=1)[:, 0] > 1.0).any(axis=-1) & ~inside
     pair_scores = scores[:, :, None, None] * SCORE_DECAY ** np.maximum(normalised - 1.0, 0.0)
     mode_scores = pair_scores.max(axis=1).mean(axis=-1)  # [B, I]: best rater, mean over horizons
     mode_scores = np.where(inside, mode_scores,
@@ -227,8 +229,8 @@ def padded_rater_feedback(trajectories: np.ndarray, probabilities: np.ndarray, r
         lng_angles=np.arctan2(lng[..., 1], lng[..., 0]),
         lng_thresholds=lng_thresholds,
         lat_thresholds=lat_thresholds,
-        outside_across=beyond_at_nearest(lat_normalised),
-        outside_along=beyond_at_nearest(lng_normalised))
+        outside_across=outside_across,
+        outside_along=outside_along)
 
 
 def rater_feedback_score(trajectories: np.ndarray, probabilities: np.ndarray,
