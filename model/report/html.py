@@ -34,7 +34,8 @@ from wod_e2e.schema import RATERS_PER_FRAME
 from wod_e2e.tfrecord import read_record_at
 
 TABLE_KEYS = ("ade_3s_top1", "ade_5s_top1", "ade_3s_top5", "ade_5s_top5", "ade_3s_top10", "ade_5s_top10",
-              "ade_5s_rater", "rfs", "rfs_frame_mean", "trust_region_rate")
+              "ade_5s_rater", "rfs", "rfs_frame_mean", "trust_region_rate", "outside_across_rate",
+              "outside_along_rate")
 SAMPLE_FRAMES = 6
 
 _STYLE = """
