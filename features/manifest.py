@@ -17,6 +17,7 @@ import hashlib
 import json
 import os
 from pathlib import Path
+from typing import Callable
 
 from common.atomic import create_once, write_json
 from common.errors import UsageError
@@ -98,21 +99,22 @@ def write_checkpoints(cache: str | os.PathLike, checkpoints: dict[str, str]) -> 
     write_json(Path(cache) / MANIFEST_DIR / CHECKPOINTS_FILE, checkpoints)
 
 
-def cache_precision(cache: str | os.PathLike, asked: str, native: str, writable: bool) -> str:
+def cache_precision(cache: str | os.PathLike, asked: str, native: Callable[[], str], writable: bool) -> str:
     """The precision this run's encoders compute in: one for the whole cache, whatever GPUs its
     shards are made on, so that their embeddings mix. The first run records it (`asked`, or with
-    'auto' the device's `native` one; the first of several tasks of an array job to record it wins)
-    and every later run takes it; asking for another is refused, before any work."""
+    'auto' the one `native()` gives, asked only then; the first of several tasks of an array job to
+    record it wins) and every later run takes it; asking for another is refused, before any work."""
     path = Path(cache) / MANIFEST_DIR / PRECISION_FILE
     recorded = json.loads(path.read_text())["precision"] if path.is_file() else None
-    if recorded is None and writable:
-        create_once(path, json.dumps({"precision": native if asked == "auto" else asked}) + "\n")
-        recorded = json.loads(path.read_text())["precision"]  # ours, or that of a task that recorded it first
-    if recorded is not None and asked not in ("auto", recorded):
+    if recorded is None:
+        recorded = native() if asked == "auto" else asked
+        if writable and not create_once(path, json.dumps({"precision": recorded}) + "\n"):
+            recorded = json.loads(path.read_text())["precision"]  # a task that recorded it first
+    if asked not in ("auto", recorded):
         raise UsageError(f"the cache {cache} is made in {recorded} ({path}): --precision {asked} would make "
                          f"embeddings that do not mix with its others; give --precision {recorded} (or auto), or "
                          "another --cache")
-    return recorded or (native if asked == "auto" else asked)
+    return recorded
 
 
 def read_data(cache: str | os.PathLike) -> dict | None:

@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from pathlib import Path
+from typing import Iterator
 
 import crc32c
 import numpy as np
@@ -232,16 +233,23 @@ def _layout_key(attributes) -> str:
     return repr({key: attributes[key] for key in ("grid", "dimension", "camera", "row", "column")})
 
 
+def _group_paths(cache: str | os.PathLike, encoder: str) -> Iterator[Path]:
+    """The encoder's shard group directories, sorted by source file name, none opened."""
+    root = Path(cache) / FEATURES_DIR / encoder
+    return (path for path in (sorted(root.iterdir()) if root.is_dir() else []) if (path / "zarr.json").is_file())
+
+
 def shard_groups(cache: str | os.PathLike, encoder: str, split: str | None = None) -> list[zarr.Group]:
     """The encoder's shard groups (of one split, if given), sorted by source file name."""
-    root = Path(cache) / FEATURES_DIR / encoder
-    groups = []
-    for path in sorted(root.iterdir()) if root.is_dir() else []:
-        if (path / "zarr.json").is_file():
-            group = zarr.open_group(path, mode="r")
-            if split is None or group.attrs.get("split") == split:
-                groups.append(group)
-    return groups
+    groups = (zarr.open_group(path, mode="r") for path in _group_paths(cache, encoder))
+    return [group for group in groups if split is None or group.attrs.get("split") == split]
+
+
+def first_shard_group(cache: str | os.PathLike, encoder: str) -> zarr.Group | None:
+    """The encoder's first shard group alone (what every group of it shares, without opening them
+    all), None where it has none."""
+    path = next(_group_paths(cache, encoder), None)
+    return None if path is None else zarr.open_group(path, mode="r")
 
 
 def _missing(cache, encoder: str, split: str) -> UsageError:

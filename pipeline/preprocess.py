@@ -55,8 +55,8 @@ from features.panorama import PANORAMA_SIZE
 from features.store import (
     EMBEDDING_DTYPE,
     SIDE_TOKENS_GROUP,
+    first_shard_group,
     group_path,
-    shard_groups,
     tokens_path,
     write_embeddings,
     write_tokens,
@@ -497,10 +497,12 @@ def _commit_side_tokens(run: ShardRun, config: PreprocessConfig, side_tokens: di
 
 def _precision(config: PreprocessConfig, device, writable: bool) -> str:
     """The cache's one precision (manifest.cache_precision). A cache made before it was recorded
-    keeps the one its embeddings were made in, rather than make them again in another."""
-    made = {groups[0].attrs.get("dtype") for name in config.encoders if name != IN_WORKERS
-            for groups in [shard_groups(config.cache, name)] if groups} - {None}
-    native = made.pop() if len(made) == 1 else native_precision(device)
+    keeps the one its embeddings were made in (its first group of each encoder says), rather than
+    make them again in another."""
+    def native() -> str:
+        made = {group.attrs.get("dtype") for name in config.encoders if name != IN_WORKERS
+                for group in [first_shard_group(config.cache, name)] if group is not None} - {None}
+        return made.pop() if len(made) == 1 else native_precision(device)
     return manifest.cache_precision(config.cache, config.precision, native, writable)
 
 
