@@ -131,7 +131,7 @@ def frame_metrics(trajectories: np.ndarray, probabilities: np.ndarray, targets: 
     (ADE without a logged future, RFS on an unrated frame): the ADE keys, "rfs" (top-1),
     "rfs_all_modes", "trust_region" (1.0 when the top-1 is inside one, else 0.0) and
     "outside_across" / "outside_along" (1.0 when it is outside them all, beyond the nearest one across
-    / along its path; `metrics.RaterFeedback`).
+    / along its path; `metrics.RaterFeedback.outside_directions`).
 
     The top-1 is mode `selected[n]` of frame n where `selected` [N] is given
     (model.evaluation.select), else the most probable; top-k and all-modes figures use the
@@ -163,8 +163,8 @@ def frame_metrics(trajectories: np.ndarray, probabilities: np.ndarray, targets: 
         values["rfs_all_modes"] = spread(rated, metrics.rater_feedback_score(
             trajectories[rated], probabilities[rated], raters, scores, speed))
         values["trust_region"] = spread(rated, feedback.is_fully_within_trust_region[:, 0])
-        values["outside_across"] = spread(rated, feedback.outside_across[:, 0])
-        values["outside_along"] = spread(rated, feedback.outside_along[:, 0])
+        across, along = feedback.outside_directions()
+        values["outside_across"], values["outside_along"] = spread(rated, across[:, 0]), spread(rated, along[:, 0])
     return values
 
 

@@ -65,10 +65,8 @@ class RaterFeedback:
     centers: [B, P, H, 2] the rater's waypoint at 3 s and 5 s, where its region is centred.
     lng_angles: [B, P, H] radians, counter-clockwise from +x, of the longitudinal direction there.
     lng_thresholds, lat_thresholds: [B, H] half-length along and half-width across that direction.
-    outside_across, outside_along: [B, I] bool, for a mode inside no rater's region: beyond the
-        half-width across (or the half-length along) the nearest rater's path at 3 s or 5 s, the
-        nearest by normalised distance; at least one of the two holds for every such mode, both may.
-        They say why a mode is outside; the score does not use them.
+    lng_normalised, lat_normalised: [B, P, I, H] each mode's distance along and across each rater's
+        path in units of the threshold (the score takes the larger of the two).
     """
 
     score: np.ndarray
@@ -80,8 +78,20 @@ class RaterFeedback:
     lng_angles: np.ndarray
     lng_thresholds: np.ndarray
     lat_thresholds: np.ndarray
-    outside_across: np.ndarray
-    outside_along: np.ndarray
+    lng_normalised: np.ndarray
+    lat_normalised: np.ndarray
+
+    def outside_directions(self) -> tuple[np.ndarray, np.ndarray]:
+        """(across, along), [B, I] bool each, for a mode inside no rater's region: beyond the
+        half-width across (and/or the half-length along) the nearest rater's path at 3 s or 5 s, the
+        nearest by normalised distance; at least one holds for every such mode. They say why a mode
+        is outside and the score does not use them, so they are computed only when asked."""
+        normalised = np.maximum(self.lng_normalised, self.lat_normalised)  # [B, P, I, H]
+        nearest = normalised.max(axis=3).argmin(axis=1)[:, None, :, None]  # [B, 1, I, 1]: the rater nearest each mode
+        outside = ~self.is_fully_within_trust_region  # [B, I]
+        across, along = ((np.take_along_axis(component, nearest, axis=1)[:, 0] > 1.0).any(axis=-1) & outside
+                         for component in (self.lat_normalised, self.lng_normalised))
+        return across, along
 
 
 def rated_frames(rater_scores: Sequence[Sequence[float]]) -> np.ndarray:
@@ -209,12 +219,6 @@ def padded_rater_feedback(trajectories: np.ndarray, probabilities: np.ndarray, r
     normalised = np.maximum(lng_normalised, lat_normalised)  # [B, P, I, H]
 
     inside = (normalised <= 1.0).all(axis=3).any(axis=1)  # [B, I]
-    # Why a mode is outside, for diagnosis only: beyond the nearest rater's region across or along.
-    nearest = normalised.max(axis=3).argmin(axis=1)[:, None, :, None]  # [B, 1, I, 1]: the rater nearest each mode
-    outside_across, outside_along = (
-        (np.take_along_axis(component, nearest, axis=1)[:, 0] > 1.0).any(axis=-1) & ~inside  # [B, I]
-        for component in (lat_normalised, lng_normalised))
-
     pair_scores = scores[:, :, None, None] * SCORE_DECAY ** np.maximum(normalised - 1.0, 0.0)
     mode_scores = pair_scores.max(axis=1).mean(axis=-1)  # [B, I]: best rater, mean over horizons
     mode_scores = np.where(inside, mode_scores,
@@ -229,8 +233,8 @@ def padded_rater_feedback(trajectories: np.ndarray, probabilities: np.ndarray, r
         lng_angles=np.arctan2(lng[..., 1], lng[..., 0]),
         lng_thresholds=lng_thresholds,
         lat_thresholds=lat_thresholds,
-        outside_across=outside_across,
-        outside_along=outside_along)
+        lng_normalised=lng_normalised,
+        lat_normalised=lat_normalised)
 
 
 def rater_feedback_score(trajectories: np.ndarray, probabilities: np.ndarray,

@@ -187,14 +187,16 @@ def test_a_mode_outside_is_said_to_be_across_or_along_the_nearest_raters_path():
     modes = np.stack([inside, across, along, both])[None]  # [1, 4, 20, 2]
     result = rater_feedback(modes, np.full((1, 4), 0.25), [[rater, beside]], [[9.0, 7.0]], np.array([11.0]))
     np.testing.assert_array_equal(result.is_fully_within_trust_region, [[True, False, False, False]])
-    np.testing.assert_array_equal(result.outside_across, [[False, True, False, True]])
-    np.testing.assert_array_equal(result.outside_along, [[False, False, True, True]])
+    across, along = result.outside_directions()
+    np.testing.assert_array_equal(across, [[False, True, False, True]])
+    np.testing.assert_array_equal(along, [[False, False, True, True]])
     # Beyond the rater beside along its path only, it is "along": 10 m across the first one does not count.
     ahead_of_beside = beside.copy()
     ahead_of_beside[19, 0] += 8.0
     result = rater_feedback(ahead_of_beside[None, None], np.ones((1, 1)), [[rater, beside]], [[9.0, 7.0]],
                             np.array([11.0]))
-    assert result.outside_along[0, 0] and not result.outside_across[0, 0]
+    across, along = result.outside_directions()
+    assert along[0, 0] and not across[0, 0]
 
 
 def test_unscoreable_input_is_refused():
