@@ -57,19 +57,18 @@ def scored_metrics(run: Path, split: str) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {}
 
 
-def scored_checkpoints(run: Path, split: str) -> dict[str, tuple[str, int]] | None:
-    """{seed: (checkpoint, step)} that a run's scores on `split` came from (seed "" for a single run),
-    from the metrics.json beside its frame_metrics.npz; None where that file does not say."""
-    result = scored_metrics(run, split)
+def scored_checkpoints(result: dict) -> dict[str, tuple[str, int]] | None:
+    """{seed: (checkpoint, step)} that a run's scores came from (seed "" for a single run), from its
+    `scored_metrics`; None where they do not say."""
     if "per_seed" in result:
         return {seed: (entry["checkpoint"], entry["step"]) for seed, entry in result["per_seed"].items()}
     return {"": (result["checkpoint"], result["step"])} if "checkpoint" in result else None
 
 
-def tuned_sequences(a: Path, b: Path, split: str) -> list[str] | None:
-    """The val sequences run A or B was tuned on (`mtrvp tune`), as their scores on `split` record
+def tuned_sequences(a: Path, b: Path, metrics_a: dict, metrics_b: dict) -> list[str] | None:
+    """The val sequences run A or B was tuned on (`mtrvp tune`), as their `scored_metrics` record
     them; None where neither was. UsageError where both were, on different sequences."""
-    tuned_a, tuned_b = (scored_metrics(run, split).get("tuning", {}).get("tuned_sequences") for run in (a, b))
+    tuned_a, tuned_b = (metrics.get("tuning", {}).get("tuned_sequences") for metrics in (metrics_a, metrics_b))
     if tuned_a is not None and tuned_b is not None and tuned_a != tuned_b:
         raise UsageError(f"{a} and {b} were tuned on different val sequences, so no frames are held out from both "
                          "alike: compare each with its source run")
@@ -82,7 +81,13 @@ def compare_scored(cache: str | Path, split: str, a: tuple[Path, str], b: tuple[
     both were scored on (where one is tuned, `tuned_sequences`, those of the other sequences alone):
     {key: {"difference", "relative"}} (A minus B, A / B - 1), with "a" and "b" the figures themselves.
     Seeds are resampled independently unless paired_seeds (one checkpoint's two sets)."""
-    tuned = tuned_sequences(a[0], b[0], split)
+    tuned = tuned_sequences(a[0], b[0], scored_metrics(a[0], split), scored_metrics(b[0], split))
+    return _compare_frames(cache, split, a, b, paired_seeds, tuned)
+
+
+def _compare_frames(cache: str | Path, split: str, a: tuple[Path, str], b: tuple[Path, str], paired_seeds: bool,
+                    tuned: list[str] | None) -> dict[str, dict]:
+    """`compare_scored` with the tuned sequences already known."""
     sides = []
     for run, which in (a, b):
         names, sets = score.load_frame_metrics(frame_metrics_path(run, split))
@@ -108,14 +113,14 @@ def compare_runs(config: CompareConfig) -> dict:
     same_scores = Path(config.a).resolve() == Path(config.b).resolve()
     if same_scores and config.a_predictions == config.b_predictions:
         raise UsageError(f"A and B are the same predictions of {config.a}: nothing to compare")
-    checkpoints = scored_checkpoints(config.a, config.split)
-    same_checkpoints = same_scores or (checkpoints is not None
-                                       and checkpoints == scored_checkpoints(config.b, config.split))
-    comparison = compare_scored(config.cache, config.split, (config.a, config.a_predictions),
-                                (config.b, config.b_predictions), paired_seeds=same_checkpoints)
+    metrics_a, metrics_b = scored_metrics(config.a, config.split), scored_metrics(config.b, config.split)
+    checkpoints = scored_checkpoints(metrics_a)
+    same_checkpoints = same_scores or (checkpoints is not None and checkpoints == scored_checkpoints(metrics_b))
+    tuned = tuned_sequences(config.a, config.b, metrics_a, metrics_b)
+    comparison = _compare_frames(config.cache, config.split, (config.a, config.a_predictions),
+                                 (config.b, config.b_predictions), same_checkpoints, tuned)
     result = {"a": f"{config.a} ({config.a_predictions})", "b": f"{config.b} ({config.b_predictions})",
               "split": config.split, "paired_seeds": same_checkpoints, "comparison": comparison}
-    tuned = tuned_sequences(config.a, config.b, config.split)
     if tuned is not None:
         result["tuned_sequences"] = len(tuned)
     if config.out is not None:
