@@ -55,6 +55,7 @@ from features.panorama import PANORAMA_SIZE
 from features.store import (
     EMBEDDING_DTYPE,
     SIDE_TOKENS_GROUP,
+    TOKEN_GROUPS,
     first_shard_group,
     group_path,
     tokens_path,
@@ -209,7 +210,7 @@ def _plan(shard: Shard, config: PreprocessConfig, encoders: dict,
     # Rewriting an embeddings group removes the tokens inside it: they are rewritten too.
     rewritten = {o.encoder for o in wanted if o.kind == "images" and current.get(o.stage) is None}
     for o in wanted:
-        if o.kind in ("tokens", "side_tokens") and o.encoder in rewritten:
+        if o.kind in TOKEN_GROUPS and o.encoder in rewritten:
             current[o.stage] = None
     return [o for o in wanted if current.get(o.stage) is None], [e for e in current.values() if e is not None]
 
@@ -458,19 +459,11 @@ def _commit(run: ShardRun, config: PreprocessConfig, encoders: dict, blanks: dic
     for name, output in run.image_outputs.items():
         write_embeddings(config.cache, name, shard.name, shard.split, run.names, embeddings[name], blanks[name][0],
                          encoders[name].metadata | {"identity": encoders[name].identity})
-        manifest.write_entry(config.cache, output.stage, shard.path, run.identity, output.config, output.path,
-                             len(run.names), run.skipped_images, seconds)
-        stored = np.asarray(embeddings[name], dtype=EMBEDDING_DTYPE).reshape(len(run.names), -1)  # what the cache holds
-        statistics.record(config.cache, output.stage, shard.name, {"embeddings": statistics.Sums.of(stored)})
-        _count(tallies[output.stage], len(run.names), run.skipped_images)
+        _recorded(config, run, output, "embeddings", embeddings[name], run.skipped_images, seconds, tallies)
     for name, output in run.token_outputs.items():
         write_tokens(config.cache, name, shard.name, run.names, tokens[name], blanks[name][1],
                      output.config["layout"])
-        manifest.write_entry(config.cache, output.stage, shard.path, run.identity, output.config, output.path,
-                             len(run.names), run.skipped_images, seconds)
-        stored = np.asarray(tokens[name], dtype=EMBEDDING_DTYPE).reshape(len(run.names), -1)
-        statistics.record(config.cache, output.stage, shard.name, {"tokens": statistics.Sums.of(stored)})
-        _count(tallies[output.stage], len(run.names), run.skipped_images)
+        _recorded(config, run, output, "tokens", tokens[name], run.skipped_images, seconds, tallies)
     if run.side_outputs:
         _commit_side_tokens(run, config, side_tokens, blanks, tallies, seconds)
 
@@ -488,11 +481,20 @@ def _commit_side_tokens(run: ShardRun, config: PreprocessConfig, side_tokens: di
         stored[present] = side_tokens[name]
         write_tokens(config.cache, name, shard.name, run.names, stored, blank, output.config["layout"],
                      SIDE_TOKENS_GROUP, present)
-        manifest.write_entry(config.cache, output.stage, shard.path, run.identity, output.config, output.path,
-                             int(present.sum()), skipped, seconds)
-        rows = stored[present].reshape(int(present.sum()), blank.size)
-        statistics.record(config.cache, output.stage, shard.name, {"tokens": statistics.Sums.of(rows)})
-        _count(tallies[output.stage], int(present.sum()), skipped)
+        _recorded(config, run, output, "tokens", side_tokens[name], skipped, seconds, tallies)
+
+
+def _recorded(config: PreprocessConfig, run: ShardRun, output, field: str, written: np.ndarray, skipped: list[dict],
+              seconds: float, tallies: dict[str, StageTally]) -> None:
+    """What a shard's output leaves beside its arrays, once they are written: its manifest entry, the
+    sums of the `written` rows [M, ...] (as the cache holds them) under `field` for the statistics, and
+    its tally."""
+    written = np.asarray(written, dtype=EMBEDDING_DTYPE)
+    rows = written.reshape(len(written), int(np.prod(written.shape[1:])))  # [M, D], M may be 0
+    manifest.write_entry(config.cache, output.stage, run.shard.path, run.identity, output.config, output.path,
+                         len(rows), skipped, seconds)
+    statistics.record(config.cache, output.stage, run.shard.name, {field: statistics.Sums.of(rows)})
+    _count(tallies[output.stage], len(rows), skipped)
 
 
 def _precision(config: PreprocessConfig, device, writable: bool) -> str:
