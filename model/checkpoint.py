@@ -125,7 +125,7 @@ def _check_resumable(saved: dict, current: dict, path: Path) -> None:
                          f"{current[DATA_FINGERPRINT]}): resume with the cache it was trained on, or train "
                          "into a new --out")
     changed = [f"{key} {saved.get(key)!r} -> {current[key]!r}" for key in current
-               if key not in (*RESUME_FREE_FIELDS, DATA_FINGERPRINT, OLD_DATA_FINGERPRINT)
+               if key not in (*RESUME_FREE_FIELDS, DATA_FINGERPRINT)
                and saved.get(key) != current[key]]
     if changed:
         raise UsageError(f"{path} was trained with other options ({'; '.join(changed)}): resume with "
