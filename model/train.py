@@ -469,32 +469,25 @@ def cache_normalization(cache: str | os.PathLike, split: str, network: ModelConf
         mean, std = sums.moments(MIN_STD)
         return torch.from_numpy(mean).view(shape), torch.from_numpy(std).view(shape)
 
-    def recorded(stage: str, field: str) -> statistics.Sums:
-        return statistics.split_statistics(cache, split, stage)[field]
-
-    def blank(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return values.float().cpu(), torch.ones(values.shape)
+    def per_encoder(stage: str, field: str, blanks: dict[str, torch.Tensor]) -> tuple[dict, dict]:
+        """({encoder: mean}, {encoder: std}) of each encoder's values, shaped as its blank row: the
+        split's recorded sums of `stage`/ENCODER's `field`, or with blank images that one row."""
+        stats = {name: (blank.float().cpu(), torch.ones(blank.shape)) if blank_images else
+                 moments(statistics.split_statistics(cache, split, f"{stage}/{name}")[field], tuple(blank.shape))
+                 for name, blank in blanks.items()}
+        return {name: mean for name, (mean, _) in stats.items()}, {name: std for name, (_, std) in stats.items()}
 
     kinematics = statistics.split_statistics(cache, split, "kinematics")  # the past's and the future's sums
     past_mean, past_std = moments(kinematics["past"], (len(PAST_COLUMNS),))
     future_mean, future_std = moments(kinematics["future"], (FUTURE_STEPS, 2))
-    embeddings = {name: blank(data.blank_embeddings[name]) if blank_images else
-                  moments(recorded(f"images/{name}", "embeddings"), (network.embedding_dims[name],))
-                  for name in network.encoders}
-    tokens = {name: blank(data.tokens[name].blank) if blank_images else
-              moments(recorded(f"tokens/{name}", "tokens"), tuple(data.tokens[name].blank.shape))
-              for name in network.token_encoders}
-    side_tokens = {name: blank(data.side_tokens[name].blank) if blank_images else
-                   moments(recorded(f"side_tokens/{name}", "tokens"), tuple(data.side_tokens[name].blank.shape))
-                   for name in network.side_token_encoders}
-    return Normalization(
-        past_mean=past_mean, past_std=past_std, future_mean=future_mean, future_std=future_std,
-        embedding_mean={name: stats[0] for name, stats in embeddings.items()},
-        embedding_std={name: stats[1] for name, stats in embeddings.items()},
-        token_mean={name: stats[0] for name, stats in tokens.items()},
-        token_std={name: stats[1] for name, stats in tokens.items()},
-        side_token_mean={name: stats[0] for name, stats in side_tokens.items()},
-        side_token_std={name: stats[1] for name, stats in side_tokens.items()})
+    embedding_mean, embedding_std = per_encoder(
+        "images", "embeddings", {name: data.blank_embeddings[name] for name in network.encoders})
+    token_mean, token_std = per_encoder(
+        "tokens", "tokens", {name: data.tokens[name].blank for name in network.token_encoders})
+    side_token_mean, side_token_std = per_encoder(
+        "side_tokens", "tokens", {name: data.side_tokens[name].blank for name in network.side_token_encoders})
+    return Normalization(past_mean, past_std, future_mean, future_std, embedding_mean, embedding_std,
+                         token_mean, token_std, side_token_mean, side_token_std)
 
 
 def _model_and_optimizer(config: TrainConfig, network: ModelConfig, normalization: Normalization,

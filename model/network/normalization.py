@@ -51,39 +51,34 @@ class InputNormalization(nn.Module):
                  side_token_encoders: tuple[str, ...] = ()):
         super().__init__()
         self.encoders, self.token_encoders, self.side_token_encoders = encoders, token_encoders, side_token_encoders
-        for i, name in enumerate(token_encoders):
-            self.register_buffer(f"token_mean_{i}", normalization.token_mean[name].clone(), persistent=False)
-            self.register_buffer(f"token_std_{i}", normalization.token_std[name].clone(), persistent=False)
-        self.register_buffer("past_mean", normalization.past_mean.clone(), persistent=False)
-        self.register_buffer("past_std", normalization.past_std.clone(), persistent=False)
-        self.register_buffer("future_mean", normalization.future_mean.clone(), persistent=False)
-        self.register_buffer("future_std", normalization.future_std.clone(), persistent=False)
-        for i, name in enumerate(encoders):
-            self.register_buffer(f"embedding_mean_{i}", normalization.embedding_mean[name].clone(),
-                                 persistent=False)
-            self.register_buffer(f"embedding_std_{i}", normalization.embedding_std[name].clone(),
-                                 persistent=False)
-        for i, name in enumerate(side_token_encoders):
-            self.register_buffer(f"side_token_mean_{i}", normalization.side_token_mean[name].clone(), persistent=False)
-            self.register_buffer(f"side_token_std_{i}", normalization.side_token_std[name].clone(), persistent=False)
+        for key in ("past_mean", "past_std", "future_mean", "future_std"):
+            self.register_buffer(key, getattr(normalization, key).clone(), persistent=False)
+        for kind, names in self._per_encoder().items():  # buffers KIND_mean_I, KIND_std_I: the I-th encoder's
+            for i, name in enumerate(names):
+                mean, std = getattr(normalization, f"{kind}_mean")[name], getattr(normalization, f"{kind}_std")[name]
+                self.register_buffer(f"{kind}_mean_{i}", mean.clone(), persistent=False)
+                self.register_buffer(f"{kind}_std_{i}", std.clone(), persistent=False)
+
+    def _per_encoder(self) -> dict[str, tuple[str, ...]]:
+        """Each kind of per-encoder input (as Normalization's fields name it) and its encoders."""
+        return {"embedding": self.encoders, "token": self.token_encoders, "side_token": self.side_token_encoders}
+
+    def _normalised(self, kind: str, name: str, values: torch.Tensor) -> torch.Tensor:
+        i = self._per_encoder()[kind].index(name)
+        return (values.float() - getattr(self, f"{kind}_mean_{i}")) / getattr(self, f"{kind}_std_{i}")
 
     def past(self, past: torch.Tensor) -> torch.Tensor:
         return (past - self.past_mean) / self.past_std  # [B, P, 6]
 
     def embedding(self, name: str, values: torch.Tensor) -> torch.Tensor:
-        i = self.encoders.index(name)
-        mean, std = getattr(self, f"embedding_mean_{i}"), getattr(self, f"embedding_std_{i}")
-        return (values.float() - mean) / std  # [B, D] float32
+        return self._normalised("embedding", name, values)  # [B, D] float32
 
     def tokens(self, name: str, values: torch.Tensor) -> torch.Tensor:
-        i = self.token_encoders.index(name)
-        mean, std = getattr(self, f"token_mean_{i}"), getattr(self, f"token_std_{i}")
-        return (values.float() - mean) / std  # [B, T, C] float32
+        return self._normalised("token", name, values)  # [B, T, C] float32
 
     def side_tokens(self, name: str, values: torch.Tensor) -> torch.Tensor:
         """An encoder's side-camera tokens [..., T', C], float32."""
-        i = self.side_token_encoders.index(name)
-        return (values.float() - getattr(self, f"side_token_mean_{i}")) / getattr(self, f"side_token_std_{i}")
+        return self._normalised("side_token", name, values)
 
     def image(self, name: str, values: torch.Tensor) -> torch.Tensor:
         """An encoder's cached values as this model reads them: its image tokens [..., T, C] in a model
