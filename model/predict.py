@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -32,17 +31,16 @@ PREDICT_BATCH_SIZE = 1024
 
 @torch.no_grad()
 def _predict(model: MTRVP, data: SplitData, rows: torch.Tensor | None, batch_size: int,
-             transform: Callable[[torch.Tensor], torch.Tensor],
              mode_scores: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """(trajectories [M, K, 20, 2] float32 metres, transform(logits [b, K]) of each chunk, and with
-    `mode_scores` the mode scorer's scores [M, K], None for a model without one or when not asked) for
+    """(trajectories [M, K, 20, 2] float32 metres, logits [M, K] float32, and with `mode_scores` the
+    mode scorer's scores [M, K], None for a model without one or when not asked) for
     the frames at `rows` [M] (all frames if None), in eval mode whatever the model was in."""
     was_training = model.training
     model.eval()
     device = next(model.parameters()).device
     rows = torch.arange(len(data)) if rows is None else rows
     scored = mode_scores and model.mode_scorer is not None
-    trajectories, outputs, scores = [], [], []
+    trajectories, chunk_logits, scores = [], [], []
     for chunk in rows.split(batch_size):
         batch = data.batch(chunk.to(data.past.device), model.config.encoders, model.config.token_encoders,
                            model.config.history_encoder, side_tokens=model.config.side_token_encoders).to(device)
@@ -50,10 +48,10 @@ def _predict(model: MTRVP, data: SplitData, rows: torch.Tensor | None, batch_siz
                                            batch.history_present, batch.side_tokens,
                                            mode_scores=scored)  # [b, K, T, 2], [b, K]
         trajectories.append(predicted.float().cpu())
-        outputs.append(transform(logits.float()).cpu())
+        chunk_logits.append(logits.float().cpu())
         scores.extend(score.float().cpu() for score in scorer)  # [b, K], where asked of a model with a scorer
     model.train(was_training)
-    return (torch.cat(trajectories).numpy(), torch.cat(outputs).numpy(),
+    return (torch.cat(trajectories).numpy(), torch.cat(chunk_logits).numpy(),
             torch.cat(scores).numpy() if scored else None)
 
 
@@ -64,15 +62,15 @@ def predict_rows(model: MTRVP, data: SplitData, rows: torch.Tensor | None = None
     `rows` [M] (all frames if None), in float32 and eval mode whatever the model was in; the
     probabilities softmax(logits / temperature), the model's own at 1; with `mode_scores` a third,
     the mode scorer's scores [M, K] float32 (None for a model without one)."""
-    trajectories, probabilities, scores = _predict(
-        model, data, rows, batch_size, lambda logits: (logits / temperature).softmax(dim=-1), mode_scores)
+    trajectories, logits, scores = _predict(model, data, rows, batch_size, mode_scores)
+    probabilities = (torch.from_numpy(logits) / temperature).softmax(dim=-1).numpy()  # [M, K]
     return (trajectories, probabilities, scores) if mode_scores else (trajectories, probabilities)
 
 
 def predict_logits(model: MTRVP, data: SplitData, rows: torch.Tensor | None = None,
                    batch_size: int = PREDICT_BATCH_SIZE) -> tuple[np.ndarray, np.ndarray]:
     """(trajectories [M, K, 20, 2], logits [M, K]) float32, as `predict_rows` but before the softmax."""
-    return _predict(model, data, rows, batch_size, lambda logits: logits)[:2]
+    return _predict(model, data, rows, batch_size)[:2]
 
 
 @torch.no_grad()
