@@ -186,7 +186,17 @@ def _attached(name: str, count: int) -> np.ndarray:
     (the chunk's panoramas, then its side panoramas)."""
     if name not in _slots_here:
         _slots_here[name] = shared_memory.SharedMemory(name)
-    return np.ndarray((count, PANORAMA_SIZE, PANORAMA_SIZE, 3), np.uint8, buffer=_slots_here[name].buf)
+    return _panoramas(_slots_here[name].buf, count)
+
+
+def _panoramas(buffer, count: int) -> np.ndarray:
+    """[count, S, S, 3] uint8 over the start of a shared-memory block's `buffer`."""
+    return np.ndarray((count, PANORAMA_SIZE, PANORAMA_SIZE, 3), np.uint8, buffer=buffer)
+
+
+def _block_bytes(per_record: int) -> int:
+    """The size of one block: room for a chunk's records, `per_record` panoramas each."""
+    return per_record * RECORDS_PER_CHUNK * PANORAMA_BYTES
 
 
 class PanoramaSlots:
@@ -199,7 +209,7 @@ class PanoramaSlots:
         self.blocks = {}
         try:
             for _ in range(count):
-                block = shared_memory.SharedMemory(create=True, size=per_record * RECORDS_PER_CHUNK * PANORAMA_BYTES)
+                block = shared_memory.SharedMemory(create=True, size=_block_bytes(per_record))
                 self.blocks[block.name] = block
         except BaseException:
             self.close()
@@ -212,12 +222,12 @@ class PanoramaSlots:
         (writing past its end kills the process)."""
         if not os.path.isdir(SHARED_MEMORY):
             return False
-        blocks = count * per_record * RECORDS_PER_CHUNK * PANORAMA_BYTES
+        blocks = count * _block_bytes(per_record)
         return blocks <= SHARED_MEMORY_SPARE * shutil.disk_usage(SHARED_MEMORY).free
 
     def view(self, name: str, count: int) -> np.ndarray:
         """[count, S, S, 3] uint8: what a worker wrote into block `name`, valid until it is given out again."""
-        return np.ndarray((count, PANORAMA_SIZE, PANORAMA_SIZE, 3), np.uint8, buffer=self.blocks[name].buf)
+        return _panoramas(self.blocks[name].buf, count)
 
     def close(self) -> None:
         """Close and remove every block, each of them even where another's close or unlink raises."""
@@ -269,7 +279,7 @@ class WorkerPool:
             else:
                 logger.warning("%s has no room for %d MB of panoramas in flight: they cross the pipe instead, "
                                "which costs the main process more (give a container --shm-size)",
-                               SHARED_MEMORY, count * per_record * RECORDS_PER_CHUNK * PANORAMA_BYTES >> 20)
+                               SHARED_MEMORY, count * _block_bytes(per_record) >> 20)
         return self.slots
 
     def map(self, chunks: Iterable[Chunk], frames_in_flight: int = 0,
