@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import shutil
 import tempfile
 import time
@@ -107,8 +106,8 @@ def train_at_the_release_size(work: Path, config: ScaleBench) -> dict:
     cache = work / "training-cache"
     frames = _frames("training", config.quick)
     started = time.perf_counter()
-    write_simulated_cache(cache, frames, {"vit": SIMULATED_DIMS["vit"]}, grid=GRID,
-                          frames_per_shard=math.ceil(frames / RELEASE_SHARDS["training"]))
+    shards = write_simulated_cache(cache, frames, {"vit": SIMULATED_DIMS["vit"]}, grid=GRID,
+                                   shards=RELEASE_SHARDS["training"])
     written = time.perf_counter() - started
     base = dict(cache=str(cache), image_tokens="cells", size="compact", batch_size=64, device="cpu",
                 steps=config.steps, eval_every=config.steps, holdout=0.2)
@@ -117,7 +116,7 @@ def train_at_the_release_size(work: Path, config: ScaleBench) -> dict:
         summary = in_child("train", json.dumps({**base, "out": str(work / f"run-{placement}"),
                                                 "token_placement": placement}))
         runs[placement] = {key: summary[key] for key in ("startup_seconds", "samples_per_second", "peak_rss")}
-    return {"frames": frames, "shards": RELEASE_SHARDS["training"], "write_seconds": written,
+    return {"frames": frames, "shards": shards, "write_seconds": written,
             "cache_bytes": sum(p.stat().st_size for p in cache.rglob("*") if p.is_file()), "runs": runs,
             "streamed_over_resident": runs["stream"]["samples_per_second"] / runs["device"]["samples_per_second"]}
 
@@ -128,13 +127,11 @@ def score_and_submit_at_the_release_size(work: Path, config: ScaleBench) -> dict
     val = _frames("val", config.quick)
     val_per_sequence = max(3, val // VAL_SEQUENCES)
     write_simulated_cache(cache, val_per_sequence * VAL_SEQUENCES, {"vit": SIMULATED_DIMS["vit"]}, split="val",
-                          frames_per_sequence=val_per_sequence,
-                          frames_per_shard=math.ceil(val_per_sequence * VAL_SEQUENCES / RELEASE_SHARDS["val"]))
+                          frames_per_sequence=val_per_sequence, shards=RELEASE_SHARDS["val"])
     test = _frames("test", config.quick)
     test_per_sequence = max(1, test // TEST_SEQUENCES)
     write_simulated_cache(cache, test_per_sequence * TEST_SEQUENCES, {"vit": SIMULATED_DIMS["vit"]}, split="test",
-                          frames_per_sequence=test_per_sequence,
-                          frames_per_shard=math.ceil(test_per_sequence * TEST_SEQUENCES / RELEASE_SHARDS["test"]))
+                          frames_per_sequence=test_per_sequence, shards=RELEASE_SHARDS["test"])
     write_simulated_cache(cache, 20_000, {"vit": SIMULATED_DIMS["vit"]})  # what the run is trained on
     side = work / "side-files"  # the release's test list: each sequence's last frame
     write_json(side / schema.SUBMISSION_FRAMES_FILE,

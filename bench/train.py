@@ -71,18 +71,21 @@ class TrainBench:
 
 
 def write_simulated_cache(cache: Path, frames: int, dims: dict[str, int], seed: int = SEED,
-                          grid: TokenGrid | None = None, frames_per_shard: int = FRAMES_PER_SHARD,
-                          split: str = "training", frames_per_sequence: int = FRAMES_PER_SEQUENCE) -> None:
-    """A split of `frames` random frames as preprocess leaves one: through the real writers, in shards
-    named as the release's, each output with its manifest entry and recorded sums; with `grid`, each
-    encoder's random image tokens too (dims[encoder] values a token). The frames of a sequence are
-    consecutive; on val, each sequence's middle frame carries three rated trajectories (the first
-    sequence none, the second two such frames, as in the release) and a scenario cluster; test frames
-    have no future."""
+                          grid: TokenGrid | None = None, shards: int | None = None,
+                          split: str = "training", frames_per_sequence: int = FRAMES_PER_SEQUENCE) -> int:
+    """A split of `frames` random frames as preprocess leaves one: through the real writers, in
+    `shards` shards of as near equal sizes as they split into (default: one per FRAMES_PER_SHARD
+    frames) named as the release's, each output with its manifest entry and recorded sums; with
+    `grid`, each encoder's random image tokens too (dims[encoder] values a token). The frames of a
+    sequence are consecutive; on val, each sequence's middle frame carries three rated trajectories
+    (the first sequence none, the second two such frames, as in the release) and a scenario cluster;
+    test frames have no future. Returns the number of shards written."""
     rng = np.random.default_rng(seed)
-    shards = math.ceil(frames / frames_per_shard)
-    for shard, first in enumerate(range(0, frames, frames_per_shard)):
-        count = min(frames_per_shard, frames - first)
+    shards = math.ceil(frames / FRAMES_PER_SHARD) if shards is None else shards
+    if not 0 < shards <= frames:  # an empty shard is bad input (the release has none)
+        raise ValueError(f"{frames} frames do not fill {shards} shards")
+    for shard, rows_of_shard in enumerate(np.array_split(np.arange(frames), shards)):
+        first, count = int(rows_of_shard[0]), len(rows_of_shard)
         past = rng.normal(size=(count, PAST_STEPS, 6)).astype(np.float32)
         future = rng.normal(size=(count, FUTURE_STEPS, 3)).astype(np.float32)
         rows = [_simulated_frame(first + i, frames_per_sequence, past[i], None if split == "test" else future[i], split)
@@ -104,6 +107,7 @@ def write_simulated_cache(cache: Path, frames: int, dims: dict[str, int], seed: 
                              {"grid": grid.spec, "dimension": dim, **grid.layout()})
                 _recorded(cache, f"tokens/{name}", source, count,
                           {"tokens": statistics.Sums.of(tokens.reshape(count, -1))})
+    return shards
 
 
 def _simulated_frame(row: int, frames_per_sequence: int, past: np.ndarray, future: np.ndarray | None,

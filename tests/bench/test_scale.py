@@ -1,6 +1,8 @@
 from __future__ import annotations
 
 from bench import scale
+from bench.train import write_simulated_cache
+from features import outputs
 
 
 def _results(peaks: tuple[int, int]) -> dict:
@@ -19,3 +21,11 @@ def test_the_table_says_whether_preprocess_memory_stays_flat_with_the_shards():
     assert flat[name][1] == "900 MB / 930 MB: +3.3 %" and flat[name][2].endswith("(yes)")
     assert grown[name][2].endswith("(NO)")
     assert scale.markdown(scale.table(_results((900, 930)))).startswith("| figure | value | how |\n|---|---|---|\n")
+
+
+def test_a_simulated_cache_has_the_shards_it_is_asked_for(tmp_path):
+    # 9 frames in 4 shards: as ceil(9 / ceil(9 / 4)) they would have been 3
+    assert write_simulated_cache(tmp_path, 9, {"vit": 4}, shards=4) == 4
+    for stage in ("kinematics", "images/vit"):
+        names = outputs.split_inputs(tmp_path, "training", stage)
+        assert len(names) == 4 and names[-1].endswith("-00003-of-00004")
