@@ -43,6 +43,7 @@ from features.token_grid import DEFAULT_TOKEN_GRID, TokenGrid
 from model.network.loss import winner_takes_all_loss
 from model.network.mtrvp import IMAGE_TOKENS, MTRVP
 from model.train import TrainConfig, build_optimizer, cache_normalization, model_config, train
+from pipeline.synth.scenarios import SCENARIO_CLUSTERS
 from wod_e2e.frames import Frame
 from wod_e2e.schema import FUTURE_STEPS, PAST_STEPS, Intent
 
@@ -54,8 +55,7 @@ SIMULATED_DIMS = {"vit": 768, "clip": 512, "dino": 768}
 WARMUP_STEPS = 30
 FRAMES_PER_SHARD = 10_000
 SIMULATED_STAMP = "simulated"  # in the simulated shards' names: training_simulated.tfrecord-00000-of-00042
-SIMULATED_CLUSTERS = ("Construction", "Intersection", "Pedestrian", "Cyclist", "Multi-Lane Maneuvers",
-                      "Single-Lane Maneuvers", "Cut-ins", "Foreign Object Debris", "Special Vehicles", "Others")
+SIMULATED_CLUSTERS = tuple(c for c in SCENARIO_CLUSTERS if c != "Spotlight")  # never in the real val split
 FRAMES_PER_SEQUENCE = 200  # 20 s at 10 Hz, as WOD-E2E's sequences
 
 
