@@ -455,7 +455,7 @@ def run(config: GpuBench) -> dict:
         nonlocal printed
         results[part] = figures
         results["machine"]["seconds"] = time.perf_counter() - started
-        rows.extend(SECTION_ROWS[part](figures, results["machine"]))
+        rows.extend(SECTION_ROWS[part](figures))
         printed = report(rows, printed, results, config.json, config.markdown, heading(results["machine"]))
 
     with tempfile.TemporaryDirectory() as work:
@@ -484,7 +484,7 @@ def _share(value: float | None, unavailable: str | None = None) -> str:
     return f"{100 * value:.0f} %" if value is not None else f"n/a ({unavailable or 'not measured'})"
 
 
-def stage1_rows(stage: dict, machine: dict) -> list[tuple[str, str]]:
+def stage1_rows(stage: dict) -> list[tuple[str, str]]:
     rows = []
     for name, row in stage["runs"].items():
         value = f"{row['frames_per_s']:.1f} frames/s, {row['workers']} decode workers"
@@ -497,7 +497,7 @@ def stage1_rows(stage: dict, machine: dict) -> list[tuple[str, str]]:
     return rows
 
 
-def precision_rows(accuracy: dict, machine: dict) -> list[tuple[str, str]]:
+def precision_rows(accuracy: dict) -> list[tuple[str, str]]:
     if "status" in accuracy:
         return [("autocast vs CPU float32 embeddings, cosine", accuracy["status"])]
     return [(f"{name} {row['dtype']} vs CPU float32, {accuracy['frames']} panoramas",
@@ -505,7 +505,7 @@ def precision_rows(accuracy: dict, machine: dict) -> list[tuple[str, str]]:
             for name, row in accuracy.items() if name in DEVICE_ENCODERS]
 
 
-def training_rows(trained: dict, machine: dict) -> list[tuple[str, str]]:
+def training_rows(trained: dict) -> list[tuple[str, str]]:
     rows = []
     for key, label in (("one_process", "one process"),
                        ("torchrun_one_process", f"torchrun, 1 process, {trained['backend']}")):
@@ -519,7 +519,7 @@ def training_rows(trained: dict, machine: dict) -> list[tuple[str, str]]:
     return rows
 
 
-def score_submit_rows(checked: dict, machine: dict) -> list[tuple[str, str]]:
+def score_submit_rows(checked: dict) -> list[tuple[str, str]]:
     return [(f"score: {checked['compared']}", f"{checked['metrics_compared']} metrics, largest difference "
              f"{checked['max_metric_difference']:.2e} ({checked['max_metric_difference_key']})"),
             ("score in the process that trained, against a fresh process", f"largest prediction difference "
