@@ -33,7 +33,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.timing import in_child, markdown_table, report
+from bench.timing import in_child, report
 from bench.train import SIMULATED_DIMS, write_simulated_cache
 from common.atomic import write_json
 from common.options import option, parse_config
@@ -183,11 +183,6 @@ def table(results: dict) -> list[tuple[str, str, str]]:
                  (f"submit the test split's {TEST_SEQUENCES:,} listed frames of {ev['test_frames']:,}",
                   f"{ev['submit']['seconds']:.0f} s, peak {ev['submit']['peak_rss'] / 2**30:.2f} GB", "measured")]
     return rows
-
-
-def markdown(rows: list[tuple[str, str, str]]) -> str:
-    """The table as Markdown."""
-    return markdown_table(rows)
 
 
 def run(config: ScaleBench) -> dict:

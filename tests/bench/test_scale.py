@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 from bench import scale
+from bench.timing import markdown_table
 from bench.train import write_simulated_cache
 from features import outputs
 
@@ -20,7 +21,7 @@ def test_the_table_says_whether_preprocess_memory_stays_flat_with_the_shards():
     name = next(name for name in flat if name.startswith("preprocess peak over 2 and 16 shards"))
     assert flat[name][1] == "900 MB / 930 MB: +3.3 %" and flat[name][2].endswith("(yes)")
     assert grown[name][2].endswith("(NO)")
-    assert scale.markdown(scale.table(_results((900, 930)))).startswith("| figure | value | how |\n|---|---|---|\n")
+    assert markdown_table(scale.table(_results((900, 930)))).startswith("| figure | value | how |\n|---|---|---|\n")
 
 
 def test_a_simulated_cache_has_the_shards_it_is_asked_for(tmp_path):
