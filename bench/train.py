@@ -115,10 +115,10 @@ def _simulated_frame(row: int, frames_per_sequence: int, past: np.ndarray, futur
     sequence, index = divmod(row, frames_per_sequence)
     middle = frames_per_sequence // 2
     rated = split == "val" and (index == middle and sequence != 0 or index == middle + 1 and sequence == 1)
-    raters = [np.cumsum(np.full((FUTURE_STEPS + 1, 2), (speed, 0.0), np.float32), axis=0) for speed in (2.0, 2.5, 3.0)]
+    raters = ([np.cumsum(np.full((FUTURE_STEPS + 1, 2), (speed, 0.0), np.float32), axis=0) for speed in (2.0, 2.5, 3.0)]
+              if rated else [])
     return Frame(name=f"seq{sequence:06d}-{index:03d}", sequence_id=f"seq{sequence:06d}", frame_index=index,
-                 intent=int(Intent.GO_STRAIGHT), past_states=past, future_states=future,
-                 rater_trajectories=raters if rated else [],
+                 intent=int(Intent.GO_STRAIGHT), past_states=past, future_states=future, rater_trajectories=raters,
                  rater_scores=np.array([9.0, 6.0, 2.0] if rated else [], dtype=np.float32), images={}, _context=None)
 
 
