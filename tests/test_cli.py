@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 import cli
+from tests.support.cli import run_cli
 from wod_e2e.shards import find_shards
 from wod_e2e.tfrecord import index_records
 
@@ -15,13 +16,9 @@ COMMANDS = ("synth", "inspect", "slim", "preprocess", "train", "tune", "score", 
 
 
 def _main(capsys, *args) -> tuple[int, str]:
-    """(exit status, stderr) of the command line, in this process: an argparse error exits, the
-    packages' errors return a status, and anything else would raise here (a traceback)."""
-    try:
-        status = cli.main([str(a) for a in args])
-    except SystemExit as exit_:
-        status = exit_.code
-    return status, capsys.readouterr().err
+    """(exit status, stderr) of the command line, in this process (tests.support.cli.run_cli)."""
+    status, _, err = run_cli(capsys, *args)
+    return status, err
 
 
 def test_every_command_has_help(capsys):

@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import cli
 from common.errors import BadInput
 from features import manifest
 from features.kinematics import read_kinematics
@@ -25,20 +24,11 @@ from pipeline.inspect import summarize_shards
 from pipeline.preprocess import PreprocessConfig, preprocess
 from pipeline.slim import FRONT_CAMERAS
 from tests.faults.conftest import SMALL_FILESYSTEM_BYTES
+from tests.support.cli import run_cli
 from wod_e2e.frames import keep_cameras, parse_frame
 from wod_e2e.schema import CameraName
 from wod_e2e.shards import find_shards
 from wod_e2e.tfrecord import FRAMING_BYTES, index_records, read_records, write_records
-
-
-def _main(capsys, *args) -> tuple[int, str, str]:
-    """(exit status, stdout, stderr) of the command line in this process; a traceback would raise here."""
-    try:
-        status = cli.main([str(a) for a in args])
-    except SystemExit as exit_:
-        status = exit_.code
-    captured = capsys.readouterr()
-    return status, captured.out, captured.err
 
 
 def _one_val_shard(synthetic_data, tmp_path) -> Path:
@@ -104,7 +94,7 @@ def test_a_truncated_shard_fails_by_default_and_with_skip_loses_only_the_cut_rec
     end = {"in the last header": last + 7, "in the last data": last + 12 + length // 3,
            "in the last footer": last + 12 + length + 2}[cut]
     shard.write_bytes(shard.read_bytes()[:end])
-    status, _, err = _main(capsys, "preprocess", "--data", shard.parent, "--cache", tmp_path / "fail",
+    status, _, err = run_cli(capsys, "preprocess", "--data", shard.parent, "--cache", tmp_path / "fail",
                            "--stages", "kinematics", "--workers", "0", "--quiet")
     assert status == 1 and len(err.splitlines()) == 1
     assert f"{shard}, record {len(records) - 1}, byte {last}: corrupt record: truncated" in err
@@ -118,7 +108,7 @@ def test_an_empty_shard_fails_by_default_and_is_counted_as_skipped_with_skip(syn
     shard = _one_val_shard(synthetic_data, tmp_path)
     empty = shard.with_name(shard.name.replace("-00000-of-", "-00001-of-"))
     empty.write_bytes(b"")
-    status, _, err = _main(capsys, "preprocess", "--data", shard.parent, "--cache", tmp_path / "cache",
+    status, _, err = run_cli(capsys, "preprocess", "--data", shard.parent, "--cache", tmp_path / "cache",
                            "--stages", "kinematics", "--workers", "0", "--quiet")
     assert status == 1 and err.strip() == (f"mtrvp preprocess: bad input: {empty}, byte 0: empty shard: "
                                            f"the file is empty (0 bytes): no records")
@@ -136,13 +126,13 @@ def test_a_default_rerun_over_a_cache_with_skips_fails_naming_the_shards(synthet
     cache = tmp_path / "cache"
     args = ("preprocess", "--data", shard.parent, "--cache", cache, "--stages", "kinematics", "--workers", "0",
             "--quiet")
-    status, out, _ = _main(capsys, *args, "--on-error", "skip")
+    status, out, _ = run_cli(capsys, *args, "--on-error", "skip")
     assert status == 0
     assert f"skipped: 1 corrupt record (1 frames lost, {length + FRAMING_BYTES} bytes unreadable)" in out
-    status, _, err = _main(capsys, *args)
+    status, _, err = run_cli(capsys, *args)
     assert status == 1 and len(err.splitlines()) == 1
     assert f"of 1 shards were made with --on-error skip and lack 1 frames of bad input: {shard.name}" in err
-    status, out, _ = _main(capsys, *args, "--on-error", "skip")
+    status, out, _ = run_cli(capsys, *args, "--on-error", "skip")
     assert status == 0 and "nothing to do" in out
 
 
@@ -157,7 +147,7 @@ def test_a_full_disk_stops_preprocess_with_one_line_and_keeps_what_was_committed
     (small_filesystem / "filler").write_bytes(b"\0" * (SMALL_FILESYSTEM_BYTES - 200_000))
     args = ("preprocess", "--data", synthetic_data, "--cache", cache, "--encoders", "thumbnail", "--token-grid", "none",
             "--workers", "0", "--quiet")  # without tokens: the whole cache fits the filesystem once emptied
-    status, _, err = _main(capsys, *args)
+    status, _, err = run_cli(capsys, *args)
     assert status == 1 and len(err.splitlines()) == 1, err
     assert err.startswith(f"mtrvp preprocess: error: {cache}/") and err.strip().endswith(": no space left on device")
     committed = manifest.entries(cache)
@@ -166,7 +156,7 @@ def test_a_full_disk_stops_preprocess_with_one_line_and_keeps_what_was_committed
     assert not list(cache.rglob("*.tmp-*"))  # the unfinished output was removed
 
     (small_filesystem / "filler").unlink()
-    status, out, _ = _main(capsys, *args)
+    status, out, _ = run_cli(capsys, *args)
     assert status == 0 and f"({len(committed)} already up to date)" in out
     for split in ("training", "val", "test"):
         assert read_kinematics(cache, split).equals(read_kinematics(synthetic_cache, split))
@@ -178,12 +168,12 @@ def test_a_read_only_cache_that_is_up_to_date_succeeds_and_one_with_work_is_refu
                                                                                     read_only, capsys):
     cache = tmp_path / "cache"
     args = ("preprocess", "--data", synthetic_data, "--cache", cache, "--workers", "0", "--quiet")
-    assert _main(capsys, *args, "--stages", "kinematics")[0] == 0
+    assert run_cli(capsys, *args, "--stages", "kinematics")[0] == 0
     before = _files(cache)
     read_only(cache)
-    status, out, _ = _main(capsys, *args, "--stages", "kinematics")
+    status, out, _ = run_cli(capsys, *args, "--stages", "kinematics")
     assert status == 0 and "nothing to do" in out
-    status, _, err = _main(capsys, *args, "--encoders", "thumbnail", "--token-grid", "none")
+    status, _, err = run_cli(capsys, *args, "--encoders", "thumbnail", "--token-grid", "none")
     assert status == 2 and err.strip() == (
         f"mtrvp preprocess: error: cache {cache} is read-only here, and {len(find_shards(synthetic_data))} outputs "
         f"of {len(find_shards(synthetic_data))} shards need writing: give a --cache this process can write")
@@ -209,7 +199,7 @@ def test_a_path_or_option_that_cannot_work_is_one_line_exit_2_and_writes_nothing
     file, empty, cache = tmp_path / "a_file", tmp_path / "empty", tmp_path / "cache"
     file.write_text("not a directory")
     empty.mkdir()
-    assert _main(capsys, "preprocess", "--data", synthetic_data, "--cache", cache, "--stages", "kinematics",
+    assert run_cli(capsys, "preprocess", "--data", synthetic_data, "--cache", cache, "--stages", "kinematics",
                  "--workers", "0", "--quiet")[0] == 0
     before = _files(cache)
     command, *options = (part.format(file=file, empty=empty) for part in mistake)
@@ -217,7 +207,7 @@ def test_a_path_or_option_that_cannot_work_is_one_line_exit_2_and_writes_nothing
                 "synth": [], "slim": ["--data", synthetic_data], "inspect": []}[command]
     given = dict(zip(options[::2], options[1::2])) if command != "inspect" else {}
     args = [a for k, v in zip(defaults[::2], defaults[1::2]) if k not in given for a in (k, v)] + options
-    status, _, err = _main(capsys, command, *args, "--quiet")
+    status, _, err = run_cli(capsys, command, *args, "--quiet")
     assert status == 2 and err.strip() == f"mtrvp {command}: error: {expected.format(file=file, empty=empty)}"
     assert _files(cache) == before and file.read_text() == "not a directory" and not any(empty.iterdir())
 
@@ -229,7 +219,7 @@ def test_a_frame_without_its_side_cameras_fails_the_side_tokens_in_one_line_or_o
     records[2] = keep_cameras(records[2], frozenset(int(CameraName[name]) for name in FRONT_CAMERAS))  # a front3 frame
     write_records(shard, records)
     frame, offset = parse_frame(records[2]).name, list(index_records(shard))[2][1]
-    status, _, err = _main(capsys, "preprocess", "--data", shard.parent, "--cache", tmp_path / "fail", "--encoders",
+    status, _, err = run_cli(capsys, "preprocess", "--data", shard.parent, "--cache", tmp_path / "fail", "--encoders",
                            "thumbnail", "--side-cameras", "--workers", "0", "--quiet")
     (line,) = err.strip().splitlines()
     assert status == 1 and line.startswith(
@@ -253,9 +243,9 @@ def test_a_rerun_without_the_checkpoint_option_reuses_the_one_recorded_in_the_ca
     shard = _one_val_shard(synthetic_data, tmp_path)
     args = ("preprocess", "--data", shard.parent, "--cache", tmp_path / "cache", "--stages", "images",
             "--encoders", "vit", "--token-grid", "none", "--workers", "0", "--quiet")
-    assert _main(capsys, *args, "--vit", "tiny")[0] == 0
+    assert run_cli(capsys, *args, "--vit", "tiny")[0] == 0
     assert manifest.read_checkpoints(tmp_path / "cache") == {"vit": "tiny"}
-    status, out, err = _main(capsys, *args)
+    status, out, err = run_cli(capsys, *args)
     assert status == 0, err
     assert out.splitlines() == ["preprocess: nothing to do: all 1 outputs of 1 shards are up to date",
                                 "  checkpoints as recorded in the cache: vit tiny (give --vit to change)"]
@@ -270,12 +260,12 @@ def test_weights_that_are_nowhere_fail_at_once_with_one_line_saying_how_to_get_t
     shard = _one_val_shard(synthetic_data, tmp_path)
     args = ("preprocess", "--data", shard.parent, "--cache", tmp_path / "cache", "--stages", "images",
             "--encoders", "vit", "--workers", "0", "--quiet", "--vit")
-    status, _, err = _main(capsys, *args, tmp_path / "no" / "such" / "dir")
+    status, _, err = run_cli(capsys, *args, tmp_path / "no" / "such" / "dir")
     assert status == 2 and err.strip() == (f"mtrvp preprocess: error: vit checkpoint directory "
                                            f"{tmp_path / 'no' / 'such' / 'dir'} does not exist (and it is not a "
                                            f"Hub name)")
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    status, _, err = _main(capsys, *args, "mtrvp-tests/not-a-cached-model")
+    status, _, err = run_cli(capsys, *args, "mtrvp-tests/not-a-cached-model")
     assert status == 2 and len(err.splitlines()) == 1
     assert "not in the Hugging Face cache, and the Hub is off (HF_HUB_OFFLINE)" in err
     assert "run `hf download mtrvp-tests/not-a-cached-model`" in err
@@ -283,7 +273,7 @@ def test_weights_that_are_nowhere_fail_at_once_with_one_line_saying_how_to_get_t
     monkeypatch.delenv("HF_HUB_OFFLINE")
     monkeypatch.setattr(huggingface_hub.constants, "ENDPOINT", "http://127.0.0.1:9")
     started = time.monotonic()
-    status, _, err = _main(capsys, *args, "mtrvp-tests/not-a-cached-model")
+    status, _, err = run_cli(capsys, *args, "mtrvp-tests/not-a-cached-model")
     assert status == 2 and len(err.splitlines()) == 1 and "the Hub cannot be reached" in err
     assert time.monotonic() - started < weights.HUB_PROBE_S + 20  # loading torch included; no retries for minutes
 
@@ -303,16 +293,16 @@ def test_another_data_directory_is_refused_and_a_moved_copy_is_not(synthetic_dat
     shutil.copy(find_shards(synthetic_data, ("val",))[1].path, other)  # another shard: another dataset
     cache = tmp_path / "cache"
     args = ("--cache", cache, "--stages", "kinematics", "--workers", "0", "--quiet")
-    assert _main(capsys, "preprocess", "--data", first, *args)[0] == 0
+    assert run_cli(capsys, "preprocess", "--data", first, *args)[0] == 0
     before = _files(cache)
-    status, _, err = _main(capsys, "preprocess", "--data", other, *args)
+    status, _, err = run_cli(capsys, "preprocess", "--data", other, *args)
     assert status == 2 and len(err.splitlines()) == 1
     assert (f"cache {cache} holds the outputs of the shards in {first}, and {other} lacks 2 of them" in err
             and "give it a --cache of its own" in err)
     assert _files(cache) == before
     moved = tmp_path / "moved"
     shutil.copytree(first, moved)
-    status, _, _ = _main(capsys, "preprocess", "--data", moved, *args)
+    status, _, _ = run_cli(capsys, "preprocess", "--data", moved, *args)
     assert status == 0  # the same shards (names and sizes) elsewhere: the same dataset
     assert manifest.read_data(cache)["data_dir"] == str(moved)
 
@@ -324,19 +314,19 @@ def test_reading_a_cache_whose_outputs_are_of_an_older_shard_is_refused(syntheti
     data = _val_and_test_shard(synthetic_data, tmp_path / "data")
     cache = tmp_path / "cache"
     args = ("--data", data, "--cache", cache, "--stages", "kinematics", "--workers", "0", "--quiet")
-    assert _main(capsys, "preprocess", *args)[0] == 0
+    assert run_cli(capsys, "preprocess", *args)[0] == 0
     load_split(cache, "test")
     val = find_shards(data, ("val",))[0].path
     _, last, _ = list(index_records(val))[-1]
     val.write_bytes(val.read_bytes()[:last])  # a new version of the val shard: one frame fewer
-    assert _main(capsys, "preprocess", *args, "--splits", "test")[0] == 0  # the val outputs are now stale
+    assert run_cli(capsys, "preprocess", *args, "--splits", "test")[0] == 0  # the val outputs are now stale
     with pytest.raises(UsageError) as caught:
         load_split(cache, "test")
     assert str(caught.value) == (f"cache {cache} holds outputs of 1 shards that are not the shards of its data "
                                  f"directory {data} ({val.name}): rerun `cli.py preprocess --data {data} --cache "
                                  f"{cache}` to remake changed shards; outputs of another directory's shards must "
                                  f"be removed from the cache")
-    assert _main(capsys, "preprocess", *args)[0] == 0  # the command it names
+    assert run_cli(capsys, "preprocess", *args)[0] == 0  # the command it names
     assert len(load_split(cache, "val").frame_names) == len(list(index_records(val)))
 
 
@@ -347,13 +337,13 @@ def test_the_preprocess_command_a_missing_split_suggests_works_as_printed(synthe
 
     data = _val_and_test_shard(synthetic_data, tmp_path / "data")
     cache = tmp_path / "cache"
-    assert _main(capsys, "preprocess", "--data", data, "--cache", cache, "--splits", "val", "--stages", "kinematics",
+    assert run_cli(capsys, "preprocess", "--data", data, "--cache", cache, "--splits", "val", "--stages", "kinematics",
                  "--workers", "0", "--quiet")[0] == 0
     with pytest.raises(UsageError) as caught:
         read_kinematics(cache, "test")
     hint = str(caught.value).split("`")[1]
     assert hint == f"cli.py preprocess --data {data} --cache {cache} --splits test --stages kinematics"
-    assert _main(capsys, *shlex.split(hint)[1:], "--workers", "0", "--quiet")[0] == 0
+    assert run_cli(capsys, *shlex.split(hint)[1:], "--workers", "0", "--quiet")[0] == 0
     assert read_kinematics(cache, "test").num_rows == len(list(index_records(find_shards(data, ("test",))[0].path)))
 
 
@@ -361,10 +351,10 @@ def test_synth_and_slim_into_a_read_only_folder_are_one_line(synthetic_data, tmp
     out = tmp_path / "out"
     out.mkdir()
     read_only(out)
-    status, _, err = _main(capsys, "synth", "--out", out, "--training-sequences", "2", "--val-sequences", "1",
+    status, _, err = run_cli(capsys, "synth", "--out", out, "--training-sequences", "2", "--val-sequences", "1",
                            "--test-sequences", "1", "--image-scale", "0.1", "--workers", "1", "--quiet")
     assert status == 1 and err.strip() == f"mtrvp synth: error: {out}: read-only file system"
-    status, _, err = _main(capsys, "slim", "--data", synthetic_data, "--out", out, "--workers", "1", "--quiet")
+    status, _, err = run_cli(capsys, "slim", "--data", synthetic_data, "--out", out, "--workers", "1", "--quiet")
     first = find_shards(synthetic_data)[0].name
     assert status == 1 and err.strip() == f"mtrvp slim: error: {out / first}: read-only file system"
     assert not any(out.iterdir())

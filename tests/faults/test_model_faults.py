@@ -25,6 +25,7 @@ from model import score, submission
 from model.checkpoint import checkpoint_path
 from model.evaluation.metric_set import ScoringTargets
 from pipeline.preprocess import PreprocessConfig, preprocess
+from tests.support.cli import run_cli
 from tests.support.toy_cache import write_toy_cache
 
 TINY = ("--size", "compact", "--d-model", "32", "--n-heads", "2", "--n-layers", "1", "--d-feedforward", "64",
@@ -34,12 +35,8 @@ STEPS, EVAL_EVERY = 40, 20
 
 def _run(capsys, *args) -> tuple[int, str, list[str]]:
     """(exit status, stdout, stderr lines) of the command line, in this process."""
-    try:
-        status = cli.main([str(a) for a in args])
-    except SystemExit as exit_:
-        status = exit_.code
-    printed = capsys.readouterr()
-    return status, printed.out, printed.err.splitlines()
+    status, out, err = run_cli(capsys, *args)
+    return status, out, err.splitlines()
 
 
 def _main(capsys, *args) -> tuple[int, list[str]]:

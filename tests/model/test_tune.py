@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import torch
 
-import cli
 from common.errors import UsageError
 from features.dataset import load_split
 from model import compare, score, submission, tune
@@ -23,6 +22,7 @@ from model.network.loss import trust_region_distances
 from model.train import TrainConfig, train
 from pipeline.preprocess import PreprocessConfig, preprocess
 from pipeline.synth.release import generate
+from tests.support.cli import run_cli
 from tests.support.synthetic import SMALL_SYNTH
 from tests.support.toy_cache import write_toy_cache
 from wod_e2e.frames import frame_key
@@ -247,11 +247,8 @@ def test_a_tuned_run_submits_as_any_run(quirks, tuned, tmp_path):
 
 
 def _one_line_error(capsys, *args) -> tuple[int, str]:
-    try:
-        status = cli.main([str(a) for a in args])
-    except SystemExit as exit_:
-        status = exit_.code
-    err = capsys.readouterr().err.strip()
+    status, _, err = run_cli(capsys, *args)
+    err = err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("mtrvp tune"), err
     return status, err
 
