@@ -28,7 +28,7 @@ from model.network.mtrvp import MTRVP, ModelConfig
 from model.train import TrainConfig, train
 from tests.support.networks import DIMS, normalization
 from tests.support.networks import TINY as NETWORK
-from tests.support.training import REPO, SUBPROCESS_ENV, config, metrics, toy_training_cache
+from tests.support.training import REPO, SUBPROCESS_ENV, config, metrics
 
 
 def run_python(code: str, *args: str) -> subprocess.CompletedProcess:
@@ -36,8 +36,7 @@ def run_python(code: str, *args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=300)
 
 
-def test_the_data_fingerprint_is_what_the_cache_records_of_its_outputs_not_where_it_is(tmp_path):
-    cache = toy_training_cache(tmp_path / "toy")
+def test_the_data_fingerprint_is_what_the_cache_records_of_its_outputs_not_where_it_is(cache, tmp_path):
     network = ModelConfig(image_encoder="vit")
     fingerprint = data_fingerprint(cache, "training", network)
     moved = shutil.copytree(cache, tmp_path / "elsewhere")  # copied with their times, as `cp -a` does
