@@ -17,9 +17,9 @@ from model.checkpoint import checkpoint_path, load_run
 from model.predict import TrainedRun
 from model.submission import read_submission
 from model.train import train
+from tests.support.networks import SCORER
 from tests.support.training import config, metrics
 
-SCORER = "mode_scorer."  # its parameters' names begin so
 PLANNER_LOGS = ("loss", "regression", "classification")
 
 

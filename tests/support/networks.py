@@ -10,6 +10,7 @@ from model.network.normalization import Normalization
 DIMS = {"vit": 12, "clip": 8, "dino": 10}  # encoder -> its embedding's D
 TINY = dict(d_model=16, n_heads=2, n_layers=1, d_feedforward=32, d_intent=8, d_decoder=16,
             decoder_heads=2, dropout=0.0)
+SCORER = "mode_scorer."  # the mode scorer's parameters' names begin so
 
 
 def normalization(future_mean: torch.Tensor | None = None) -> Normalization:

@@ -9,9 +9,17 @@ import torch
 
 from model.network.loss import mode_scorer_loss
 from model.network.mtrvp import MTRVP, ModelConfig
-from tests.support.networks import DIMS, TINY, grid_tokens, inputs, normalization, past_frames, side_model, side_tokens
-
-SCORER = "mode_scorer."  # its parameters' names begin so
+from tests.support.networks import (
+    DIMS,
+    SCORER,
+    TINY,
+    grid_tokens,
+    inputs,
+    normalization,
+    past_frames,
+    side_model,
+    side_tokens,
+)
 
 
 def _pair(**options) -> tuple[MTRVP, MTRVP]:
