@@ -43,6 +43,7 @@ from features.token_grid import DEFAULT_TOKEN_GRID, TokenGrid
 from model.network.loss import winner_takes_all_loss
 from model.network.mtrvp import IMAGE_TOKENS, MTRVP
 from model.train import TrainConfig, build_optimizer, cache_normalization, model_config, train
+from pipeline.synth.scenarios import SCENARIO_CLUSTERS
 from wod_e2e.frames import Frame
 from wod_e2e.schema import FUTURE_STEPS, PAST_STEPS, Intent
 
@@ -54,8 +55,7 @@ SIMULATED_DIMS = {"vit": 768, "clip": 512, "dino": 768}
 WARMUP_STEPS = 30
 FRAMES_PER_SHARD = 10_000
 SIMULATED_STAMP = "simulated"  # in the simulated shards' names: training_simulated.tfrecord-00000-of-00042
-SIMULATED_CLUSTERS = ("Construction", "Intersection", "Pedestrian", "Cyclist", "Multi-Lane Maneuvers",
-                      "Single-Lane Maneuvers", "Cut-ins", "Foreign Object Debris", "Special Vehicles", "Others")
+SIMULATED_CLUSTERS = tuple(c for c in SCENARIO_CLUSTERS if c != "Spotlight")  # never in the real val split
 FRAMES_PER_SEQUENCE = 200  # 20 s at 10 Hz, as WOD-E2E's sequences
 
 
@@ -71,18 +71,21 @@ class TrainBench:
 
 
 def write_simulated_cache(cache: Path, frames: int, dims: dict[str, int], seed: int = SEED,
-                          grid: TokenGrid | None = None, frames_per_shard: int = FRAMES_PER_SHARD,
-                          split: str = "training", frames_per_sequence: int = FRAMES_PER_SEQUENCE) -> None:
-    """A split of `frames` random frames as preprocess leaves one: through the real writers, in shards
-    named as the release's, each output with its manifest entry and recorded sums; with `grid`, each
-    encoder's random image tokens too (dims[encoder] values a token). The frames of a sequence are
-    consecutive; on val, each sequence's middle frame carries three rated trajectories (the first
-    sequence none, the second two such frames, as in the release) and a scenario cluster; test frames
-    have no future."""
+                          grid: TokenGrid | None = None, shards: int | None = None,
+                          split: str = "training", frames_per_sequence: int = FRAMES_PER_SEQUENCE) -> int:
+    """A split of `frames` random frames as preprocess leaves one: through the real writers, in
+    `shards` shards of as near equal sizes as they split into (default: one per FRAMES_PER_SHARD
+    frames) named as the release's, each output with its manifest entry and recorded sums; with
+    `grid`, each encoder's random image tokens too (dims[encoder] values a token). The frames of a
+    sequence are consecutive; on val, each sequence's middle frame carries three rated trajectories
+    (the first sequence none, the second two such frames, as in the release) and a scenario cluster;
+    test frames have no future. Returns the number of shards written."""
     rng = np.random.default_rng(seed)
-    shards = math.ceil(frames / frames_per_shard)
-    for shard, first in enumerate(range(0, frames, frames_per_shard)):
-        count = min(frames_per_shard, frames - first)
+    shards = math.ceil(frames / FRAMES_PER_SHARD) if shards is None else shards
+    if not 0 < shards <= frames:  # an empty shard is bad input (the release has none)
+        raise ValueError(f"{frames} frames do not fill {shards} shards")
+    for shard, rows_of_shard in enumerate(np.array_split(np.arange(frames), shards)):
+        first, count = int(rows_of_shard[0]), len(rows_of_shard)
         past = rng.normal(size=(count, PAST_STEPS, 6)).astype(np.float32)
         future = rng.normal(size=(count, FUTURE_STEPS, 3)).astype(np.float32)
         rows = [_simulated_frame(first + i, frames_per_sequence, past[i], None if split == "test" else future[i], split)
@@ -104,6 +107,7 @@ def write_simulated_cache(cache: Path, frames: int, dims: dict[str, int], seed: 
                              {"grid": grid.spec, "dimension": dim, **grid.layout()})
                 _recorded(cache, f"tokens/{name}", source, count,
                           {"tokens": statistics.Sums.of(tokens.reshape(count, -1))})
+    return shards
 
 
 def _simulated_frame(row: int, frames_per_sequence: int, past: np.ndarray, future: np.ndarray | None,
@@ -111,10 +115,10 @@ def _simulated_frame(row: int, frames_per_sequence: int, past: np.ndarray, futur
     sequence, index = divmod(row, frames_per_sequence)
     middle = frames_per_sequence // 2
     rated = split == "val" and (index == middle and sequence != 0 or index == middle + 1 and sequence == 1)
-    raters = [np.cumsum(np.full((FUTURE_STEPS + 1, 2), (speed, 0.0), np.float32), axis=0) for speed in (2.0, 2.5, 3.0)]
+    raters = ([np.cumsum(np.full((FUTURE_STEPS + 1, 2), (speed, 0.0), np.float32), axis=0) for speed in (2.0, 2.5, 3.0)]
+              if rated else [])
     return Frame(name=f"seq{sequence:06d}-{index:03d}", sequence_id=f"seq{sequence:06d}", frame_index=index,
-                 intent=int(Intent.GO_STRAIGHT), past_states=past, future_states=future,
-                 rater_trajectories=raters if rated else [],
+                 intent=int(Intent.GO_STRAIGHT), past_states=past, future_states=future, rater_trajectories=raters,
                  rater_scores=np.array([9.0, 6.0, 2.0] if rated else [], dtype=np.float32), images={}, _context=None)
 
 
