@@ -80,8 +80,8 @@ MUTANTS = [
            'put("rfs", bootstrap.interval(values["rfs"]))', ("tests/model/evaluation/test_metric_set.py",)),
     # --- the network ---------------------------------------------------------------------------
     Mutant("embedding_normalisation_skipped", "the embedding normalisation is skipped inside the model",
-           "model/network/normalization.py", "return (values.float() - mean) / std  # [B, D]",
-           "return values.float()  # [B, D]", (NORMALIZATION_TEST,)),
+           "model/network/normalization.py", "return self._normalised(\"embedding\", name, values)  # [B, D] float32",
+           "return values.float()  # [B, D] float32", (NORMALIZATION_TEST,)),
     Mutant("past_normalisation_skipped", "the past-state normalisation is skipped", "model/network/normalization.py",
            "return (past - self.past_mean) / self.past_std", "return past", (NORMALIZATION_TEST,)),
     Mutant("future_not_denormalised", "the waypoints are returned in normalised units, not metres",
@@ -191,8 +191,8 @@ MUTANTS = [
            "model/evaluation/select.py", "(probabilities * feedback.is_fully_within_trust_region)",
            "(probabilities * ~feedback.is_fully_within_trust_region)", ("tests/model/evaluation/test_select.py",)),
     Mutant("temperature_not_applied", "an ensemble member's fitted temperature is not applied to its logits",
-           "model/predict.py", "lambda logits: (logits / temperature).softmax(dim=-1)",
-           "lambda logits: logits.softmax(dim=-1)", (f"{ENSEMBLE}::{CALIBRATION_TEST}",)),
+           "model/predict.py", "probabilities = (torch.from_numpy(logits) / temperature).softmax(dim=-1)",
+           "probabilities = torch.from_numpy(logits).softmax(dim=-1)", (f"{ENSEMBLE}::{CALIBRATION_TEST}",)),
     # --- tuning on val's raters ------------------------------------------------------------------
     Mutant("tuning_on_unrated_sequences", "`tune` may tune on a val sequence without a rated frame", "model/tune.py",
            "eligible = sorted(set(sequence_id[rated]))", "eligible = sorted(set(sequence_id))",
